@@ -1,0 +1,1 @@
+"""touchreg command line and app layer."""

@@ -1,0 +1,24 @@
+"""The ``touchreg`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
+    sub = parser.add_subparsers(dest="command")
+    from . import meshes, simulate
+
+    simulate.add_parser(sub)
+    meshes.add_parser(sub)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

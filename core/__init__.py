@@ -1,0 +1,1 @@
+"""touchreg estimator core: pure numpy/scipy/trimesh, no I/O."""

@@ -1,0 +1,163 @@
+"""Pose estimate, its uncertainty, the stopping rule and per-contact residuals (DESIGN.md 2.6).
+
+Conventions. The filter estimates object-from-robot ``x_O = R x_R + b``. What a user wants is the
+object in robot coordinates, ``T_robot_object = [[R^T, -R^T b], [0, 1]]``. Errors are measured on the
+object's reference point (the centre of its bounding box) expressed in robot coordinates,
+``ref_R = R^T (ref_O - b)``, and on the rotation angle of ``R_hat R*^T``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .filter import RBPF, MeasurementModel
+from .rotations import exp_so3, relative_angle, weighted_chordal_mean
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    rotation: np.ndarray  # (3,3) R of object-from-robot
+    translation: np.ndarray  # (3,) b of object-from-robot
+    reference_robot: np.ndarray  # (3,) reference point in robot coordinates
+    mode_weight: float  # posterior mass of the mode the estimate was taken from
+
+    @property
+    def T_robot_object(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.rotation.T
+        T[:3, 3] = -self.rotation.T @ self.translation
+        return T
+
+    def to_robot(self, points_object: np.ndarray) -> np.ndarray:
+        return (np.asarray(points_object) - self.translation) @ self.rotation
+
+    def to_object(self, points_robot: np.ndarray) -> np.ndarray:
+        return np.asarray(points_robot) @ self.rotation.T + self.translation
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    translation_95: float  # 95% bound on the reference-point position error (mesh units)
+    rotation_95_deg: float  # 95% bound on the rotation error (deg)
+    p_within: float  # posterior probability that both errors are within the tolerances
+    converged: bool  # p_within >= confidence
+    tol_translation: float
+    tol_rotation_deg: float
+    angle_std_deg: float  # mean per-particle rotation std (deg), for display
+
+
+def reference_in_robot(rotation: np.ndarray, translation: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``R^T (ref - b)`` for (...,3,3) rotations and (...,3) translations."""
+    return np.einsum("...ba,...b->...a", rotation, ref - translation)
+
+
+def estimate_pose(
+    filt: RBPF, tol_translation: float = 1.0, tol_rotation_deg: float = 1.0, n_centres: int = 64
+) -> PoseEstimate:
+    """Estimate from the dominant mode: the weighted chordal mean of ``R_bar`` and mean of ``b`` over the
+    particles near the densest of the top-weighted particles (a kernel density over reference-point
+    position and rotation, bandwidth twice the tolerances)."""
+    ps = filt.particles
+    w = ps.weights
+    b = ps.translations(filt.c0)
+    ref = filt.model.reference_point
+    refs = reference_in_robot(ps.rotation, b, ref)
+    quats = Rotation.from_matrix(ps.rotation).as_quat()
+    bw_t = 2.0 * tol_translation
+    bw_r = np.radians(2.0 * tol_rotation_deg)
+    top = np.argsort(w)[::-1][: min(n_centres, len(w))]
+    # Squared distances as matrix products; squared angles from quaternion dots,
+    # theta^2 ~ 4 (1 - (q_i . q_c)^2) = 4 sin^2(theta / 2), exact enough inside the kernel's reach.
+    sq = np.einsum("ja,ja->j", refs, refs)
+    d2 = np.maximum(sq[top, None] + sq[None, :] - 2.0 * refs[top] @ refs.T, 0.0)
+    a2 = 4.0 * np.maximum(1.0 - (quats[top] @ quats.T) ** 2, 0.0)
+    # (clamped: denormal results of exp() are very slow)
+    dens = np.exp(np.maximum(-0.5 * d2 / bw_t**2 - 0.5 * a2 / bw_r**2, -60.0)) @ w
+    c = top[int(np.argmax(dens))]
+    near = (np.sum((refs - refs[c]) ** 2, axis=-1) <= (3 * bw_t) ** 2) & (
+        4.0 * (1.0 - (quats @ quats[c]) ** 2) <= (3 * bw_r) ** 2
+    )
+    wn = w * near
+    R_hat = weighted_chordal_mean(ps.rotation[near], wn[near])
+    b_hat = np.einsum("j,ja->a", wn, b) / wn.sum()
+    return PoseEstimate(R_hat, b_hat, reference_in_robot(R_hat, b_hat, ref), float(wn.sum()))
+
+
+def posterior_samples(
+    filt: RBPF, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Draw (rotation, translation) samples from the filter's own posterior: a particle by weight,
+    then its rotation Gaussian. (The anchor is the particle's; the roughening kernel's spread is
+    covered by the particle cloud itself.)"""
+    ps = filt.particles
+    j = rng.choice(len(ps), size=n, p=ps.weights)
+    L = np.linalg.cholesky(ps.cov[j] + 1e-15 * np.eye(3))
+    delta = np.einsum("nab,nb->na", L, rng.standard_normal((n, 3)))
+    R = exp_so3(delta) @ ps.rotation[j]
+    b = ps.anchor[j] - np.einsum("nab,b->na", R, filt.c0)
+    return R, b
+
+
+def uncertainty(
+    filt: RBPF,
+    estimate: PoseEstimate,
+    tol_translation: float = 1.0,
+    tol_rotation_deg: float = 1.0,
+    confidence: float = 0.95,
+    n_samples: int = 4000,
+    seed: int = 12345,
+) -> Uncertainty:
+    """95% bounds and the stopping rule: converged when the posterior probability that the translation
+    error is within ``tol_translation`` AND the rotation error within ``tol_rotation_deg`` is at least
+    ``confidence``. A fixed sampling seed (common random numbers) keeps the rule from flickering."""
+    rng = np.random.default_rng(seed)
+    R, b = posterior_samples(filt, n_samples, rng)
+    refs = reference_in_robot(R, b, filt.model.reference_point)
+    et = np.linalg.norm(refs - estimate.reference_robot, axis=1)
+    er = np.degrees(relative_angle(R, estimate.rotation[None]))
+    p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
+    ps = filt.particles
+    ang_std = float(np.degrees(np.sqrt(np.einsum("jaa->j", ps.cov) / 3.0)) @ ps.weights)
+    return Uncertainty(
+        float(np.quantile(et, 0.95)),
+        float(np.quantile(er, 0.95)),
+        p,
+        p >= confidence,
+        tol_translation,
+        tol_rotation_deg,
+        ang_std,
+    )
+
+
+@dataclass(frozen=True)
+class Residuals:
+    distance: np.ndarray  # (T,) signed distance of each contact under the estimate (mesh units)
+    normalized: np.ndarray  # (T,) distance / sqrt(sigma_f^2 + sigma_z^2)
+    outlier: np.ndarray  # (T,) bool, |normalized| > threshold
+    feature: np.ndarray  # (T,) nearest feature type (0 face, 1 edge, 2 vertex)
+    closest: np.ndarray  # (T,3) closest model point (object coordinates)
+
+
+def contact_residuals(
+    filt: RBPF, estimate: PoseEstimate, measurement: MeasurementModel | None = None, threshold: float = 4.0
+) -> Residuals:
+    """Residual of every contact so far under the estimate; contacts beyond ``threshold`` sigmas are
+    flagged as outliers."""
+    meas = measurement or filt.config.measurement
+    pts = estimate.to_object(np.asarray(filt.contacts))
+    q = filt.model.query(pts)
+    norm = q.distance / np.sqrt(meas.variance)
+    return Residuals(q.distance, norm, np.abs(norm) > threshold, q.feature, q.closest)
+
+
+def true_errors(
+    estimate: PoseEstimate, R_true: np.ndarray, b_true: np.ndarray, ref: np.ndarray
+) -> tuple[float, float]:
+    """(translation error of the reference point in robot coordinates, rotation error in deg)."""
+    ref_true = reference_in_robot(R_true, b_true, ref)
+    et = float(np.linalg.norm(estimate.reference_robot - ref_true))
+    er = float(np.degrees(relative_angle(estimate.rotation, R_true)))
+    return et, er

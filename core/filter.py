@@ -1,0 +1,520 @@
+"""The Rao-Blackwellized particle filter for touch registration (DESIGN.md 2.1-2.3, anchor form).
+
+State. The unknown is the rigid map object-from-robot, ``x_O = R x_R + b``. A particle ``j`` holds
+
+* ``anchor[j]`` = ``p0``: the first contact point in object coordinates (the "position" particle),
+* ``rotation[j]`` = ``R_bar``: the nominal rotation, and ``cov[j]`` = ``Sigma``: the covariance of the
+  rotation error ``delta`` with ``R = Exp([delta]x) R_bar`` (error-state EKF),
+* ``log_weight[j]``.
+
+Given a particle, the translation follows: ``b = p0 - R c_0``. The probe position at contact ``t`` is
+``p_t(delta) = p0 + Exp([delta]x) R_bar (c_t - c_0)``: the whole path is re-rotated with the rotation
+estimate so positions never drift out of step with it.
+
+Measurement. Each contact is one scalar observation of the rotation: the ball centre lies on the model
+surface offset by the probe radius, ``h(delta) = d(p_t(delta)) = 0``, with noise variance
+``sigma_f^2 + sigma_z^2`` (feature and contact noise) and an outlier term (robust likelihood, 2.2).
+
+One update (2.3 (i)), vectorized over rows:
+
+1. predict ``v = R_i (c_t - c_0)``, ``m = p0 + v``; closest point gives ``d, n``;
+   ``H = n^T (-[v]x) = (v x n)^T``;
+2. iterated EKF (Gauss-Newton on the manifold): ``y_i = -d_i + H_i delta_i``, ``S_i = H_i Sigma H_i^T + R``,
+   ``K_i = Sigma H_i^T / S_i``, ``delta_{i+1} = K_i y_i``;
+3. weight: marginal likelihood at the final linearization, ``l += log[(1-eps) N(y; 0, S) + eps/V]``;
+4. covariance in Joseph form, ``Sigma <- (I - K H) Sigma (I - K H)^T + K R K^T``; fold ``delta`` into ``R_bar``.
+
+A contact that the outlier term explains (inlier responsibility ``r`` small) updates the rotation with
+an inflated noise ``R / r``, so a touch on a fixture cannot drag the estimate.
+
+Resampling (systematic) when the effective sample size falls below a threshold, followed by roughening
+of the duplicated particles with a kernel shaped like each particle's local posterior over ``p0``
+(the marginal of its accumulated Fisher information), and the rotation mean moved along with the
+anchor by the conditional ``E[delta | p0]``. This keeps duplicates from staying identical without
+blurring the distribution in directions the contacts have already pinned down.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from .rotations import exp_so3, log_so3
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class MeasurementModel:
+    """Contact measurement model (DESIGN.md 2.2).
+
+    ``sigma_f`` is the Gaussian position uncertainty of the mesh features, ``sigma_z`` the contact
+    measurement noise; ``outlier_prob`` is the mixture weight ``eps`` of the outlier term, spread
+    uniformly over signed distances in ``[-outlier_halfwidth, outlier_halfwidth]``.
+    """
+
+    sigma_f: float = 0.3
+    sigma_z: float = 0.1
+    outlier_prob: float = 0.02
+    outlier_halfwidth: float = 20.0
+
+    @property
+    def variance(self) -> float:
+        return self.sigma_f**2 + self.sigma_z**2
+
+    @property
+    def log_outlier_density(self) -> float:
+        return float(np.log(self.outlier_prob / (2.0 * self.outlier_halfwidth)))
+
+
+@dataclass(frozen=True)
+class ParticleSchedule:
+    """Particle count as contacts accumulate: ``max(floor, initial * decay**(t-1))`` after contact t.
+
+    The count only changes when the filter resamples.
+    """
+
+    initial: int = 3200
+    floor: int = 3200
+    decay: float = 0.8
+
+    def count(self, n_contacts: int) -> int:
+        n = self.initial * self.decay ** max(n_contacts - 1, 0)
+        return int(max(self.floor, min(self.initial, round(n))))
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    measurement: MeasurementModel = field(default_factory=MeasurementModel)
+    iekf_passes: int = 3
+    ess_threshold: float = 0.5
+    move_steps: int = 1  # Metropolis-Hastings moves of the anchors after each resampling
+    move_scale: float = 1.0  # proposal std in units of the local posterior std of p0
+    refine_iterations: int = 2  # batch Gauss-Newton passes over the contact history per update
+    reassociate: float = 1.0  # re-query a contact's plane when its point moved this many noise sigmas
+    schedule: ParticleSchedule = field(default_factory=ParticleSchedule)
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+@dataclass
+class ParticleSet:
+    """Weighted particles, stored as arrays (never one Python object per particle).
+
+    Besides the state, each particle keeps the local plane of every contact it has absorbed
+    (``d(x) ~ n . x - o`` linearized at ``lin_point``), so the rotation can be re-linearized over the
+    whole history without new mesh queries (:func:`refine_rotations`).
+    """
+
+    anchor: np.ndarray  # (J,3) first-contact position p0 in object coordinates
+    rotation: np.ndarray  # (J,3,3) nominal rotation R_bar (object-from-robot)
+    cov: np.ndarray  # (J,3,3) covariance of the rotation error (rad^2)
+    log_weight: np.ndarray  # (J,)
+    info: np.ndarray  # (J,6,6) information about (p0, delta) from prior and contacts (for roughening)
+    prior_rotation: np.ndarray  # (J,3,3) mean of the particle's rotation prior
+    plane_n: np.ndarray  # (J,T,3) contact planes: normal ...
+    plane_o: np.ndarray  # (J,T)   ... and offset
+    lin_point: np.ndarray  # (J,T,3) where each plane was linearized (object frame)
+    noise: np.ndarray  # (J,T) effective variance of each contact (R / inlier responsibility)
+    log_evidence: np.ndarray  # (J,) Laplace log p(z_0:t | p0) of each particle's anchor
+
+    def __len__(self) -> int:
+        return len(self.log_weight)
+
+    @property
+    def weights(self) -> np.ndarray:
+        lw = self.log_weight - self.log_weight.max()
+        w = np.exp(lw)
+        return w / w.sum()
+
+    def ess(self) -> float:
+        w = self.weights
+        return float(1.0 / np.sum(w * w))
+
+    def take(self, idx: np.ndarray) -> ParticleSet:
+        return ParticleSet(*(np.array(getattr(self, f.name)[idx]) for f in fields(self)))
+
+    def positions(self, displacement: np.ndarray) -> np.ndarray:
+        """Probe positions in object coordinates for a robot-frame displacement from the first contact."""
+        return self.anchor + np.einsum("jab,b->ja", self.rotation, displacement)
+
+    def translations(self, c0: np.ndarray) -> np.ndarray:
+        """``b = p0 - R_bar c_0`` per particle."""
+        return self.anchor - np.einsum("jab,b->ja", self.rotation, c0)
+
+    def append_plane(self, normal: np.ndarray, offset: np.ndarray, point: np.ndarray, noise: np.ndarray) -> None:
+        self.plane_n = np.concatenate([self.plane_n, normal[:, None]], axis=1)
+        self.plane_o = np.concatenate([self.plane_o, offset[:, None]], axis=1)
+        self.lin_point = np.concatenate([self.lin_point, point[:, None]], axis=1)
+        self.noise = np.concatenate([self.noise, noise[:, None]], axis=1)
+
+
+@dataclass(frozen=True)
+class ContactUpdate:
+    """Per-row result of :func:`contact_update`."""
+
+    rotation: np.ndarray  # (N,3,3) posterior nominal rotation
+    cov: np.ndarray  # (N,3,3) posterior rotation covariance
+    log_likelihood: np.ndarray  # (N,) robust marginal log-likelihood of the contact
+    inlier_prob: np.ndarray  # (N,) responsibility of the inlier term
+    distance: np.ndarray  # (N,) signed distance at the prior prediction (the residual before update)
+    gradient: np.ndarray  # (N,6) d(distance)/d(p0, delta) at the final linearization
+    noise: np.ndarray  # (N,) effective measurement variance used (R / r)
+    plane_normal: np.ndarray  # (N,3) local plane of the contact at the final linearization point ...
+    plane_offset: np.ndarray  # (N,)  ... d(x) ~ n . x - o
+    lin_point: np.ndarray  # (N,3)
+
+
+def contact_update(
+    anchor: np.ndarray,
+    rotation: np.ndarray,
+    cov: np.ndarray,
+    displacement: np.ndarray,
+    model,
+    measurement: MeasurementModel,
+    passes: int = 3,
+) -> ContactUpdate:
+    """One contact's iterated-EKF rotation update and marginal weight, for N rows at once.
+
+    ``displacement`` (N,3) is ``c_t - c_0`` in robot coordinates (one per row, so the M*C hypothetical
+    updates of motion selection go through here in one batch). ``model`` is a
+    :class:`touchreg.core.geometry.MeshModel` (signed distance to the probe-offset surface).
+    """
+    R_noise = measurement.variance
+    log_eps_in = float(np.log1p(-measurement.outlier_prob))
+    log_out = measurement.log_outlier_density
+    n_rows = len(anchor)
+    delta = np.zeros((n_rows, 3))
+    R_i = rotation
+    d0 = None
+    for i in range(max(1, passes)):
+        v = np.einsum("nab,nb->na", R_i, displacement)
+        m = anchor + v
+        q = model.query(m)
+        d, normal = q.distance, q.normal
+        if d0 is None:
+            d0 = d
+        H = np.cross(v, normal)  # n^T(-[v]x) = (v x n)^T
+        PHt = np.einsum("nab,nb->na", cov, H)
+        HPHt = np.einsum("na,na->n", H, PHt)
+        S = HPHt + R_noise
+        y = -d + np.einsum("na,na->n", H, delta)  # IEKF innovation at the current linearization point
+        log_in = log_eps_in - 0.5 * (LOG_2PI + np.log(S) + y * y / S)
+        log_lik = np.logaddexp(log_in, log_out)
+        r = np.exp(log_in - log_lik)
+        noise = R_noise / np.maximum(r, 1e-12)
+        K = PHt / (HPHt + noise)[:, None]
+        delta_new = K * y[:, None]
+        if i < passes - 1:
+            R_i = exp_so3(delta_new) @ rotation
+        delta = delta_new
+    # Joseph form keeps Sigma symmetric positive definite.
+    A = np.eye(3)[None] - K[:, :, None] * H[:, None, :]
+    cov_new = A @ cov @ np.swapaxes(A, 1, 2) + noise[:, None, None] * (K[:, :, None] * K[:, None, :])
+    cov_new = 0.5 * (cov_new + np.swapaxes(cov_new, 1, 2))
+    rotation_new = exp_so3(delta) @ rotation
+    gradient = np.concatenate([normal, H], axis=1)
+    offset = np.einsum("na,na->n", normal, m) - d
+    return ContactUpdate(rotation_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
+
+
+def robust_noise(residual: np.ndarray, measurement: MeasurementModel) -> np.ndarray:
+    """IRLS variance ``R / r`` with ``r`` the inlier responsibility of each residual (given the pose)."""
+    R = measurement.variance
+    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(R) + residual * residual / R)
+    r = np.exp(log_in - np.logaddexp(log_in, measurement.log_outlier_density))
+    return R / np.maximum(r, 1e-12)
+
+
+def refine_rotations(
+    ps: ParticleSet,
+    displacements: np.ndarray,
+    prior_info_rotation: np.ndarray,
+    prior_info_anchor: np.ndarray,
+    measurement: MeasurementModel,
+    model,
+    iterations: int = 2,
+    reassociate: float = np.inf,
+) -> int:
+    """Batch Gauss-Newton re-linearization of every particle's rotation over all its contacts.
+
+    A sequential EKF freezes each contact's information at the linearization point of its time; with
+    10-20 deg of initial uncertainty and long lever arms those early points are wrong, and the filter
+    ends up confident about a biased rotation. Here each particle's rotation Gaussian is recomputed as
+    the Laplace approximation of ``p(delta | p0, contacts)``: minimize
+    ``e^T S0^-1 e + sum_t (n_t . (p0 + R u_t) - o_t)^2 / R_t`` with ``e = Log(R R0^T)`` (prior) over
+    the stored contact planes (robust weights ``R_t`` by IRLS), then
+    ``Sigma = (S0^-1 + sum_t H_t^T H_t / R_t)^-1``. Contacts whose predicted point moved more than
+    ``reassociate`` from where their plane was taken are re-queried (another facet may now be
+    nearest). Also sets the joint information of (p0, delta) and the Laplace log-evidence
+    ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
+    (particle, contact) pairs.
+    """
+    U = np.asarray(displacements, float)
+    requeried = 0
+    for _ in range(max(1, iterations)):
+        requeried += _reassociate(ps, U, model, reassociate)
+        n, r, H, v = _linearize(ps, U)
+        noise = robust_noise(r, measurement)
+        W = 1.0 / noise
+        A = prior_info_rotation[None] + np.einsum("jt,jta,jtb->jab", W, H, H)
+        e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
+        g = np.einsum("ab,jb->ja", prior_info_rotation, e) + np.einsum("jt,jta,jt->ja", W, H, r)
+        delta = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
+        ps.rotation = exp_so3(delta) @ ps.rotation
+    # Evidence and information at the solution.
+    requeried += _reassociate(ps, U, model, reassociate)
+    n, r, H, v = _linearize(ps, U)
+    noise = robust_noise(r, measurement)
+    W = 1.0 / noise
+    A = prior_info_rotation[None] + np.einsum("jt,jta,jtb->jab", W, H, H)
+    cov = np.linalg.inv(A)
+    ps.cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    ps.noise = noise
+    ps.info[:, :3, :3] = prior_info_anchor[None] + np.einsum("jt,jta,jtb->jab", W, n, n)
+    ps.info[:, :3, 3:] = np.einsum("jt,jta,jtb->jab", W, n, H)
+    ps.info[:, 3:, :3] = np.swapaxes(ps.info[:, :3, 3:], 1, 2)
+    ps.info[:, 3:, 3:] = A
+    e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
+    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(measurement.variance)
+                                                           + r * r / measurement.variance)
+    log_lik = np.logaddexp(log_in, measurement.log_outlier_density).sum(axis=1)
+    _, logdet_A = np.linalg.slogdet(A)
+    _, logdet_0 = np.linalg.slogdet(prior_info_rotation)
+    ps.log_evidence = (
+        log_lik - 0.5 * np.einsum("ja,ab,jb->j", e, prior_info_rotation, e) - 0.5 * (logdet_A - logdet_0)
+    )
+    return requeried
+
+
+def _linearize(ps: ParticleSet, U: np.ndarray):
+    v = np.einsum("jab,tb->jta", ps.rotation, U)
+    x = ps.anchor[:, None, :] + v
+    n = ps.plane_n
+    r = np.einsum("jta,jta->jt", n, x) - ps.plane_o
+    return n, r, np.cross(v, n), v
+
+
+def _reassociate(ps: ParticleSet, U: np.ndarray, model, tol: float) -> int:
+    """Re-query the planes of (particle, contact) pairs whose predicted point moved more than ``tol``."""
+    if not np.isfinite(tol):
+        return 0
+    x = ps.anchor[:, None, :] + np.einsum("jab,tb->jta", ps.rotation, U)
+    dx = x - ps.lin_point
+    moved = np.einsum("jta,jta->jt", dx, dx) > tol * tol
+    if not moved.any():
+        return 0
+    jj, tt = np.nonzero(moved)
+    q = model.query(x[jj, tt])
+    ps.plane_n[jj, tt] = q.normal
+    ps.plane_o[jj, tt] = np.einsum("na,na->n", q.normal, x[jj, tt]) - q.distance
+    ps.lin_point[jj, tt] = x[jj, tt]
+    return len(jj)
+
+
+def move_anchors(
+    ps: ParticleSet,
+    displacements: np.ndarray,
+    prior_info_rotation: np.ndarray,
+    prior_info_anchor: np.ndarray,
+    measurement: MeasurementModel,
+    model,
+    rng: np.random.Generator,
+    scale: float = 1.0,
+    iterations: int = 2,
+    reassociate: float = np.inf,
+) -> float:
+    """Metropolis-Hastings move of every anchor (resample-move; Gilks & Berzuini 2001).
+
+    Proposal ``p0' = p0 + N(0, scale^2 C)`` with ``C`` the local marginal posterior covariance of p0
+    (from the joint information), the rotation mean carried along by ``E[delta | p0]`` and then
+    re-solved (:func:`refine_rotations`); accepted with probability
+    ``min(1, p(z | p0') / p(z | p0))`` using the Laplace evidence. The move leaves the posterior
+    invariant, so after a collapse onto a few ancestors the particles spread over the true local
+    posterior instead of a kernel of guessed width. Returns the acceptance rate.
+    """
+    prop = ps.take(np.arange(len(ps)))
+    roughen(prop, np.ones(len(ps), bool), scale, rng)
+    refine_rotations(prop, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
+                     iterations, reassociate)
+    accept = np.log(rng.random(len(ps))) < prop.log_evidence - ps.log_evidence
+    for f in fields(ps):
+        if f.name == "log_weight":
+            continue
+        getattr(ps, f.name)[accept] = getattr(prop, f.name)[accept]
+    return float(accept.mean())
+
+
+def systematic_resample(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Systematic resampling: ``n`` ancestor indices, unbiased (E[count_j] = n w_j), low variance."""
+    positions = (rng.random() + np.arange(n)) / n
+    cdf = np.cumsum(weights)
+    cdf[-1] = 1.0
+    return np.searchsorted(cdf, positions, side="right").clip(0, len(weights) - 1)
+
+
+def residual_resample(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Residual resampling: ``floor(n w)`` copies deterministically, the rest multinomially."""
+    counts = np.floor(n * weights).astype(int)
+    rest = n - counts.sum()
+    if rest > 0:
+        resid = n * weights - counts
+        counts += rng.multinomial(rest, resid / resid.sum())
+    return np.repeat(np.arange(len(weights)), counts)
+
+
+def silverman_bandwidth(n: int, dim: int = 3) -> float:
+    """Silverman's rule factor for a Gaussian kernel in ``dim`` dimensions with ``n`` samples."""
+    return (4.0 / ((dim + 2.0) * n)) ** (1.0 / (dim + 4.0))
+
+
+def roughen(particles: ParticleSet, jitter: np.ndarray, h: float, rng: np.random.Generator) -> None:
+    """Move the anchors of rows ``jitter`` (bool mask) by ``N(0, h^2 C)`` with ``C`` the local
+    marginal posterior covariance of ``p0``, and shift their rotation means by ``E[delta | p0]``.
+
+    With the joint information ``[[L_pp, L_pr], [L_rp, L_rr]]`` of (p0, delta), the marginal
+    information of p0 is ``L_pp - L_pr L_rr^-1 L_rp`` and the conditional mean of delta moves by
+    ``-L_rr^-1 L_rp dp0`` (Gaussian conditioning).
+    """
+    idx = np.flatnonzero(jitter)
+    if len(idx) == 0 or h <= 0:
+        return
+    L = particles.info[idx]
+    L_pp, L_pr, L_rr = L[:, :3, :3], L[:, :3, 3:], L[:, 3:, 3:]
+    L_rp = np.swapaxes(L_pr, 1, 2)
+    L_rr_inv_L_rp = np.linalg.solve(L_rr, L_rp)
+    marg = L_pp - L_pr @ L_rr_inv_L_rp
+    marg = 0.5 * (marg + np.swapaxes(marg, 1, 2)) + 1e-9 * np.eye(3)
+    # Sample N(0, marg^-1) as L^-T z with marg = L L^T (Cholesky of the information).
+    chol = np.linalg.cholesky(marg)
+    z = rng.standard_normal((len(idx), 3))
+    dp = np.linalg.solve(np.swapaxes(chol, 1, 2), z[:, :, None])[:, :, 0] * h
+    d_delta = -np.einsum("nab,nb->na", L_rr_inv_L_rp, dp)
+    particles.anchor[idx] += dp
+    particles.rotation[idx] = exp_so3(d_delta) @ particles.rotation[idx]
+
+
+@dataclass(frozen=True)
+class UpdateReport:
+    """What one contact did to the filter."""
+
+    n_contacts: int
+    log_marginal: float  # log p(z_t | z_0:t-1), robust
+    inlier_prob: float  # posterior probability that this contact is an inlier
+    ess: float  # effective sample size before resampling
+    resampled: bool
+    n_particles: int
+
+
+class RBPF:
+    """The registration filter: a particle set plus the contacts it has absorbed (robot frame).
+
+    Pure computation: no I/O. ``update`` absorbs one contact; ``particles`` and ``contacts`` are the
+    state (``snapshot`` copies them). Initialization lives in :mod:`touchreg.core.prior`.
+    """
+
+    def __init__(
+        self,
+        model,
+        particles: ParticleSet,
+        first_contact: np.ndarray,
+        config: FilterConfig | None = None,
+        rng: np.random.Generator | None = None,
+        prior_info_rotation: np.ndarray | None = None,
+        prior_info_anchor: np.ndarray | None = None,
+    ):
+        self.model = model
+        self.config = config or FilterConfig()
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.particles = particles
+        self.contacts: list[np.ndarray] = [np.asarray(first_contact, dtype=float).copy()]
+        self.history: list[UpdateReport] = []
+        self.prior_info_rotation = (
+            np.linalg.inv(particles.cov[0]) if prior_info_rotation is None else prior_info_rotation
+        )
+        self.prior_info_anchor = np.zeros((3, 3)) if prior_info_anchor is None else prior_info_anchor
+
+    @property
+    def c0(self) -> np.ndarray:
+        return self.contacts[0]
+
+    @property
+    def n_contacts(self) -> int:
+        return len(self.contacts)
+
+    @property
+    def displacements(self) -> np.ndarray:
+        """(T,3) robot-frame displacements ``c_t - c_0`` of all contacts (the first is zero)."""
+        return np.asarray(self.contacts) - self.c0
+
+    def current_positions(self) -> np.ndarray:
+        """Probe positions at the latest contact, object frame: ``p0 + R_bar (c_t - c_0)``."""
+        return self.particles.positions(self.contacts[-1] - self.c0)
+
+    def update(self, contact: np.ndarray) -> UpdateReport:
+        """Absorb one contact (ball-centre position in robot coordinates).
+
+        The new contact is weighed and associated by the iterated EKF (:func:`contact_update`); then
+        every particle's rotation is re-linearized over its whole history (:func:`refine_rotations`).
+        """
+        contact = np.asarray(contact, dtype=float).reshape(3)
+        if not np.all(np.isfinite(contact)):
+            raise ValueError(f"contact position must be finite, got {contact}")
+        ps = self.particles
+        cfg = self.config
+        disp = np.broadcast_to(contact - self.c0, ps.anchor.shape)
+        up = contact_update(ps.anchor, ps.rotation, ps.cov, disp, self.model, cfg.measurement, cfg.iekf_passes)
+        w_prev = ps.weights
+        lmax = float(up.log_likelihood.max())
+        lik = np.exp(up.log_likelihood - lmax)
+        log_marg = float(np.log(np.sum(w_prev * lik))) + lmax
+        inlier = float(np.sum(w_prev * lik * up.inlier_prob) / np.sum(w_prev * lik))
+        ps.rotation = up.rotation
+        ps.cov = up.cov
+        ps.log_weight = ps.log_weight + up.log_likelihood
+        ps.log_weight -= ps.log_weight.max()
+        ps.append_plane(up.plane_normal, up.plane_offset, up.lin_point, up.noise)
+        self.contacts.append(contact)
+        refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor,
+                         cfg.measurement, self.model, cfg.refine_iterations, self.reassociate_distance)
+
+        ess = ps.ess()
+        target = cfg.schedule.count(self.n_contacts)
+        resampled = False
+        if ess < cfg.ess_threshold * len(ps) or target < len(ps):
+            self._resample(target)
+            resampled = True
+        report = UpdateReport(self.n_contacts, log_marg, inlier, ess, resampled, len(self.particles))
+        self.history.append(report)
+        return report
+
+    @property
+    def reassociate_distance(self) -> float:
+        """Re-query a stored contact plane once its predicted point moved this far (mesh units)."""
+        return self.config.reassociate * float(np.sqrt(self.config.measurement.variance))
+
+    def _resample(self, n: int) -> None:
+        ps = self.particles
+        idx = systematic_resample(ps.weights, n, self.rng)
+        new = ps.take(idx)
+        new.log_weight[:] = 0.0
+        cfg = self.config
+        for _ in range(cfg.move_steps):
+            self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
+                                           self.prior_info_anchor, cfg.measurement, self.model, self.rng,
+                                           cfg.move_scale, cfg.refine_iterations, self.reassociate_distance)
+        self.particles = new
+
+    def snapshot(self) -> RBPF:
+        """A deep copy (for undo and for look-ahead)."""
+        other = RBPF.__new__(RBPF)
+        other.__dict__.update(self.__dict__)
+        other.rng = np.random.default_rng(self.rng.integers(2**63))
+        other.particles = self.particles.take(np.arange(len(self.particles)))
+        other.contacts = [c.copy() for c in self.contacts]
+        other.history = list(self.history)
+        return other

@@ -1,0 +1,281 @@
+"""Simulated registration trials (paper Sec. V-A): ground truth, simulated contacts, the trial loop.
+
+Pure: a trial is a function of the mesh model, the scenario, the selector and a seed.
+
+Robot frame. The simulated robot reports ball-centre positions ``c`` in its own frame; the hidden truth
+is object-from-robot ``x_O = R* x_R + b*``. In the automatic mode the probe descends along the robot's
+-z axis; in the human-guided mode the operator touches a chosen surface point from any direction.
+Every simulated contact carries isotropic Gaussian noise (0.1 in the paper).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .estimate import estimate_pose, true_errors, uncertainty
+from .filter import RBPF, FilterConfig
+from .prior import Prior, auto_prior, human_prior, initialize
+from .rotations import euler_zyx_matrix
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Hidden object-from-robot pose ``x_O = R x_R + b``."""
+
+    R: np.ndarray
+    b: np.ndarray
+
+    def to_robot(self, p_object: np.ndarray) -> np.ndarray:
+        return (np.asarray(p_object) - self.b) @ self.R
+
+    def to_object(self, c_robot: np.ndarray) -> np.ndarray:
+        return np.asarray(c_robot) @ self.R.T + self.b
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything about a simulated experiment except the touch-selection method."""
+
+    mode: str  # "auto" | "human"
+    center_xy: np.ndarray  # automatic prior centre (object x, y); the probe descends along -z
+    auto_faces: np.ndarray  # faces a downward probe can touch
+    human_faces: np.ndarray  # faces an operator can touch
+    prior_halfwidth: float = 15.0  # 15 (auto) or 3 (human) per the paper
+    touch_halfwidth: float = 30.0  # automatic touches: x-y offsets within +- this of the first contact
+    noise: float = 0.1
+    auto_angle_deg: float = 10.0  # truth angles uniform in +- this (auto)
+    human_angle_deg: tuple[float, float, float] = (20.0, 20.0, 180.0)
+    human_z_halfwidth: float = 10.0
+
+    @staticmethod
+    def for_model(model, mode: str, center_xy=None, auto_faces=None, human_faces=None, **kw) -> Scenario:
+        """Defaults for any mesh: centre = bounding-box centre, accessible faces from the normals."""
+        lo, hi = model.bounds
+        center = np.asarray(center_xy if center_xy is not None else 0.5 * (lo[:2] + hi[:2]), float)
+        if auto_faces is None:
+            auto_faces = model.face_normals[:, 2] > 0.2
+        if human_faces is None:
+            human_faces = model.face_normals[:, 2] > -0.3
+        prior_hw = kw.pop("prior_halfwidth", 15.0 if mode == "auto" else 3.0)
+        if "touch_halfwidth" not in kw:
+            half = 0.5 * float(np.min(hi[:2] - lo[:2]))
+            kw["touch_halfwidth"] = max(5.0, half - 15.0 - 5.0)
+        return Scenario(mode, center, np.asarray(auto_faces), np.asarray(human_faces), prior_hw, **kw)
+
+
+@dataclass(frozen=True)
+class Touch:
+    """A touch to make: an automatic x-y offset (robot frame, from the first contact) or a surface point
+    (object frame) for the operator."""
+
+    xy_offset: np.ndarray | None = None
+    surface_point: np.ndarray | None = None
+
+
+class Selector(Protocol):
+    name: str
+
+    def select(self, filt: RBPF, scenario: Scenario, rng: np.random.Generator) -> Touch: ...
+
+
+def random_candidates(model, scenario: Scenario, m: int, rng: np.random.Generator) -> list[Touch]:
+    """``m`` random candidate touches of the scenario's mode (paper Sec. IV-B/C)."""
+    if scenario.mode == "auto":
+        offs = rng.uniform(-scenario.touch_halfwidth, scenario.touch_halfwidth, (m, 2))
+        return [Touch(xy_offset=o) for o in offs]
+    pts, _ = model.sample_surface(m, rng, face_mask=scenario.human_faces)
+    return [Touch(surface_point=p) for p in pts]
+
+
+@dataclass
+class RandomSelector:
+    """The baseline of every table: a uniformly random touch."""
+
+    name: str = "random"
+
+    def select(self, filt: RBPF, scenario: Scenario, rng: np.random.Generator) -> Touch:
+        return random_candidates(filt.model, scenario, 1, rng)[0]
+
+
+class World:
+    """The simulated physical world of one trial: the truth and how touches turn into contacts."""
+
+    def __init__(self, model, scenario: Scenario, truth: Truth, c0_true: np.ndarray, rng: np.random.Generator):
+        self.model = model
+        self.scenario = scenario
+        self.truth = truth
+        self.c0_true = c0_true
+        self.rng = rng
+
+    def _noisy(self, c: np.ndarray) -> np.ndarray:
+        return c + self.scenario.noise * self.rng.standard_normal(3)
+
+    def descend(self, xy_robot: np.ndarray) -> np.ndarray | None:
+        """Exact ball-centre contact of a descent along robot -z at robot x-y, or None if it misses."""
+        top = self.c0_true[2] + self.model.scale
+        o = self.truth.to_object(np.array([xy_robot[0], xy_robot[1], top]))
+        d = self.truth.R @ np.array([0.0, 0.0, -1.0])
+        hit = self.model.raycast(o[None], d[None])
+        if not hit.hit[0]:
+            return None
+        return self.truth.to_robot(hit.points[0])
+
+    def touch(self, t: Touch) -> np.ndarray | None:
+        """The measured contact (robot frame, with noise) for a touch, or None for no contact."""
+        if t.xy_offset is not None:
+            c = self.descend(self.c0_true[:2] + t.xy_offset)
+            return None if c is None else self._noisy(c)
+        q = self.model.query(np.asarray(t.surface_point)[None])
+        ball = q.closest[0] + self.model.probe_radius * q.normal[0]
+        return self._noisy(self.truth.to_robot(ball))
+
+
+def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[World, Prior, np.ndarray]:
+    """Ground truth per DESIGN.md 2.4, the prior the filter starts from, and the measured first contact."""
+    c0_true = rng.uniform([-100.0, -100.0, 0.0], [100.0, 100.0, 100.0])
+    for _ in range(1000):
+        if scenario.mode == "auto":
+            R = euler_zyx_matrix(rng.uniform(-1, 1, 3) * np.radians(scenario.auto_angle_deg))
+            xy = scenario.center_xy + rng.uniform(-scenario.prior_halfwidth, scenario.prior_halfwidth, 2)
+            top = model.bounds[1, 2] + 1.0
+            q = model.raycast(np.array([[xy[0], xy[1], top]]), np.array([[0.0, 0.0, -1.0]]))
+            if not q.hit[0]:
+                continue
+            d = R @ np.array([0.0, 0.0, -1.0])
+            hit = model.raycast((q.points[0] - model.scale * d)[None], d[None])
+            if not hit.hit[0] or not scenario.auto_faces[hit.face[0]]:
+                continue
+            p0 = hit.points[0]
+            prior = auto_prior(scenario.center_xy, scenario.prior_halfwidth, scenario.auto_angle_deg,
+                               scenario.auto_faces)
+            if not prior.contains(p0):
+                continue
+        else:
+            R = euler_zyx_matrix(rng.uniform(-1, 1, 3) * np.radians(scenario.human_angle_deg))
+            s, f = model.sample_surface(1, rng, face_mask=scenario.human_faces)
+            p0 = s[0] + model.probe_radius * model.face_normals[f[0]]
+            guess = p0.copy()
+            guess[:2] += rng.uniform(-scenario.prior_halfwidth, scenario.prior_halfwidth, 2)
+            indicated = model.query(guess[None]).closest[0]  # the operator clicks on the model surface
+            prior = human_prior(
+                indicated, scenario.prior_halfwidth, scenario.human_z_halfwidth, face_mask=scenario.human_faces
+            )
+            if not prior.contains(p0):
+                continue
+        truth = Truth(R, p0 - R @ c0_true)
+        world = World(model, scenario, truth, c0_true, rng)
+        return world, prior, world._noisy(c0_true)
+    raise RuntimeError("could not draw a ground-truth pose for this scenario (is the prior region on the mesh?)")
+
+
+@dataclass
+class TrialSettings:
+    max_contacts: int = 100
+    tol_translation: float = 1.0
+    tol_rotation_deg: float = 1.0
+    confidence: float = 0.95
+    stop: str = "declared"  # "declared" | "truth" | "cap"
+    max_misses: int = 50
+    config: FilterConfig = field(default_factory=FilterConfig)
+
+
+def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSettings, seed: int) -> dict:
+    """One registration from the prior to the stopping rule (or the cap). Returns a JSON-able record."""
+    rng = np.random.default_rng(seed)
+    world, prior, c0 = draw_world(model, scenario, rng)
+    filt = initialize(model, prior, c0, settings.config, rng)
+    t_start = time.perf_counter()
+    tol_t, tol_r = settings.tol_translation, settings.tol_rotation_deg
+    errors_t, errors_r, p_within, n_particles = [], [], [], []
+    m_truth = m_declared = None
+    declared_errors = None
+    misses = 0
+    select_s = update_s = 0.0
+    while True:
+        est = estimate_pose(filt, tol_t, tol_r)
+        unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
+        et, er = true_errors(est, world.truth.R, world.truth.b, model.reference_point)
+        errors_t.append(et)
+        errors_r.append(er)
+        p_within.append(unc.p_within)
+        n_particles.append(len(filt.particles))
+        n = filt.n_contacts
+        if m_truth is None and et <= tol_t and er <= tol_r:
+            m_truth = n
+        if m_declared is None and unc.converged:
+            m_declared = n
+            declared_errors = (et, er)
+        if settings.stop == "declared" and m_declared is not None:
+            break
+        if settings.stop == "truth" and m_truth is not None:
+            break
+        if n >= settings.max_contacts:
+            break
+        contact = None
+        while contact is None:
+            t0 = time.perf_counter()
+            touch = selector.select(filt, scenario, rng)
+            select_s += time.perf_counter() - t0
+            contact = world.touch(touch)
+            if contact is None:
+                misses += 1
+                if misses > settings.max_misses:
+                    raise RuntimeError("too many touches missed the object; check the scenario's touch region")
+        t0 = time.perf_counter()
+        filt.update(contact)
+        update_s += time.perf_counter() - t0
+    false_conv = None
+    if m_declared is not None:
+        false_conv = bool(declared_errors[0] > tol_t or declared_errors[1] > tol_r)
+    n_up = max(filt.n_contacts - 1, 1)
+    return {
+        "seed": int(seed),
+        "mode": scenario.mode,
+        "method": selector.name,
+        "measurements_to_truth": m_truth,
+        "measurements_declared": m_declared,
+        "success": m_truth is not None,
+        "declared": m_declared is not None,
+        "false_convergence": false_conv,
+        "declared_translation_error": None if declared_errors is None else declared_errors[0],
+        "declared_rotation_error_deg": None if declared_errors is None else declared_errors[1],
+        "final_translation_error": errors_t[-1],
+        "final_rotation_error_deg": errors_r[-1],
+        "n_contacts": filt.n_contacts,
+        "misses": misses,
+        "errors_translation": errors_t,
+        "errors_rotation_deg": errors_r,
+        "p_within": p_within,
+        "n_particles": n_particles,
+        "seconds": time.perf_counter() - t_start,
+        "update_ms_mean": 1000.0 * update_s / n_up,
+        "select_ms_mean": 1000.0 * select_s / n_up,
+    }
+
+
+def summarize(trials: list[dict], max_contacts: int = 100) -> dict:
+    """Table statistics over trials (DESIGN.md 2.6 and issue 2's keys). A failed trial counts as the cap."""
+    n = len(trials)
+    m = np.array([t["measurements_to_truth"] if t["success"] else max_contacts for t in trials], float)
+    declared = [t for t in trials if t["declared"]]
+    md = np.array([t["measurements_declared"] for t in declared], float)
+    false = [t for t in declared if t["false_convergence"]]
+    fin_t = [t["declared_translation_error"] if t["declared"] else t["final_translation_error"] for t in trials]
+    fin_r = [t["declared_rotation_error_deg"] if t["declared"] else t["final_rotation_error_deg"] for t in trials]
+    return {
+        "trials": n,
+        "success_rate": float(np.mean([t["success"] for t in trials])) if n else 0.0,
+        "declared_rate": len(declared) / n if n else 0.0,
+        "false_convergence_rate": len(false) / len(declared) if declared else 0.0,
+        "mean_measurements": float(m.mean()) if n else float("nan"),
+        "se_measurements": float(m.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
+        "mean_measurements_declared": float(md.mean()) if len(md) else None,
+        "se_measurements_declared": float(md.std(ddof=1) / np.sqrt(len(md))) if len(md) > 1 else None,
+        "median_translation_error": float(np.median(fin_t)) if n else float("nan"),
+        "median_rotation_error_deg": float(np.median(fin_r)) if n else float("nan"),
+        "mean_seconds_per_trial": float(np.mean([t["seconds"] for t in trials])) if n else float("nan"),
+    }

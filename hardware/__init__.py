@@ -1,0 +1,1 @@
+"""Force/torque sensors, contact detection and arm adapters."""

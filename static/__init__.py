@@ -1,0 +1,1 @@
+"""Shipped assets: object meshes and feature files."""
