@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
-import argparse
-import sys
+import os
+
+# Small matrices everywhere: threaded BLAS only adds contention on a shared 2-core machine.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import meshes, simulate
+    from . import figures, meshes, simulate
 
     simulate.add_parser(sub)
+    figures.add_parser(sub)
     meshes.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
