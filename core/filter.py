@@ -198,7 +198,7 @@ def contact_update(
         d, normal = q.distance, q.normal
         if d0 is None:
             d0 = d
-        H = np.cross(v, normal)  # n^T(-[v]x) = (v x n)^T
+        H = _cross(v, normal)  # n^T(-[v]x) = (v x n)^T
         PHt = np.einsum("nab,nb->na", cov, H)
         HPHt = np.einsum("na,na->n", H, PHt)
         S = HPHt + R_noise
@@ -261,9 +261,10 @@ def refine_rotations(
         n, r, H, v = _linearize(ps, U)
         noise = robust_noise(r, measurement)
         W = 1.0 / noise
-        A = prior_info_rotation[None] + np.einsum("jt,jta,jtb->jab", W, H, H)
+        WH = H * W[:, :, None]
+        A = prior_info_rotation[None] + np.swapaxes(WH, 1, 2) @ H  # H^T W H as batched matmul
         e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
-        g = np.einsum("ab,jb->ja", prior_info_rotation, e) + np.einsum("jt,jta,jt->ja", W, H, r)
+        g = e @ prior_info_rotation.T + (np.swapaxes(WH, 1, 2) @ r[:, :, None])[:, :, 0]
         delta = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
         ps.rotation = exp_so3(delta) @ ps.rotation
     # Evidence and information at the solution.
@@ -271,12 +272,14 @@ def refine_rotations(
     n, r, H, v = _linearize(ps, U)
     noise = robust_noise(r, measurement)
     W = 1.0 / noise
-    A = prior_info_rotation[None] + np.einsum("jt,jta,jtb->jab", W, H, H)
+    WH = H * W[:, :, None]
+    A = prior_info_rotation[None] + np.swapaxes(WH, 1, 2) @ H
     cov = np.linalg.inv(A)
     ps.cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     ps.noise = noise
-    ps.info[:, :3, :3] = prior_info_anchor[None] + np.einsum("jt,jta,jtb->jab", W, n, n)
-    ps.info[:, :3, 3:] = np.einsum("jt,jta,jtb->jab", W, n, H)
+    Wn_T = np.swapaxes(n * W[:, :, None], 1, 2)
+    ps.info[:, :3, :3] = prior_info_anchor[None] + Wn_T @ n
+    ps.info[:, :3, 3:] = Wn_T @ H
     ps.info[:, 3:, :3] = np.swapaxes(ps.info[:, :3, 3:], 1, 2)
     ps.info[:, 3:, 3:] = A
     e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
@@ -292,20 +295,29 @@ def refine_rotations(
 
 
 def _linearize(ps: ParticleSet, U: np.ndarray):
-    v = np.einsum("jab,tb->jta", ps.rotation, U)
+    v = U[None] @ np.swapaxes(ps.rotation, 1, 2)  # (J,T,3): R u_t
     x = ps.anchor[:, None, :] + v
     n = ps.plane_n
-    r = np.einsum("jta,jta->jt", n, x) - ps.plane_o
-    return n, r, np.cross(v, n), v
+    r = (n * x).sum(axis=2) - ps.plane_o
+    return n, r, _cross(v, n), v
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` for (..., 3) arrays without its reshaping overhead."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def _reassociate(ps: ParticleSet, U: np.ndarray, model, tol: float) -> int:
     """Re-query the planes of (particle, contact) pairs whose predicted point moved more than ``tol``."""
     if not np.isfinite(tol):
         return 0
-    x = ps.anchor[:, None, :] + np.einsum("jab,tb->jta", ps.rotation, U)
+    x = ps.anchor[:, None, :] + U[None] @ np.swapaxes(ps.rotation, 1, 2)
     dx = x - ps.lin_point
-    moved = np.einsum("jta,jta->jt", dx, dx) > tol * tol
+    moved = (dx * dx).sum(axis=2) > tol * tol
     if not moved.any():
         return 0
     jj, tt = np.nonzero(moved)
@@ -327,6 +339,7 @@ def move_anchors(
     scale: float = 1.0,
     iterations: int = 2,
     reassociate: float = np.inf,
+    anchor_region=None,
 ) -> float:
     """Metropolis-Hastings move of every anchor (resample-move; Gilks & Berzuini 2001).
 
@@ -335,13 +348,16 @@ def move_anchors(
     re-solved (:func:`refine_rotations`); accepted with probability
     ``min(1, p(z | p0') / p(z | p0))`` using the Laplace evidence. The move leaves the posterior
     invariant, so after a collapse onto a few ancestors the particles spread over the true local
-    posterior instead of a kernel of guessed width. Returns the acceptance rate.
+    posterior instead of a kernel of guessed width. ``anchor_region`` (points -> bool), the support of
+    the uniform anchor prior, rejects proposals that leave it. Returns the acceptance rate.
     """
     prop = ps.take(np.arange(len(ps)))
     roughen(prop, np.ones(len(ps), bool), scale, rng)
     refine_rotations(prop, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
                      iterations, reassociate)
     accept = np.log(rng.random(len(ps))) < prop.log_evidence - ps.log_evidence
+    if anchor_region is not None:
+        accept &= anchor_region(prop.anchor)
     for f in fields(ps):
         if f.name == "log_weight":
             continue
@@ -426,6 +442,7 @@ class RBPF:
         rng: np.random.Generator | None = None,
         prior_info_rotation: np.ndarray | None = None,
         prior_info_anchor: np.ndarray | None = None,
+        anchor_region=None,
     ):
         self.model = model
         self.config = config or FilterConfig()
@@ -437,6 +454,7 @@ class RBPF:
             np.linalg.inv(particles.cov[0]) if prior_info_rotation is None else prior_info_rotation
         )
         self.prior_info_anchor = np.zeros((3, 3)) if prior_info_anchor is None else prior_info_anchor
+        self.anchor_region = anchor_region  # support of the anchor prior (points -> bool), or None
 
     @property
     def c0(self) -> np.ndarray:
@@ -506,7 +524,8 @@ class RBPF:
         for _ in range(cfg.move_steps):
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
                                            self.prior_info_anchor, cfg.measurement, self.model, self.rng,
-                                           cfg.move_scale, cfg.refine_iterations, self.reassociate_distance)
+                                           cfg.move_scale, cfg.refine_iterations, self.reassociate_distance,
+                                           self.anchor_region)
         self.particles = new
 
     def snapshot(self) -> RBPF:

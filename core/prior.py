@@ -134,6 +134,6 @@ def initialize(
         q.normal[:, None, :].copy(), offset[:, None].copy(), anchor[:, None, :].copy(),
         np.full((n, 1), config.measurement.variance), np.zeros(n),
     )
-    filt = RBPF(model, particles, first_contact, config, rng, info_rotation, info_anchor)
+    filt = RBPF(model, particles, first_contact, config, rng, info_rotation, info_anchor, prior.contains)
     refine_rotations(particles, filt.displacements, info_rotation, info_anchor, config.measurement, model, 1)
     return filt
