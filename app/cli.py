@@ -14,15 +14,17 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import figures, meshes, simulate
+    from . import demo, figures, meshes, sensor_cli, simulate
 
+    demo.add_parser(sub)
     simulate.add_parser(sub)
     figures.add_parser(sub)
     meshes.add_parser(sub)
+    sensor_cli.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
-        parser.print_help()
-        return 0
+        # The main job with no arguments: a simulated registration of the demo part.
+        args = parser.parse_args(["demo"])
     return args.func(args)
 
 

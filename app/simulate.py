@@ -180,7 +180,8 @@ def settings_from_args(args) -> TrialSettings:
     )
 
 
-def print_summary(summary: dict, title: str, stream=sys.stdout) -> None:
+def print_summary(summary: dict, title: str, stream=None) -> None:
+    stream = stream or sys.stdout
     s = summary
     md = s["mean_measurements_declared"]
     stream.write(

@@ -232,13 +232,16 @@ def make_object_a(seed: int = DEFAULT_SEEDS["A"]) -> trimesh.Trimesh:
 
 _B_CELL = 20.0  # coarse facet size: a 5 x 5 grid of cells, two facets each
 _B_FINE = 2.0  # grid spacing inside a detail patch
+_B_COARSE_Z = (3.0, 5.0)  # coarse vertex heights: a smooth, weakly informative surface
 _B_RELIEF = 1.5  # detail relief: z offset ~ U[-1.5, 1.5] inside a patch, 0 on its rim
 
 
 def make_object_b(seed: int = DEFAULT_SEEDS["B"], n_patches: int = 3) -> trimesh.Trimesh:
     """Object B: the same 100 x 100 footprint as A, built hierarchically (paper Sec. V-A).
 
-    Coarse level: a 6 x 6 vertex grid (20-unit cells) with z ~ U[0, 10] gives 50 large planar facets.
+    Coarse level: a 6 x 6 vertex grid (20-unit cells) with z ~ U[3, 5] gives 50 large, nearly parallel
+    planar facets (slopes of a few degrees): touches there pin height and tilt but say little about
+    x, y and yaw, which is what makes B "hierarchical" - some regions are far more informative.
     Fine level: ``n_patches`` of the cells (not the central one, no two touching) are replaced by a
     20 x 20 patch on a 2-unit grid whose interior vertices get random relief U[-1.5, 1.5] on top of
     the coarse surface. Coarse facets bordering a patch are re-triangulated as coplanar fans so the
@@ -247,7 +250,7 @@ def make_object_b(seed: int = DEFAULT_SEEDS["B"], n_patches: int = 3) -> trimesh
     rng = np.random.default_rng(seed)
     n = 5  # cells per side
     corners = np.arange(n + 1) * _B_CELL
-    zc = rng.uniform(0.0, 10.0, size=(n + 1, n + 1))
+    zc = rng.uniform(_B_COARSE_Z[0], _B_COARSE_Z[1], size=(n + 1, n + 1))
 
     def coarse_z(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The coarse piecewise-linear surface (cell diagonal from (x0,y0) to (x1,y1), as _grid_faces)."""
