@@ -91,7 +91,7 @@ class FilterConfig:
     ess_threshold: float = 0.5
     move_steps: int = 1  # Metropolis-Hastings moves of the anchors after each resampling
     move_scale: float = 1.0  # proposal std in units of the local posterior std of p0
-    refine_iterations: int = 2  # batch Gauss-Newton passes over the contact history per update
+    refine_iterations: int = 3  # batch Gauss-Newton passes over the contact history per update
     reassociate: float = 1.0  # re-query a contact's plane when its point moved this many noise sigmas
     schedule: ParticleSchedule = field(default_factory=ParticleSchedule)
 
@@ -256,35 +256,36 @@ def refine_rotations(
     """
     U = np.asarray(displacements, float)
     requeried = 0
+    R_t = np.swapaxes(ps.rotation, 1, 2)
     for _ in range(max(1, iterations)):
-        requeried += _reassociate(ps, U, model, reassociate)
-        n, r, H, v = _linearize(ps, U)
-        noise = robust_noise(r, measurement)
-        W = 1.0 / noise
-        WH = H * W[:, :, None]
-        A = prior_info_rotation[None] + np.swapaxes(WH, 1, 2) @ H  # H^T W H as batched matmul
+        v = U[None] @ R_t  # (J,T,3): R u_t
+        x = ps.anchor[:, None, :] + v
+        requeried += _reassociate(ps, x, model, reassociate)
+        n = ps.plane_n
+        r = (n * x).sum(axis=2) - ps.plane_o
+        H = _cross(v, n)  # d r / d delta = (R u x n)^T
+        W = 1.0 / robust_noise(r, measurement)
+        WH_T = np.swapaxes(H * W[:, :, None], 1, 2)
+        A = prior_info_rotation[None] + WH_T @ H  # H^T W H as batched matmul
         e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
-        g = e @ prior_info_rotation.T + (np.swapaxes(WH, 1, 2) @ r[:, :, None])[:, :, 0]
+        g = e @ prior_info_rotation.T + (WH_T @ r[:, :, None])[:, :, 0]
         delta = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
         ps.rotation = exp_so3(delta) @ ps.rotation
-    # Evidence and information at the solution.
-    requeried += _reassociate(ps, U, model, reassociate)
-    n, r, H, v = _linearize(ps, U)
-    noise = robust_noise(r, measurement)
-    W = 1.0 / noise
-    WH = H * W[:, :, None]
-    A = prior_info_rotation[None] + np.swapaxes(WH, 1, 2) @ H
+        R_t = np.swapaxes(ps.rotation, 1, 2)
+    # Covariance and information from the last linearization (Gauss-Newton); residuals and prior
+    # error at the solution predicted linearly from it.
     cov = np.linalg.inv(A)
     ps.cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    ps.noise = noise
+    ps.noise = 1.0 / W
     Wn_T = np.swapaxes(n * W[:, :, None], 1, 2)
     ps.info[:, :3, :3] = prior_info_anchor[None] + Wn_T @ n
     ps.info[:, :3, 3:] = Wn_T @ H
     ps.info[:, 3:, :3] = np.swapaxes(ps.info[:, :3, 3:], 1, 2)
     ps.info[:, 3:, 3:] = A
-    e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
-    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(measurement.variance)
-                                                           + r * r / measurement.variance)
+    r = r + (H @ delta[:, :, None])[:, :, 0]
+    e = e + delta
+    var = measurement.variance
+    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(var) + r * r / var)
     log_lik = np.logaddexp(log_in, measurement.log_outlier_density).sum(axis=1)
     _, logdet_A = np.linalg.slogdet(A)
     _, logdet_0 = np.linalg.slogdet(prior_info_rotation)
@@ -292,14 +293,6 @@ def refine_rotations(
         log_lik - 0.5 * np.einsum("ja,ab,jb->j", e, prior_info_rotation, e) - 0.5 * (logdet_A - logdet_0)
     )
     return requeried
-
-
-def _linearize(ps: ParticleSet, U: np.ndarray):
-    v = U[None] @ np.swapaxes(ps.rotation, 1, 2)  # (J,T,3): R u_t
-    x = ps.anchor[:, None, :] + v
-    n = ps.plane_n
-    r = (n * x).sum(axis=2) - ps.plane_o
-    return n, r, _cross(v, n), v
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -311,11 +304,11 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _reassociate(ps: ParticleSet, U: np.ndarray, model, tol: float) -> int:
-    """Re-query the planes of (particle, contact) pairs whose predicted point moved more than ``tol``."""
+def _reassociate(ps: ParticleSet, x: np.ndarray, model, tol: float) -> int:
+    """Re-query the planes of (particle, contact) pairs whose predicted point ``x`` (J,T,3) moved more
+    than ``tol`` from where their plane was taken."""
     if not np.isfinite(tol):
         return 0
-    x = ps.anchor[:, None, :] + U[None] @ np.swapaxes(ps.rotation, 1, 2)
     dx = x - ps.lin_point
     moved = (dx * dx).sum(axis=2) > tol * tol
     if not moved.any():
