@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 import time
@@ -115,7 +116,10 @@ def run_trials(
                 results[i] = run_one(exp, seed)
                 bar.advance(suffix=_suffix(results[i]))
         else:
-            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
+            # spawn, not fork: numba's OpenMP threading layer is not fork-safe once the parent has
+            # run a parallel kernel.
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, mp_context=ctx) as pool:
                 futs = {pool.submit(run_one, exp, seed): i for i, (exp, seed) in enumerate(jobs)}
                 for fut in as_completed(futs):
                     i = futs[fut]
