@@ -88,13 +88,15 @@ def _validated(path: Path, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     f = np.asarray(mesh.faces)
     if f.min() < 0 or f.max() >= len(v):
         raise MeshLoadError(path, "face indices out of range")
-    if not np.isfinite(v[np.unique(f)]).all():
+    used = np.zeros(len(v), dtype=bool)
+    used[f.ravel()] = True  # (a mask, not np.unique: linear time on million-face meshes)
+    if not np.isfinite(v[used]).all():
         raise MeshLoadError(path, "NaN or infinite vertex coordinates")
     area = mesh.area_faces
     if not np.isfinite(area).all() or area.sum() <= 0:
         raise MeshLoadError(path, "zero surface area (all faces degenerate)")
     warnings: list[str] = []
-    nondegenerate = area > 1e-12 * max(1.0, float(np.ptp(v[np.unique(f)], axis=0).max())) ** 2
+    nondegenerate = area > 1e-12 * max(1.0, float(np.ptp(v[used], axis=0).max())) ** 2
     if not nondegenerate.all():
         warnings.append(f"removed {int((~nondegenerate).sum())} degenerate faces")
     out = trimesh.Trimesh(v, f[nondegenerate], process=True)  # merges duplicate vertices
