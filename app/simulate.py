@@ -155,7 +155,8 @@ def add_parser(sub) -> None:
     p.add_argument("--tol-translation", type=float, default=1.0, help="mesh units")
     p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
     p.add_argument("--particles", type=int, default=3200, help="initial particle count J0")
-    p.add_argument("--particle-floor", type=int, default=None, help="smallest particle count (default J0)")
+    p.add_argument("--particle-floor", type=int, default=ParticleSchedule().floor,
+                   help="smallest particle count as the schedule decreases (default %(default)s)")
     p.add_argument("--probe-radius", type=float, default=0.0)
     p.add_argument("--workers", type=int, default=default_workers())
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
@@ -173,8 +174,8 @@ def _all_methods() -> list[str]:
 
 
 def settings_from_args(args) -> TrialSettings:
-    floor = args.particle_floor if args.particle_floor is not None else args.particles
-    config = FilterConfig(schedule=ParticleSchedule(initial=args.particles, floor=min(floor, args.particles)))
+    config = FilterConfig(schedule=ParticleSchedule(initial=args.particles,
+                                                    floor=min(args.particle_floor, args.particles)))
     return TrialSettings(
         max_contacts=args.max_contacts,
         tol_translation=args.tol_translation,

@@ -219,4 +219,4 @@ def test_roughening_kernel_has_the_local_marginal_covariance():
 def test_particle_schedule():
     s = ParticleSchedule(initial=3200, floor=800, decay=0.5)
     assert [s.count(t) for t in (1, 2, 3, 4, 10)] == [3200, 1600, 800, 800, 800]
-    assert FilterConfig().schedule.count(50) == 3200
+    assert FilterConfig().schedule.count(1) == 3200 and FilterConfig().schedule.count(50) == 1000
