@@ -59,10 +59,9 @@ def get_scenario(spec: str, model, mode: str) -> Scenario:
         mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
         known = objects.OBJECTS.get(_object_name(spec))
         centre = known.prior_centre if known is not None else None
+        human = known.accessible(mesh, "human") if known is not None else objects.accessible_faces(mesh, "human")
         _SCENARIOS[key] = Scenario.for_model(
-            model, mode, center_xy=centre,
-            auto_faces=objects.accessible_faces(mesh, "automatic"),
-            human_faces=objects.accessible_faces(mesh, "human"),
+            model, mode, center_xy=centre, auto_faces=objects.accessible_faces(mesh, "automatic"), human_faces=human
         )
     return _SCENARIOS[key]
 

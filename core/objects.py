@@ -688,6 +688,14 @@ class ObjectSpec:
     default_seed: int
     prior_centre: tuple[float, float]  # x, y of the object centre: the +-15 automatic prior square's centre
     probe_direction: tuple[float, float, float] = (0.0, 0.0, -1.0)  # automatic mode: descend along -z
+    # Human-guided touches reach faces whose normal z is at least this. The paper's A and B are height
+    # fields (no walls, no base), so their touchable surface is the top: 0.2 there; real parts: -0.3.
+    human_min_normal_z: float = -0.3
+
+    def accessible(self, mesh: trimesh.Trimesh, mode: str) -> np.ndarray:
+        if mode == "human":
+            return accessible_faces(mesh, "human", max_down=self.human_min_normal_z)
+        return accessible_faces(mesh, "automatic")
 
     def make(self, seed: int | None = None) -> trimesh.Trimesh:
         return self.builder(self.default_seed if seed is None else seed)
@@ -701,6 +709,7 @@ OBJECTS: dict[str, ObjectSpec] = {
         make_object_a,
         DEFAULT_SEEDS["A"],
         (50.0, 50.0),
+        human_min_normal_z=0.2,
     ),
     "B": ObjectSpec(
         "B",
@@ -709,6 +718,7 @@ OBJECTS: dict[str, ObjectSpec] = {
         make_object_b,
         DEFAULT_SEEDS["B"],
         (50.0, 50.0),
+        human_min_normal_z=0.2,
     ),
     "C": ObjectSpec(
         "C",
