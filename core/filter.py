@@ -92,7 +92,10 @@ class FilterConfig:
     measurement: MeasurementModel = field(default_factory=MeasurementModel)
     iekf_passes: int = 3
     ess_threshold: float = 0.5
-    move_steps: int = 1  # Metropolis-Hastings moves of the anchors after each resampling
+    # Metropolis-Hastings moves of the anchors after each resampling: log2(J / ESS) of them, at least
+    # one and at most ``move_steps``, so a collapse onto few ancestors gets enough moves to spread over
+    # the local posterior again (one move left C's translation over-confident in 4/100 trials).
+    move_steps: int = 4
     move_scale: float = 1.0  # proposal std in units of the local posterior std of p0
     refine_iterations: int = 3  # batch Gauss-Newton passes over the contact history per update
     reassociate: float = 1.0  # re-query a contact's plane when its point moved this many noise sigmas
@@ -513,11 +516,12 @@ class RBPF:
 
     def _resample(self, n: int) -> None:
         ps = self.particles
+        steps = int(np.clip(np.round(np.log2(len(ps) / max(ps.ess(), 1.0))), 1, self.config.move_steps))
         idx = systematic_resample(ps.weights, n, self.rng)
         new = ps.take(idx)
         new.log_weight[:] = 0.0
         cfg = self.config
-        for _ in range(cfg.move_steps):
+        for _ in range(steps):
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
                                            self.prior_info_anchor, cfg.measurement, self.model, self.rng,
                                            cfg.move_scale, cfg.refine_iterations, self.reassociate_distance,

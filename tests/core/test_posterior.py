@@ -121,28 +121,31 @@ def test_pose_estimate_transforms_are_consistent(model):
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
 
 
-@pytest.mark.parametrize("bad_index, n_total", [(6, 45), (12, 30)])
-def test_outlier_contact_is_flagged_and_does_not_stop_convergence(model, bad_index, n_total):
+@pytest.mark.parametrize("bad_index", [6, 12])
+def test_outlier_contact_is_flagged_and_does_not_stop_convergence(model, bad_index):
     """One contact 5 units off the surface (the probe stopped on a fixture) among random touches.
     Early (contact 6, posterior still ~20 units wide) the filter cannot yet tell it from a pose
     hypothesis and follows it for a while (seen: rejected after ~10 more contacts); later it is
-    recognized at once. Either way it ends flagged and the pose converges."""
+    recognized at once. Either way the filter declares convergence within 60 contacts (random touches
+    alone declare after ~30 on this part), correctly, with the touch flagged."""
     rng = np.random.default_rng(21)
     sc = Scenario.for_model(model, "auto")
     world, prior, c0 = draw_world(model, sc, rng)
     filt = initialize(model, prior, c0, FilterConfig(), rng)
     sel = RandomSelector()
-    while filt.n_contacts < n_total:
+    while True:
+        est = estimate_pose(filt)
+        if (filt.n_contacts > bad_index and uncertainty(filt, est).converged) or filt.n_contacts >= 60:
+            break
         c = world.touch(sel.select(filt, sc, rng))
         if c is None:
             continue
         if filt.n_contacts == bad_index:
             c = c + np.array([0.0, 0.0, 5.0])  # the probe stopped 5 units early, above the part
         filt.update(c)
-    est = estimate_pose(filt)
+    assert uncertainty(filt, est).converged, filt.n_contacts
     et, er = true_errors(est, world.truth.R, world.truth.b, model.reference_point)
     assert et < 1.0 and er < 1.0
-    assert uncertainty(filt, est).converged
     res = contact_residuals(filt, est)
     assert res.outlier[bad_index]
     assert abs(res.distance[bad_index]) > 3.0
