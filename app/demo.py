@@ -45,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
     selector = RandomSelector() if args.method == "random" else make_selector(args.method, {})
     rng = np.random.default_rng(args.seed)
     world, prior, c0 = draw_world(model, scenario, rng)
-    filt = initialize(model, prior, c0, rng=rng)
+    filt = initialize(model, prior, c0, rng=rng, first_approach=world.first_approach)
     tol_t, tol_r = args.tol_translation, args.tol_rotation
     print(f"touchreg: simulated {args.mode} registration of '{args.object}' "
           f"({model.n_faces} faces), {len(filt.particles)} particles, tolerance {tol_t:g} / {tol_r:g} deg")
@@ -65,9 +65,10 @@ def main(args: argparse.Namespace) -> int:
             break
         contact = None
         while contact is None:
-            contact = world.touch(selector.select(filt, scenario, rng))
+            touch = selector.select(filt, scenario, rng)
+            contact = world.touch(touch)
         t0 = time.perf_counter()
-        filt.update(contact)
+        filt.update(contact, world.approach(touch))
     res = contact_residuals(filt, est)
     T = est.T_robot_object
     status = "converged" if unc.converged else "NOT converged (contact cap reached)"

@@ -63,9 +63,21 @@ class MeasurementModel:
     def variance(self) -> float:
         return self.sigma_f**2 + self.sigma_z**2
 
+    # Facing term: a probe approaching along ``a`` can only touch a surface whose outward normal ``n``
+    # faces it. Without it a thin sheet is ambiguous: the ball centre on the top face is also "on" the
+    # bottom face one thickness lower (seen on object C: confident 1.5-unit z errors).
+    facing_floor: float = 0.02
+    facing_width: float = 0.15
+
     @property
     def log_outlier_density(self) -> float:
         return float(np.log(self.outlier_prob / (2.0 * self.outlier_halfwidth)))
+
+    def log_facing(self, cos_normal_approach: np.ndarray) -> np.ndarray:
+        """``log[floor + (1 - floor) sigmoid(-cos / width)]`` with ``cos = n . a`` (NaN: no approach known)."""
+        c = np.nan_to_num(cos_normal_approach, nan=-np.inf)
+        sig = 0.5 * (1.0 + np.tanh(-0.5 * c / self.facing_width))
+        return np.log(self.facing_floor + (1.0 - self.facing_floor) * sig)
 
 
 @dataclass(frozen=True)
@@ -183,12 +195,15 @@ def contact_update(
     model,
     measurement: MeasurementModel,
     passes: int = 3,
+    approach: np.ndarray | None = None,
 ) -> ContactUpdate:
     """One contact's iterated-EKF rotation update and marginal weight, for N rows at once.
 
     ``displacement`` (N,3) is ``c_t - c_0`` in robot coordinates (one per row, so the M*C hypothetical
     updates of motion selection go through here in one batch). ``model`` is a
     :class:`touchreg.core.geometry.MeshModel` (signed distance to the probe-offset surface).
+    ``approach`` ((3,) or (N,3), robot frame, unit; optional) is the direction the probe moved into the
+    contact; the weight then includes the facing term of :meth:`MeasurementModel.log_facing`.
     """
     R_noise = measurement.variance
     log_eps_in = float(np.log1p(-measurement.outlier_prob))
@@ -225,6 +240,9 @@ def contact_update(
     rotation_new = exp_so3(delta) @ rotation
     gradient = np.concatenate([normal, H], axis=1)
     offset = np.einsum("na,na->n", normal, m) - d
+    if approach is not None:
+        a_obj = np.einsum("nab,nb->na", rotation_new, np.broadcast_to(approach, (n_rows, 3)))
+        log_lik = log_lik + measurement.log_facing(np.einsum("na,na->n", normal, a_obj))
     return ContactUpdate(rotation_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
 
 
@@ -245,6 +263,7 @@ def refine_rotations(
     model,
     iterations: int = 2,
     reassociate: float = np.inf,
+    approaches: np.ndarray | None = None,
 ) -> int:
     """Batch Gauss-Newton re-linearization of every particle's rotation over all its contacts.
 
@@ -293,6 +312,9 @@ def refine_rotations(
     var = measurement.variance
     log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(var) + r * r / var)
     log_lik = np.logaddexp(log_in, measurement.log_outlier_density).sum(axis=1)
+    if approaches is not None:  # facing term of every contact whose approach direction is known
+        a_obj = np.asarray(approaches, float)[None] @ np.swapaxes(ps.rotation, 1, 2)  # (J,T,3)
+        log_lik = log_lik + measurement.log_facing((n * a_obj).sum(axis=2)).sum(axis=1)
     _, logdet_A = np.linalg.slogdet(A)
     _, logdet_0 = np.linalg.slogdet(prior_info_rotation)
     ps.log_evidence = (
@@ -339,6 +361,7 @@ def move_anchors(
     iterations: int = 2,
     reassociate: float = np.inf,
     anchor_region=None,
+    approaches: np.ndarray | None = None,
 ) -> float:
     """Metropolis-Hastings move of every anchor (resample-move; Gilks & Berzuini 2001).
 
@@ -353,7 +376,7 @@ def move_anchors(
     prop = ps.take(np.arange(len(ps)))
     roughen(prop, np.ones(len(ps), bool), scale, rng)
     refine_rotations(prop, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
-                     iterations, reassociate)
+                     iterations, reassociate, approaches)
     accept = np.log(rng.random(len(ps))) < prop.log_evidence - ps.log_evidence
     if anchor_region is not None:
         accept &= anchor_region(prop.anchor)
@@ -448,6 +471,8 @@ class RBPF:
         self.rng = rng if rng is not None else np.random.default_rng()
         self.particles = particles
         self.contacts: list[np.ndarray] = [np.asarray(first_contact, dtype=float).copy()]
+        # approach direction of each contact (robot frame, unit), NaN where unknown
+        self.approaches: list[np.ndarray] = [np.full(3, np.nan)]
         self.history: list[UpdateReport] = []
         self.prior_info_rotation = (
             np.linalg.inv(particles.cov[0]) if prior_info_rotation is None else prior_info_rotation
@@ -464,6 +489,12 @@ class RBPF:
         return len(self.contacts)
 
     @property
+    def approach_array(self) -> np.ndarray | None:
+        """(T,3) approach directions, or None when none is known (skips the facing term)."""
+        a = np.asarray(self.approaches)
+        return None if np.isnan(a).all() else a
+
+    @property
     def displacements(self) -> np.ndarray:
         """(T,3) robot-frame displacements ``c_t - c_0`` of all contacts (the first is zero)."""
         return np.asarray(self.contacts) - self.c0
@@ -472,8 +503,10 @@ class RBPF:
         """Probe positions at the latest contact, object frame: ``p0 + R_bar (c_t - c_0)``."""
         return self.particles.positions(self.contacts[-1] - self.c0)
 
-    def update(self, contact: np.ndarray) -> UpdateReport:
-        """Absorb one contact (ball-centre position in robot coordinates).
+    def update(self, contact: np.ndarray, approach: np.ndarray | None = None) -> UpdateReport:
+        """Absorb one contact (ball-centre position in robot coordinates), optionally with the direction
+        the probe approached it from (robot frame; e.g. -z for a descending probe, or minus the
+        measured contact force direction).
 
         The new contact is weighed and associated by the iterated EKF (:func:`contact_update`); then
         every particle's rotation is re-linearized over its whole history (:func:`refine_rotations`).
@@ -484,7 +517,11 @@ class RBPF:
         ps = self.particles
         cfg = self.config
         disp = np.broadcast_to(contact - self.c0, ps.anchor.shape)
-        up = contact_update(ps.anchor, ps.rotation, ps.cov, disp, self.model, cfg.measurement, cfg.iekf_passes)
+        if approach is not None:
+            approach = np.asarray(approach, float).reshape(3)
+            approach = approach / np.linalg.norm(approach)
+        up = contact_update(ps.anchor, ps.rotation, ps.cov, disp, self.model, cfg.measurement, cfg.iekf_passes,
+                            approach)
         w_prev = ps.weights
         lmax = float(up.log_likelihood.max())
         lik = np.exp(up.log_likelihood - lmax)
@@ -496,8 +533,10 @@ class RBPF:
         ps.log_weight -= ps.log_weight.max()
         ps.append_plane(up.plane_normal, up.plane_offset, up.lin_point, up.noise)
         self.contacts.append(contact)
+        self.approaches.append(np.full(3, np.nan) if approach is None else approach)
         refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor,
-                         cfg.measurement, self.model, cfg.refine_iterations, self.reassociate_distance)
+                         cfg.measurement, self.model, cfg.refine_iterations, self.reassociate_distance,
+                         self.approach_array)
 
         ess = ps.ess()
         target = cfg.schedule.count(self.n_contacts)
@@ -525,7 +564,7 @@ class RBPF:
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
                                            self.prior_info_anchor, cfg.measurement, self.model, self.rng,
                                            cfg.move_scale, cfg.refine_iterations, self.reassociate_distance,
-                                           self.anchor_region)
+                                           self.anchor_region, self.approach_array)
         self.particles = new
 
     def snapshot(self) -> RBPF:
@@ -535,5 +574,6 @@ class RBPF:
         other.rng = np.random.default_rng(self.rng.integers(2**63))
         other.particles = self.particles.take(np.arange(len(self.particles)))
         other.contacts = [c.copy() for c in self.contacts]
+        other.approaches = [a.copy() for a in self.approaches]
         other.history = list(self.history)
         return other

@@ -105,8 +105,10 @@ def initialize(
     config: FilterConfig | None = None,
     rng: np.random.Generator | None = None,
     n: int | None = None,
+    first_approach: np.ndarray | None = None,
 ) -> RBPF:
-    """An RBPF whose particles follow ``prior``, anchored at ``first_contact`` (robot coordinates)."""
+    """An RBPF whose particles follow ``prior``, anchored at ``first_contact`` (robot coordinates);
+    ``first_approach`` is the direction the probe approached it from (robot frame), if known."""
     config = config or FilterConfig()
     rng = rng if rng is not None else np.random.default_rng()
     n = n or config.schedule.initial
@@ -135,5 +137,9 @@ def initialize(
         np.full((n, 1), config.measurement.variance), np.zeros(n),
     )
     filt = RBPF(model, particles, first_contact, config, rng, info_rotation, info_anchor, prior.contains)
-    refine_rotations(particles, filt.displacements, info_rotation, info_anchor, config.measurement, model, 1)
+    if first_approach is not None:
+        a = np.asarray(first_approach, float)
+        filt.approaches[0] = a / np.linalg.norm(a)
+    refine_rotations(particles, filt.displacements, info_rotation, info_anchor, config.measurement, model, 1,
+                     approaches=filt.approach_array)
     return filt

@@ -110,6 +110,7 @@ class World:
         self.truth = truth
         self.c0_true = c0_true
         self.rng = rng
+        self.first_approach: np.ndarray | None = None
 
     def _noisy(self, c: np.ndarray) -> np.ndarray:
         return c + self.scenario.noise * self.rng.standard_normal(3)
@@ -123,6 +124,14 @@ class World:
         if not hit.hit[0]:
             return None
         return self.truth.to_robot(hit.points[0])
+
+    def approach(self, t: Touch) -> np.ndarray:
+        """Direction the probe moves into the contact (robot frame): -z for a descent; for the operator,
+        into the surface along its normal (what the F/T force direction tells the app)."""
+        if t.xy_offset is not None:
+            return np.array([0.0, 0.0, -1.0])
+        q = self.model.query(np.asarray(t.surface_point)[None])
+        return -(q.normal[0] @ self.truth.R)  # object-frame inward normal, in robot coordinates
 
     def touch(self, t: Touch) -> np.ndarray | None:
         """The measured contact (robot frame, with noise) for a touch, or None for no contact."""
@@ -168,6 +177,10 @@ def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[Wor
                 continue
         truth = Truth(R, p0 - R @ c0_true)
         world = World(model, scenario, truth, c0_true, rng)
+        if scenario.mode == "auto":
+            world.first_approach = np.array([0.0, 0.0, -1.0])
+        else:
+            world.first_approach = -(model.query(p0[None]).normal[0] @ R)
         return world, prior, world._noisy(c0_true)
     raise RuntimeError("could not draw a ground-truth pose for this scenario (is the prior region on the mesh?)")
 
@@ -187,7 +200,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     """One registration from the prior to the stopping rule (or the cap). Returns a JSON-able record."""
     rng = np.random.default_rng(seed)
     world, prior, c0 = draw_world(model, scenario, rng)
-    filt = initialize(model, prior, c0, settings.config, rng)
+    filt = initialize(model, prior, c0, settings.config, rng, first_approach=world.first_approach)
     t_start = time.perf_counter()
     tol_t, tol_r = settings.tol_translation, settings.tol_rotation_deg
     errors_t, errors_r, p_within, n_particles = [], [], [], []
@@ -226,7 +239,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
                 if misses > settings.max_misses:
                     raise RuntimeError("too many touches missed the object; check the scenario's touch region")
         t0 = time.perf_counter()
-        filt.update(contact)
+        filt.update(contact, world.approach(touch))
         update_s += time.perf_counter() - t0
     false_conv = None
     if m_declared is not None:

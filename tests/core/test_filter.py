@@ -220,3 +220,21 @@ def test_particle_schedule():
     s = ParticleSchedule(initial=3200, floor=800, decay=0.5)
     assert [s.count(t) for t in (1, 2, 3, 4, 10)] == [3200, 1600, 800, 800, 800]
     assert FilterConfig().schedule.count(1) == 3200 and FilterConfig().schedule.count(50) == 1000
+
+
+def test_facing_term_breaks_the_thin_sheet_ambiguity():
+    """A ball centre on the top face of a 1.5-thick sheet is also 'on' its bottom face; only the approach
+    direction tells them apart: a descending probe cannot touch a face that looks down."""
+    sheet = trimesh.creation.box(extents=(100, 100, 1.5))
+    model = MeshModel(sheet)
+    meas = MeasurementModel()
+    anchor = np.array([[0.0, 0.0, 0.75], [0.0, 0.0, -0.75]])  # on the top face / on the bottom face
+    R = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
+    S = np.broadcast_to(np.eye(3) * 1e-4, (2, 3, 3)).copy()
+    disp = np.array([[10.0, 5.0, 0.0], [10.0, 5.0, 0.0]])
+    plain = contact_update(anchor, R, S, disp, model, meas)
+    assert abs(plain.log_likelihood[0] - plain.log_likelihood[1]) < 1e-9
+    down = contact_update(anchor, R, S, disp, model, meas, approach=np.array([0.0, 0.0, -1.0]))
+    gap = down.log_likelihood[0] - down.log_likelihood[1]
+    assert gap == pytest.approx(-meas.log_facing(np.array([1.0]))[0] + meas.log_facing(np.array([-1.0]))[0])
+    assert gap > 3.5  # about log(1 / facing_floor)
