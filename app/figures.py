@@ -148,7 +148,105 @@ def _draw_fig2_slopes(small: Fig2Sweep, large: Fig2Sweep, ns: tuple[int, int]) -
     return fig
 
 
-FIGURES: dict[str, Callable[..., list[Path]]] = {"fig2": figure_fig2}
+_METHOD_STYLE = {
+    "random": dict(color="black", ls="--"),
+    "weight": dict(color="tab:blue"),
+    "gauss": dict(color="tab:red"),
+    "kde": dict(color="tab:green"),
+    "kde-heavy": dict(color="tab:purple"),
+    "kde-anchor": dict(color="tab:olive"),
+    "kde-targeted": dict(color="tab:orange"),
+    "eig": dict(color="tab:cyan"),
+    "weight-targeted": dict(color="tab:brown"),
+}
+_MODE_TITLES = {
+    "auto": "a. simulations of automatic registration",
+    "human": "b. simulations of human-guided registration",
+}
+
+
+def error_curves(trials: list[dict], length: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-contact translation and rotation errors of ``trials`` as (N, L) arrays, plus (L,) the number
+    of trials still running at each contact count. Entry ``i`` is the error after ``i + 1`` contacts; a
+    trial that ended earlier carries its last error forward."""
+    L = length or max(len(t["errors_translation"]) for t in trials)
+    et = np.empty((len(trials), L))
+    er = np.empty((len(trials), L))
+    for i, t in enumerate(trials):
+        a, b = np.asarray(t["errors_translation"][:L], float), np.asarray(t["errors_rotation_deg"][:L], float)
+        et[i, : len(a)], et[i, len(a):] = a, a[-1]
+        er[i, : len(b)], er[i, len(b):] = b, b[-1]
+    running = np.array([sum(len(t["errors_translation"]) > k for t in trials) for k in range(L)])
+    return et, er, running
+
+
+def figure_fig6(out_dir: Path | str, table_dir: Path | str | None = None) -> list[Path]:
+    """Paper Fig. 6: mean translation and rotation error vs number of contacts, every method.
+
+    Reads the per-trial records of ``touchreg table`` (``table1_trials.json`` in ``table_dir``, default
+    ``out_dir``) and writes ``fig6_<mode>.png`` per mode: one column per object, translation error on top,
+    rotation error below, one curve per method (log scale; the tolerances dashed). Trials that stopped
+    early (``--stop truth`` or declared convergence) carry their last error forward, which the plot says.
+    """
+    import json
+
+    out = Path(out_dir)
+    src = Path(table_dir) if table_dir is not None else out
+    path = src / "table1_trials.json" if src.is_dir() else src
+    if not path.exists():
+        raise FileNotFoundError(f"no table records at {path}: run `touchreg table --out {src}` first")
+    data = json.loads(path.read_text())
+    trials, meta = data["trials"], data.get("meta", {})
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    modes = list(dict.fromkeys(t["mode"] for t in trials))
+    for mode in modes:
+        mt = [t for t in trials if t["mode"] == mode]
+        objects = list(dict.fromkeys(t["object"] for t in mt))
+        methods = list(dict.fromkeys(t["method"] for t in mt))
+        fig = Figure(figsize=(max(4.6 * len(objects), 8.0), 7.6), layout="constrained")
+        FigureCanvasAgg(fig)
+        axes = np.asarray(fig.subplots(2, len(objects), squeeze=False))
+        for j, obj in enumerate(objects):
+            ot = [t for t in mt if t["object"] == obj]
+            L = max(len(t["errors_translation"]) for t in ot)
+            x = np.arange(1, L + 1)
+            for m in methods:
+                cell = [t for t in ot if t["method"] == m]
+                if not cell:
+                    continue
+                et, er, running = error_curves(cell, L)
+                style = _METHOD_STYLE.get(m, {})
+                label = f"{m} (N={len(cell)})"
+                axes[0, j].plot(x, et.mean(axis=0), lw=1.6, label=label, **style)
+                axes[1, j].plot(x, er.mean(axis=0), lw=1.6, label=label, **style)
+            tol_t, tol_r = meta.get("tol_translation", 1.0), meta.get("tol_rotation_deg", 1.0)
+            axes[0, j].axhline(tol_t, color="0.5", ls=":", lw=1)
+            axes[1, j].axhline(tol_r, color="0.5", ls=":", lw=1)
+            axes[0, j].set_title(f"object {obj}")
+            axes[1, j].set_xlabel("number of contacts")
+            for ax in axes[:, j]:
+                ax.set_yscale("log")
+                ax.grid(alpha=0.3, which="both")
+                ax.set_xlim(1, L)
+        axes[0, 0].set_ylabel("mean translation error (units)")
+        axes[1, 0].set_ylabel("mean rotation error (deg)")
+        axes[0, -1].legend(fontsize=8, loc="upper right")
+        stop = meta.get("stop", "declared")
+        fig.suptitle(
+            f"Fig. 6{_MODE_TITLES.get(mode, mode)[:1]} — {_MODE_TITLES.get(mode, mode)[3:]}\n"
+            "mean error vs number of contacts, the same trial seeds for every method\n"
+            f"trials end at stop = {stop}: a trial that ended earlier carries its last error forward; "
+            "dotted: the tolerances",
+            fontsize=10.5,
+        )
+        p = out / f"fig6_{mode}.png"
+        fig.savefig(p, dpi=110)
+        paths.append(p)
+    return paths
+
+
+FIGURES: dict[str, Callable[..., list[Path]]] = {"fig2": figure_fig2, "fig6": figure_fig6}
 
 
 @dataclass(frozen=True)
@@ -172,6 +270,14 @@ FIGURE_OPTIONS: dict[str, list[FigureOption]] = {
                 default=argparse.SUPPRESS,
                 help="particles for sampling methods I and II (default 10000 4000)",
             ),
+        ),
+    ],
+    "fig6": [
+        FigureOption(
+            "--from",
+            "table_dir",
+            dict(type=Path, default=argparse.SUPPRESS,
+                 help="directory of a `touchreg table` run (its table1_trials.json); default: --out"),
         ),
     ],
 }

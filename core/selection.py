@@ -1,0 +1,465 @@
+"""Entropy-based motion selection (paper Sec. IV, Algorithm 1; DESIGN.md 2.5).
+
+Algorithm 1. Keep ``Y``, the ``K`` highest-weight particles (``K = K_fraction * J``, paper 1/10; ties,
+e.g. right after resampling, broken at random so ``Y`` is not biased towards low particle indices).
+Propose ``M`` random candidates ``Gamma_m``; for each, draw ``C`` particles ``q ~ Y`` by weight, compute
+the motion ``u_hat`` that ``Gamma_m`` would produce if ``q`` were the truth, update all ``K`` particles
+of ``Y`` with it (the filter's one-contact iterated EKF, :func:`touchreg.core.filter.contact_update`)
+and take the entropy of the updated set. ``H_m`` is the mean over the ``C`` draws; the touch is
+``argmin_m H_m``.
+
+Entropy of a (hypothetical) particle set, eq. 2: position term (an estimator of
+:mod:`touchreg.core.entropy` on the positions ``s_k = p0_k + R_k u_hat`` of the ``K`` particles at the
+hypothetical contact, with their weights after the hypothetical update, ``w_k L_k``) + angular term
+(eq. 3-4: ``sum_k w_k 1/2 log((2 pi e)^3 |Sigma_k|)`` with the updated covariances).
+
+Expected motion (anchor form: ``contact_update`` takes the displacement ``u = c - c_0`` of the
+hypothetical contact ``c`` from the FIRST contact ``c_0``, robot frame). For a particle ``q`` with anchor
+``p0_q`` and mean rotation ``R_q`` (object-from-robot), ``b_q = p0_q - R_q c_0``:
+
+* automatic (Sec. IV-B): ``Gamma_m`` is an x-y offset ``o`` from the first contact, robot frame; the
+  probe starts at ``a = (c_0,x + o_x, c_0,y + o_y, c_0,z + h)`` (``h`` = the model's diagonal, above
+  everything) and descends along ``-z_R``. Under ``q`` that is the object-frame ray
+  ``origin = R_q a + b_q = p0_q + R_q (a - c_0)``, ``direction = R_q (0, 0, -1)``; its first hit ``x``
+  (ball centre) at distance ``t`` is the expected contact, ``c = a - t z_R``, so
+  ``u = (o_x, o_y, h - t)``.
+* human-guided (Sec. IV-C): ``Gamma_m`` is a point on the probe-accessible surface (object frame); the
+  operator's ball centre is ``g = closest(Gamma_m) + r n``. If ``q`` is right, the robot-frame contact is
+  ``c = R_q^T (g - b_q)``; the paper's "motion from the current position" is
+  ``c - c_last = R_q^T (g - p_q,last)`` with ``p_q,last = p0_q + R_q (c_last - c_0)`` q's current position,
+  so ``u = (c_last - c_0) + R_q^T (g - p_q,last) = R_q^T (g - p0_q)``.
+
+A ray that misses the object under ``q`` is a "no contact" outcome: the filter would not be updated,
+so that draw contributes the entropy of ``Y`` as it is now (positions at the latest contact, current
+weights and covariances). A candidate whose every draw misses is excluded (score ``+inf``) unless
+every candidate is in that case, when the scores are all the current entropy and the first (random)
+candidate is taken. Misses never reach ``contact_update``.
+
+All ``M * C`` hypothetical updates go through ``contact_update`` in one call of ``M*C*K`` rows and the
+entropies through one batched estimator call (rows of missed draws are left out of both). When the
+filter is told approach directions, the hypothetical contacts carry theirs too (``-z_R`` for a descent,
+``-R_q^T n(Gamma_m)`` for the operator), so the facing term weighs them as it will weigh the real one.
+
+Kernel width. ``sigma`` defaults to the measurement scale ``sqrt(sigma_f^2 + sigma_z^2)`` (0.32 with the
+paper's noise). Measured (24-48 paired trials, ``--stop truth``): on B auto 0.5x-4x gave 29-35 contacts
+(flat within noise), 10x 38; on C auto 0.1x 9.5, 0.3x 12.5, 1x 11.6, 3x 14.7 - smaller is better
+there, tending to the weight estimator, which is the ``sigma -> 0`` limit of eq. 9.
+
+Beyond the paper (options of :class:`EntropySelector`; method names in ``METHODS``):
+
+* ``eig``: no hypothetical updates at all. ``pool * M`` = 80 random candidates are scored by a one-pass
+  Gaussian approximation of the information the contact carries (:meth:`EntropySelector.information_gain`):
+  for each of ``C`` draws ``q``, the signed distances ``d_k`` of q's expected contact under a weighted
+  subsample of 64 particles of ``Y`` (one closest-point query per row), predictive variance
+  ``Var_w(d) + E_w[H Sigma H^T]`` (disagreement between particles + each particle's own rotation
+  spread), ``I = 1/2 log(1 + var / R)``; the touch is the argmax of ``I`` averaged over the draws (a
+  miss counts 0). Searching 8x more candidates is what pays on objects whose informative regions are
+  rare (object B); the one-pass score is what makes that affordable.
+* ``weight-targeted`` / ``kde-targeted``: a cheap score prescreens ``pool * M`` = 80 candidates and the
+  best ``M`` = 10 go through the full Algorithm 1 (weight / kde estimator). The prescreen score
+  (``proxy="weight"``) is the one-pass change of eq. 2 under the weight estimator: the robust
+  likelihoods of q's contact under the subsample (with the facing term) reweight it,
+  ``H(w) - H(w')``, plus the angular term by the determinant lemma,
+  ``sum_k w'_k 1/2 log(1 + H_k Sigma_k H_k^T / R)``.
+Two more variants are presets of :func:`make_selector` but not in ``METHODS`` (no gain measured over
+the paper's estimators in small paired runs):
+
+* ``frame="anchor"`` (``kde-anchor``): the position term on the anchors ``p0`` instead of the positions
+  at the hypothetical contact. In the anchor-form RBPF the state is ``(p0, theta)`` and the path
+  ``s_0:t`` is a function of it, so ``H(p0) + E[H(theta | p0)]`` is eq. 2 for the filter's own state;
+  the paper's ``s_t`` adds a lever-arm spread ``|R u| * angle std`` that grows with the candidate's
+  distance.
+* ``frame="reference"`` with ``angle_floor_deg`` (``kde-pose``): the position term on the object's
+  reference point in robot coordinates (what the translation error is measured on) with a kernel of
+  the translation tolerance, and the angular term on ``Sigma + floor^2 I``: information finer than
+  the tolerances is worth little.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .entropy import rbpf_entropy
+from .filter import RBPF, contact_update
+from .simulation import Scenario, Touch, random_candidates
+
+# Position estimators of the paper (Table I columns) and the variants beyond it. "random" lives in
+# simulation.RandomSelector.
+PAPER_METHODS = ("weight", "gauss", "kde", "kde-heavy")
+METHODS = (*PAPER_METHODS, "eig", "weight-targeted", "kde-targeted")
+
+
+@dataclass(frozen=True)
+class SelectionResult:
+    """Everything Algorithm 1 computed for one touch (the app draws ``points`` green, ``chosen`` yellow)."""
+
+    candidates: list[Touch]
+    expected_entropy: np.ndarray  # (M,) H_m; +inf for a candidate excluded because every draw missed
+    draw_entropy: np.ndarray  # (M, C) H_m^[c]
+    hit: np.ndarray  # (M, C) bool: the draw's ray hits the object (always True in the human mode)
+    draws: np.ndarray  # (M, C) indices of q into the particle set
+    chosen: int
+    current_entropy: float  # entropy of Y now (what a missed draw contributes)
+    points: np.ndarray  # (M, 3) object-frame expected contact of each candidate (nan if it misses)
+    K: int
+    subset: np.ndarray  # (K,) indices of Y, the particles the hypothetical updates were run on
+    seconds: float
+    proxy: np.ndarray | None = None  # (pool*M,) prescreen scores (-information) of the pool, else None
+
+    @property
+    def touch(self) -> Touch:
+        return self.candidates[self.chosen]
+
+
+@dataclass
+class EntropySelector:
+    """Algorithm 1 with a position-entropy estimator (``weight``, ``gauss``, ``kde``, ``kde-heavy``).
+
+    ``M, C, K_fraction`` as in the paper (10, 5, 1/10). The kernel width ``sigma`` of the kde estimators
+    is ``sigma_scale * sqrt(sigma_f^2 + sigma_z^2)`` of the filter's measurement model unless given
+    absolutely; ``n`` is the kernel exponent of eq. 10 (2 for ``kde``, 0.5 for ``kde-heavy``).
+    ``angular=False`` drops the eq. 3-4 term. ``frame``, ``angle_floor_deg``, ``pool``, ``proxy``,
+    ``proxy_within``, ``proxy_only``: the variants beyond the paper (module docstring).
+    """
+
+    estimator: str = "kde"
+    name: str = ""
+    M: int = 10
+    C: int = 5
+    K_fraction: float = 0.1
+    K_min: int = 10
+    sigma: float | None = None
+    sigma_scale: float = 1.0
+    n: float | None = None
+    angular: bool = True
+    frame: str = "contact"  # "contact" (paper: positions at the hypothetical contact) | "anchor" | "reference"
+    angle_floor_deg: float = 0.0  # angular term on Sigma + floor^2 I (0: the paper's eq. 4)
+    pool: int = 1  # prescreen pool = pool * M candidates (1: no prescreen, the paper)
+    proxy_particles: int = 64
+    proxy_only: bool = False  # the information-gain proxy is the whole score (no hypothetical updates)
+    proxy_within: bool = False  # include the within-particle rotation spread in the proxy
+    proxy: str = "mi"  # cheap score: "mi" (Gaussian mutual information) | "weight" (one-pass eq. 2, weight)
+    passes: int | None = None  # IEKF passes of the hypothetical updates (None: the filter's)
+    last: SelectionResult | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ("weight", "gauss", "kde", "kde-heavy"):
+            raise ValueError(f"unknown entropy estimator {self.estimator!r}")
+        if self.frame not in ("contact", "anchor", "reference"):
+            raise ValueError(f"frame must be 'contact', 'anchor' or 'reference', got {self.frame!r}")
+        if self.M < 1 or self.C < 1 or not 0 < self.K_fraction <= 1 or self.pool < 1:
+            raise ValueError("need M >= 1, C >= 1, 0 < K_fraction <= 1, pool >= 1")
+        if not self.name:
+            self.name = self.estimator
+
+    # -- Selector protocol ------------------------------------------------------------------------------
+    def select(self, filt: RBPF, scenario: Scenario, rng: np.random.Generator) -> Touch:
+        return self.select_with_scores(filt, scenario, rng).touch
+
+    def select_with_scores(self, filt: RBPF, scenario: Scenario, rng: np.random.Generator) -> SelectionResult:
+        """Algorithm 1: random candidates of the scenario's mode, scored; the result keeps the scores."""
+        t0 = time.perf_counter()
+        candidates = random_candidates(filt.model, scenario, self.M * self.pool, rng)
+        proxy = None
+        if self.pool > 1 or self.proxy_only:
+            pre = self.information_gain(filt, scenario, candidates, rng)
+            proxy = pre.expected_entropy
+            if self.proxy_only:  # the information-gain proxy is the whole score
+                res = SelectionResult(**{**pre.__dict__, "seconds": time.perf_counter() - t0, "proxy": proxy})
+                self.last = res
+                return res
+            keep = np.argsort(proxy, kind="stable")[: self.M]
+            candidates = [candidates[i] for i in keep]
+        res = self.score(filt, scenario, candidates, rng)
+        res = SelectionResult(**{**res.__dict__, "seconds": time.perf_counter() - t0, "proxy": proxy})
+        self.last = res
+        return res
+
+    # -- Algorithm 1 ------------------------------------------------------------------------------------
+    def K(self, filt: RBPF) -> int:
+        J = len(filt.particles)
+        return int(min(J, max(self.K_min, round(self.K_fraction * J))))
+
+    def entropy_options(self, filt: RBPF) -> dict:
+        if self.estimator not in ("kde", "kde-heavy"):
+            return {}
+        sigma = self.sigma if self.sigma is not None else self.sigma_scale * float(
+            np.sqrt(filt.config.measurement.variance))
+        opts = {"sigma": sigma}
+        if self.n is not None:
+            opts["n"] = self.n
+        return opts
+
+    def score(
+        self, filt: RBPF, scenario: Scenario, candidates: list[Touch], rng: np.random.Generator
+    ) -> SelectionResult:
+        """Expected entropy of every candidate (Algorithm 1's inner loops, batched) and the argmin."""
+        t0 = time.perf_counter()
+        ps = filt.particles
+        K = self.K(filt)
+        Y = top_particles(filt, K, rng)
+        wY = ps.weights[Y]
+        wY = wY / wY.sum()
+        M, C = len(candidates), self.C
+        draws_local = _draw(wY, (M, C), rng)
+        u, hit, pts = expected_displacements(filt, scenario, candidates, Y[draws_local])
+        passes = self.passes if self.passes is not None else filt.config.iekf_passes
+        opts = self.entropy_options(filt)
+        # The facing term of the filter's weights (a probe only touches faces that look at it) applies to
+        # the hypothetical contacts too, whenever the filter is told approach directions.
+        approach = None
+        if _uses_approaches(filt):
+            approach = expected_approaches(filt, scenario, candidates, Y[draws_local])[hit]
+
+        anchor, rotation, cov = ps.anchor[Y], ps.rotation[Y], ps.cov[Y]
+        floor = np.radians(self.angle_floor_deg)
+        H_hit = hypothetical_entropies(
+            anchor, rotation, cov, wY, u[hit], filt.model, filt.config.measurement, passes,
+            self.estimator, self.angular, self.frame, floor, approach, **opts,
+        )
+        # What a missed draw contributes: the entropy of Y as it is (no update).
+        now = self._current_positions(filt, Y)
+        Sigma_now = _angular_cov(cov, floor)[None] if self.angular else None
+        H_now = float(_entropy(now[None], wY[None], Sigma_now, self.estimator, opts)[0])
+        H_draw = np.full((M, C), H_now)
+        H_draw[hit] = H_hit
+        H_m = H_draw.mean(axis=1)
+        any_hit = hit.any(axis=1)
+        if any_hit.any():
+            H_m = np.where(any_hit, H_m, np.inf)
+        chosen = int(np.argmin(H_m))
+        first = np.argmax(hit, axis=1)  # display point: the first draw that hits
+        points = np.where(any_hit[:, None], pts[np.arange(M), first], np.nan)
+        return SelectionResult(candidates, H_m, H_draw, hit, Y[draws_local], chosen, H_now, points, K, Y,
+                               time.perf_counter() - t0)
+
+    def _current_positions(self, filt: RBPF, Y: np.ndarray) -> np.ndarray:
+        ps = filt.particles
+        disp = (filt.contacts[-1] - filt.c0)[None]
+        return _frame_positions(self.frame, ps.anchor[Y], ps.rotation[Y][None], disp, filt.model)[0]
+
+    def information_gain(
+        self, filt: RBPF, scenario: Scenario, candidates: list[Touch], rng: np.random.Generator
+    ) -> SelectionResult:
+        """The cheap score: Gaussian approximation of the information a contact carries about the state.
+
+        For each candidate and each of ``C`` draws ``q ~ Y`` (the same expected contact as Algorithm 1),
+        the signed distances ``d_k`` of that contact under a subsample of ``L = proxy_particles``
+        particles of ``Y`` (their prior prediction: one closest-point query per row, no update, no
+        entropy). The predictive variance of the measurement is the disagreement between particles,
+        ``Var_w(d)``, plus (``proxy_within``) the spread each particle's own rotation Gaussian gives it,
+        ``E_w[H Sigma H^T]`` with ``H = (R u) x n``; the score is the mutual information of a Gaussian
+        measurement with noise ``R``, ``I = 1/2 log(1 + (Var_w(d) + E_w[H Sigma H^T]) / R)``, averaged over
+        the draws (0 for a miss: no contact, no information). Returned as a :class:`SelectionResult`
+        whose ``expected_entropy`` is ``-I`` (lower is better, like an entropy) and ``draw_entropy`` the
+        per-draw ``-I``.
+        """
+        t0 = time.perf_counter()
+        ps = filt.particles
+        K = self.K(filt)
+        Y = top_particles(filt, K, rng)
+        wY = ps.weights[Y]
+        wY = wY / wY.sum()
+        P, C = len(candidates), self.C
+        L = min(self.proxy_particles, K)
+        if L < K:  # a subsample drawn by weight, then equally weighted
+            sub, w_sub = Y[_draw(wY, (L,), rng)], np.full(L, 1.0 / L)
+        else:
+            sub, w_sub = Y, wY
+        draws = Y[_draw(wY, (P, C), rng)]
+        u, hit, pts = expected_displacements(filt, scenario, candidates, draws)
+        R = filt.config.measurement.variance
+        info = np.zeros((P, C))
+        if hit.any():
+            uh = u[hit]  # (B,3)
+            v = np.einsum("kab,nb->nka", ps.rotation[sub], uh)  # (B,L,3) lever arms R u
+            q = filt.model.query((ps.anchor[sub][None] + v).reshape(-1, 3))
+            d = q.distance.reshape(len(uh), L)
+            mean = d @ w_sub
+            var = ((d - mean[:, None]) ** 2) @ w_sub
+            H = np.cross(v, q.normal.reshape(len(uh), L, 3))  # (R u) x n
+            HSH = np.einsum("nka,kab,nkb->nk", H, ps.cov[sub], H)
+            if self.proxy == "weight":
+                meas = filt.config.measurement
+                S = HSH + R
+                log_in = np.log1p(-meas.outlier_prob) - 0.5 * (np.log(2 * np.pi * S) + d * d / S)
+                log_lik = np.logaddexp(log_in, meas.log_outlier_density)
+                if _uses_approaches(filt):  # the filter's facing term, as in contact_update
+                    a = expected_approaches(filt, scenario, candidates, draws)[hit]  # (B,3) robot frame
+                    cos = np.einsum("nka,kab,nb->nk", q.normal.reshape(len(uh), L, 3), ps.rotation[sub], a)
+                    log_lik = log_lik + meas.log_facing(cos)
+                lw = np.log(w_sub)[None] + log_lik
+                w_new = np.exp(lw - lw.max(axis=1, keepdims=True))
+                w_new /= w_new.sum(axis=1, keepdims=True)
+                H_w0 = -np.sum(w_sub * np.log(w_sub))
+                H_w1 = -np.sum(np.where(w_new > 0, w_new * np.log(np.maximum(w_new, 1e-300)), 0.0), axis=1)
+                # eq. 2 change under the weight estimator: weight entropy + angular term (eq. 3-4 with the
+                # determinant lemma, log|Sigma'| = log|Sigma| - log(1 + H Sigma H^T / R))
+                info[hit] = (H_w0 - H_w1) + np.sum(w_new * 0.5 * np.log1p(HSH / R), axis=1)
+            else:
+                if self.proxy_within:
+                    var = var + HSH @ w_sub
+                info[hit] = 0.5 * np.log1p(var / R)
+        score = -info.mean(axis=1)
+        any_hit = hit.any(axis=1)
+        first = np.argmax(hit, axis=1)
+        points = np.where(any_hit[:, None], pts[np.arange(P), first], np.nan)
+        chosen = int(np.argmin(score))
+        return SelectionResult(candidates, score, -info, hit, draws, chosen, 0.0, points, K, Y,
+                               time.perf_counter() - t0)
+
+
+def top_particles(filt: RBPF, K: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of the ``K`` highest-weight particles (``Y`` of Algorithm 1), ties broken at random."""
+    lw = filt.particles.log_weight
+    order = np.lexsort((rng.random(len(lw)), -lw))
+    return order[:K]
+
+
+def _draw(w: np.ndarray, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Indices drawn with replacement with probabilities ``w`` (inverse CDF)."""
+    cdf = np.cumsum(w)
+    return np.minimum(np.searchsorted(cdf, rng.random(shape) * cdf[-1], side="right"), len(w) - 1)
+
+
+def expected_displacements(
+    filt: RBPF, scenario: Scenario, candidates: list[Touch], q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hypothetical displacements ``u = c - c_0`` (robot frame) of each candidate if particle ``q`` were
+    the truth (module docstring), for ``q`` (M, C) particle indices.
+
+    Returns ``u`` (M, C, 3) (zero where missed), ``hit`` (M, C) and the expected contact in object
+    coordinates (M, C, 3) (nan where missed).
+    """
+    ps = filt.particles
+    model = filt.model
+    M, C = q.shape
+    p0 = ps.anchor[q]  # (M,C,3)
+    Rq = ps.rotation[q]  # (M,C,3,3)
+    if scenario.mode == "auto":
+        offs = np.array([t.xy_offset for t in candidates], float)  # (M,2)
+        h = model.scale
+        a_minus_c0 = np.concatenate([offs, np.full((M, 1), h)], axis=1)  # a - c_0
+        origin = p0 + np.einsum("mcab,mb->mca", Rq, a_minus_c0)
+        direction = -Rq[..., :, 2]  # R_q (0, 0, -1)
+        rays = model.raycast(origin.reshape(-1, 3), direction.reshape(-1, 3))
+        hit = rays.hit.reshape(M, C)
+        t = np.where(hit, rays.t.reshape(M, C), 0.0)
+        u = np.broadcast_to(a_minus_c0[:, None, :], (M, C, 3)).copy()
+        u[..., 2] -= t
+        u[~hit] = 0.0
+        pts = rays.points.reshape(M, C, 3)
+        return u, hit, pts
+    gamma = np.array([t.surface_point for t in candidates], float)  # (M,3)
+    sq = model.query(gamma)
+    g = sq.closest + model.probe_radius * sq.normal  # the operator's ball centre at Gamma
+    u = np.einsum("mcba,mcb->mca", Rq, g[:, None, :] - p0)  # R_q^T (g - p0_q)
+    hit = np.ones((M, C), bool)
+    return u, hit, np.broadcast_to(g[:, None, :], (M, C, 3)).copy()
+
+
+def _uses_approaches(filt: RBPF) -> bool:
+    a = getattr(filt, "approaches", None)
+    return a is not None and bool(np.isfinite(np.asarray(a, float)).any())
+
+
+def expected_approaches(filt: RBPF, scenario: Scenario, candidates: list[Touch], q: np.ndarray) -> np.ndarray:
+    """Direction the probe moves into each hypothetical contact (robot frame, unit), (M, C, 3): ``-z_R`` for
+    a descent; for the operator, into the surface at ``Gamma_m`` under ``q``'s rotation,
+    ``-R_q^T n(Gamma_m)`` (as :meth:`touchreg.core.simulation.World.approach` does under the truth)."""
+    M, C = q.shape
+    if scenario.mode == "auto":
+        return np.broadcast_to(np.array([0.0, 0.0, -1.0]), (M, C, 3)).copy()
+    normal = filt.model.query(np.array([t.surface_point for t in candidates], float)).normal  # (M,3)
+    return -np.einsum("mcba,mb->mca", filt.particles.rotation[q], normal)
+
+
+def hypothetical_entropies(
+    anchor: np.ndarray,
+    rotation: np.ndarray,
+    cov: np.ndarray,
+    weights: np.ndarray,
+    displacements: np.ndarray,
+    model,
+    measurement,
+    passes: int = 3,
+    estimator: str = "kde",
+    angular: bool = True,
+    frame: str = "contact",
+    angle_floor: float = 0.0,
+    approach: np.ndarray | None = None,
+    **entropy_kw,
+) -> np.ndarray:
+    """Entropy (eq. 2) of the set ``Y`` after each of ``B`` hypothetical contacts, in one batch.
+
+    ``anchor, rotation, cov, weights`` describe the ``K`` particles of ``Y``; ``displacements`` (B,3)
+    are the hypothetical ``u = c - c_0``. Every (contact, particle) pair is one row of a single
+    :func:`contact_update` call (``B*K`` rows); the ``B`` updated sets go through one batched estimator
+    call. ``approach`` (B,3), optional: the robot-frame direction the probe moves into each contact
+    (the filter's facing term). Returns (B,) entropies.
+    """
+    u = np.asarray(displacements, float).reshape(-1, 3)
+    B, K = len(u), len(anchor)
+    if B == 0:
+        return np.zeros(0)
+    rows_anchor = np.broadcast_to(anchor, (B, K, 3)).reshape(-1, 3)
+    rows_rot = np.broadcast_to(rotation, (B, K, 3, 3)).reshape(-1, 3, 3)
+    rows_cov = np.broadcast_to(cov, (B, K, 3, 3)).reshape(-1, 3, 3)
+    rows_u = np.broadcast_to(u[:, None, :], (B, K, 3)).reshape(-1, 3)
+    rows_a = None
+    if approach is not None:
+        rows_a = np.broadcast_to(np.asarray(approach, float).reshape(-1, 3)[:, None, :], (B, K, 3)).reshape(-1, 3)
+    up = contact_update(rows_anchor, rows_rot, rows_cov, rows_u, model, measurement, passes, rows_a)
+    ll = up.log_likelihood.reshape(B, K)
+    lw = np.log(np.maximum(weights, 1e-300))[None] + ll
+    w_new = np.exp(lw - lw.max(axis=1, keepdims=True))
+    R_new = up.rotation.reshape(B, K, 3, 3)
+    pos = _frame_positions(frame, anchor, R_new, u, model)
+    Sigma = _angular_cov(up.cov.reshape(B, K, 3, 3), angle_floor) if angular else None
+    return _entropy(pos, w_new, Sigma, estimator, entropy_kw)
+
+
+def _frame_positions(frame: str, anchor: np.ndarray, rotation: np.ndarray, u: np.ndarray, model) -> np.ndarray:
+    """Positions the position term is taken on, (B, K, 3), for rotations (B, K, 3, 3) and displacements
+    (B, 3): ``contact`` ``p0 + R u`` (paper), ``anchor`` ``p0``, ``reference`` the object's reference
+    point in robot coordinates up to the constant ``c_0``, ``R^T (ref - p0)`` (what the error is
+    measured on)."""
+    B = rotation.shape[0]
+    if frame == "anchor":
+        return np.broadcast_to(anchor, (B,) + anchor.shape)
+    if frame == "reference":
+        x = np.broadcast_to(model.reference_point - anchor, rotation.shape[:-1])
+        return np.einsum("bkca,bkc->bka", rotation, x)
+    return anchor[None] + np.einsum("bkac,bc->bka", rotation, u)
+
+
+def _angular_cov(Sigma: np.ndarray, floor: float) -> np.ndarray:
+    """``Sigma + floor^2 I``: the rotation uncertainty blurred at the resolution that matters (0: eq. 4 as is)."""
+    if floor <= 0:
+        return Sigma
+    return Sigma + floor**2 * np.eye(3)
+
+
+def _entropy(pos, w, Sigma, estimator: str, opts: dict) -> np.ndarray:
+    return rbpf_entropy(pos, w, Sigma, estimator, **opts)
+
+
+def make_selector(method: str, **options) -> EntropySelector:
+    """A selector by method name (``METHODS``); ``options`` override the :class:`EntropySelector` fields."""
+    presets: dict[str, dict] = {
+        "weight": dict(estimator="weight"),
+        "gauss": dict(estimator="gauss"),
+        "kde": dict(estimator="kde", n=2.0),
+        "kde-heavy": dict(estimator="kde-heavy", n=0.5),
+        "kde-anchor": dict(estimator="kde", n=2.0, frame="anchor"),
+        "eig": dict(estimator="kde", pool=8, proxy_only=True, proxy_within=True),
+        "weight-targeted": dict(estimator="weight", pool=8, proxy="weight"),
+        "kde-targeted": dict(estimator="kde", n=2.0, pool=8, proxy="weight"),
+        "kde-pose": dict(estimator="kde", n=2.0, frame="reference", sigma=1.0, angle_floor_deg=1.0),
+    }
+    if method not in presets:
+        raise ValueError(f"unknown selection method {method!r}; choose from random, {', '.join(METHODS)}")
+    return EntropySelector(name=method, **{**presets[method], **options})

@@ -1,0 +1,71 @@
+"""``touchreg table`` and ``touchreg figure fig6`` on a tiny run (few particles, few contacts)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+
+import numpy as np
+from matplotlib.image import imread
+from touchreg.app import figures, table
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="touchreg")
+    sub = p.add_subparsers(dest="command")
+    table.add_parser(sub)
+    figures.add_parser(sub)
+    return p
+
+
+def test_table_then_fig6(tmp_path, capsys):
+    out = tmp_path / "t"
+    args = _parser().parse_args([
+        "table", "--trials", "2", "--objects", "A", "--modes", "auto,human", "--methods", "random,kde",
+        "--particles", "100", "--particle-floor", "100", "--max-contacts", "5", "--workers", "1",
+        "--seed", "3", "--out", str(out), "--quiet", "--stop", "truth",
+    ])
+    assert args.func(args) == 0
+    rows = json.loads((out / "table1.json").read_text())
+    assert [(r["object"], r["mode"], r["method"]) for r in rows] == [
+        ("A", "auto", "random"), ("A", "auto", "kde"), ("A", "human", "random"), ("A", "human", "kde")]
+    for r in rows:
+        assert r["trials"] == 2 and 1 <= r["mean_measurements"] <= 5 and r["seconds"] > 0
+        assert {"success_rate", "false_convergence_rate", "mean_measurements_declared"} <= set(r)
+    assert rows[0]["paper_mean"] == 11.5 and rows[1]["paper_mean"] == 8.9
+    data = json.loads((out / "table1_trials.json").read_text())
+    trials = data["trials"]
+    assert len(trials) == 8 and {t["seed"] for t in trials} == set(data["meta"]["seeds"])
+    # paired: every cell saw the same seeds, hence the same hidden pose and first contact error
+    for mode in ("auto", "human"):
+        by = {m: [t for t in trials if t["mode"] == mode and t["method"] == m] for m in ("random", "kde")}
+        assert [t["seed"] for t in by["random"]] == [t["seed"] for t in by["kde"]]
+        assert [t["errors_translation"][0] for t in by["random"]] == [t["errors_translation"][0] for t in by["kde"]]
+    with (out / "table1.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == 4
+    md = (out / "table1.md").read_text()
+    assert "[11.5 ± 0.3]" in md and "[8.9 ± 0.2]" in md and "Kernel Gauss." in md
+
+    args = _parser().parse_args(["figure", "fig6", "--out", str(tmp_path / "f"), "--from", str(out)])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out.split()
+    assert printed[-2:] == [str(tmp_path / "f" / "fig6_auto.png"), str(tmp_path / "f" / "fig6_human.png")]
+    img = imread(printed[-1])
+    assert img.shape[0] > 300 and img.std() > 0.05
+
+
+def test_error_curves_carry_the_last_error_forward():
+    trials = [
+        {"errors_translation": [3.0, 1.0], "errors_rotation_deg": [5.0, 0.5]},
+        {"errors_translation": [2.0, 1.5, 0.5, 0.2], "errors_rotation_deg": [4.0, 2.0, 1.0, 0.1]},
+    ]
+    et, er, running = figures.error_curves(trials)
+    assert np.array_equal(et, [[3.0, 1.0, 1.0, 1.0], [2.0, 1.5, 0.5, 0.2]])
+    assert np.array_equal(er[0], [5.0, 0.5, 0.5, 0.5]) and list(running) == [2, 2, 1, 1]
+
+
+def test_unknown_method_is_an_error(tmp_path, capsys):
+    args = _parser().parse_args(["table", "--methods", "random,nope", "--out", str(tmp_path)])
+    assert args.func(args) == 2
+    assert "nope" in capsys.readouterr().err
