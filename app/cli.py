@@ -14,17 +14,20 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import demo, figures, meshes, sensor_cli, simulate
+    from . import demo, figures, meshes, replay, sensor_cli, simulate, table, webapp
 
+    webapp.add_parser(sub)
+    replay.add_parser(sub)
     demo.add_parser(sub)
     simulate.add_parser(sub)
+    table.add_parser(sub)
     figures.add_parser(sub)
     meshes.add_parser(sub)
     sensor_cli.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
-        # The main job with no arguments: a simulated registration of the demo part.
-        args = parser.parse_args(["demo"])
+        # The main job with no arguments: the web app on the demo part with simulated hardware.
+        args = parser.parse_args(["serve"])
     return args.func(args)
 
 

@@ -20,7 +20,7 @@ from ..core.simulation import RandomSelector, draw_world
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("demo", help="one simulated registration of the demo part, printed (default command)",
+    p = sub.add_parser("demo", help="one simulated registration, printed step by step (no browser)",
                        description=__doc__)
     p.add_argument("--object", default="demo", help="A, B, C, demo or a mesh file")
     p.add_argument("--mode", choices=("auto", "human"), default="human")

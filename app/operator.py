@@ -1,0 +1,255 @@
+"""A scripted operator: drives a registration and the simulated arm the way a person would.
+
+Human-guided mode (paper Sec. IV-C). A person looks at the physical part, not at the estimate: they see
+where the probe touched and they find the suggested spot on the real part by its shape. The simulated
+operator therefore navigates with the simulation's hidden true pose (its "eyes") and never tells the
+filter anything but what a person would:
+
+1. first touch: a guarded descent from where the arm starts; the operator then "clicks" the spot on the
+   mesh: the true first contact plus a uniform error of up to ``click_error`` (default 3, the prior's
+   half-width) in x and y, projected onto the surface;
+2. every suggestion: the operator goes to the suggested surface point, lands within ``miss_distance`` of
+   it (a uniform offset in the tangent plane) and approaches along the surface normal with a guarded
+   move from ``standoff`` outside; the contact is the tip position when the fine detector fires;
+3. until the session says converged (or ``max_contacts``). A suggestion that cannot be reached (the
+   approach path is blocked) or whose approach finds nothing is skipped and a new one asked for.
+
+Automatic mode (paper Sec. IV-B): guarded descents along the robot's -z at the selected x-y positions.
+
+The same code runs without a browser (tests: a stepped simulation, the :class:`Session` directly) and
+live in the web app (``touchreg serve --scripted-operator``: real-time simulation, through the app's own
+actions so the browser shows every step).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .rig import Rig
+from .session import Session, SessionError, View
+
+
+class Target(Protocol):
+    """What the operator commands: a :class:`Session` (via :class:`SessionTarget`) or the web app."""
+
+    def view(self) -> View: ...
+
+    def start(self, first_contact: np.ndarray, indicated_point: np.ndarray | None) -> None: ...
+
+    def confirm(self, contact: np.ndarray) -> None: ...
+
+    def skip(self) -> None: ...
+
+
+class SessionTarget:
+    """Drive a :class:`Session` directly (no web app)."""
+
+    def __init__(self, session: Session, source: str = "scripted") -> None:
+        self.session = session
+        self.source = source
+
+    def view(self) -> View:
+        return self.session.view
+
+    def start(self, first_contact, indicated_point) -> None:
+        self.session.start(first_contact, indicated_point, source=self.source)
+
+    def confirm(self, contact) -> None:
+        self.session.add_contact(contact, source=self.source)
+
+    def skip(self) -> None:
+        self.session.skip_suggestion()
+
+
+@dataclass
+class OperatorStats:
+    touches: int = 0
+    misses: int = 0  # approaches that found no contact
+    skipped: int = 0  # suggestions given up (path blocked or missed)
+    click_error: np.ndarray | None = None  # (x, y) of the indicated point minus the true first contact
+
+
+class ScriptedOperator:
+    """See the module docstring. ``rig`` must be simulated (the operator needs the part's true pose)."""
+
+    def __init__(self, target: Target, rig: Rig, *, seed: int = 0, click_error: float = 3.0,
+                 miss_distance: float = 1.0, standoff: float | None = None, speed: float = 200.0,
+                 max_contacts: int = 60, stop: threading.Event | None = None) -> None:
+        if rig.world is None:
+            raise ValueError("the scripted operator needs the simulated rig (it looks at the true part)")
+        self.target = target
+        self.rig = rig
+        self.model = rig.world.model
+        self.rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 99])
+        self.click_error = float(click_error)
+        self.miss_distance = float(miss_distance)
+        self.standoff = standoff if standoff is not None else max(5.0, 0.04 * self.model.scale)
+        self.speed = speed
+        self.max_contacts = max_contacts
+        self.stop_event = stop or threading.Event()
+        T = rig.world.T_robot_object
+        self._R_ro, self._t_ro = T[:3, :3], T[:3, 3]  # object -> robot (the operator's eyes)
+        self.stats = OperatorStats()
+
+    # -- geometry through the operator's eyes --------------------------------------------------------------
+    def to_robot(self, p_object) -> np.ndarray:
+        return np.asarray(p_object, float) @ self._R_ro.T + self._t_ro
+
+    def to_object(self, p_robot) -> np.ndarray:
+        return (np.asarray(p_robot, float) - self._t_ro) @ self._R_ro
+
+    def safe_z(self) -> float:
+        """Robot z above every point of the (true) part, plus a margin."""
+        v = self.to_robot(self.model.vertices)
+        return float(v[:, 2].max() + self.model.probe_radius + self.standoff)
+
+    def _clear(self, a: np.ndarray, b: np.ndarray, n: int = 40) -> bool:
+        """Whether the ball can travel the segment a -> b (robot frame) without touching the part."""
+        pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+        d = self.rig.world.true_distance(pts)
+        return bool(np.all(d > 0.2 * self.standoff))
+
+    # -- actions -------------------------------------------------------------------------------------------
+    def first_touch(self) -> np.ndarray:
+        """Descend from the start position until contact; returns the tip position at detection."""
+        res = self.rig.guarded([0.0, 0.0, -1.0], max_travel=3.0 * self.model.scale)
+        if not res.ok:
+            raise RuntimeError(f"the first descent found no contact: {res.message}")
+        return res.position
+
+    def indicate(self, contact_robot: np.ndarray) -> np.ndarray:
+        """The point the operator clicks: within +-click_error (x, y) of the true contact, on the surface."""
+        p_true = self.model.query(self.to_object(contact_robot)[None]).closest[0]
+        for _ in range(1000):
+            guess = p_true.copy()
+            guess[:2] += self.rng.uniform(-self.click_error, self.click_error, 2)
+            clicked = self.model.query(guess[None]).closest[0]
+            err = clicked[:2] - p_true[:2]
+            if np.all(np.abs(err) <= self.click_error):
+                self.stats.click_error = err
+                return clicked
+        self.stats.click_error = np.zeros(2)
+        return p_true
+
+    def _approach_start(self, point_robot: np.ndarray, n_robot: np.ndarray) -> np.ndarray | None:
+        """A point outside the part along the normal, reachable straight down from the safe height."""
+        z_safe = self.safe_z()
+        for k in (1.0, 2.0, 4.0):
+            start = point_robot + (self.model.probe_radius + k * self.standoff) * n_robot
+            above = np.array([start[0], start[1], max(z_safe, start[2])])
+            if start[2] >= z_safe or self._clear(above, start):
+                return start
+        return None
+
+    def touch_surface(self, point_object, normal_object) -> np.ndarray | None:
+        """Approach a surface point (object frame) along its normal, landing within ``miss_distance``.
+        Returns the contact (robot frame) or None (blocked or missed)."""
+        n_o = np.asarray(normal_object, float)
+        n_o = n_o / np.linalg.norm(n_o)
+        # uniform offset in the disc of radius miss_distance in the tangent plane
+        a = np.cross(n_o, [1.0, 0.0, 0.0] if abs(n_o[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(n_o, a)
+        r = self.miss_distance * np.sqrt(self.rng.random())
+        phi = self.rng.uniform(0, 2 * np.pi)
+        target_o = self.model.query((np.asarray(point_object, float) + r * (np.cos(phi) * a + np.sin(phi) * b))[None])
+        p_o, n_o = target_o.closest[0], target_o.normal[0]
+        p_r, n_r = self.to_robot(p_o), self._R_ro @ n_o
+        start = self._approach_start(p_r, n_r)
+        if start is None:
+            return None
+        self.travel_to(start)
+        self.stats.touches += 1
+        res = self.rig.guarded(-n_r, max_travel=float(np.linalg.norm(start - p_r)) + 2.0 * self.standoff)
+        if not res.ok:
+            self.stats.misses += 1
+            return None
+        return res.position
+
+    def auto_height(self, first_contact: np.ndarray) -> float:
+        """Automatic mode: a start height above the whole part from prior knowledge only (no true pose):
+        the first contact plus the part's height, the +-10 deg tilt over its size, and the standoff."""
+        lo, hi = self.model.bounds
+        return float(first_contact[2] + (hi[2] - lo[2]) + np.sin(np.radians(12.0)) * self.model.scale
+                     + self.model.probe_radius + self.standoff)
+
+    def descend_at(self, robot_xy, z_start: float) -> np.ndarray | None:
+        """Automatic mode: a guarded descent along -z at robot ``(x, y)`` from height ``z_start``."""
+        start = np.array([robot_xy[0], robot_xy[1], z_start])
+        self.travel_to(start, z_safe=z_start)
+        self.stats.touches += 1
+        res = self.rig.guarded([0.0, 0.0, -1.0], max_travel=2.0 * self.model.scale)
+        if not res.ok:
+            self.stats.misses += 1
+            return None
+        return res.position
+
+    def travel_to(self, target: np.ndarray, z_safe: float | None = None) -> None:
+        """Back off from the surface, up to the safe height, across, and down to ``target`` (free moves).
+
+        Human mode (``z_safe`` None): the operator sees the part, so the probe first leaves the surface
+        along its true normal (after a touch on a wall, straight up in the robot frame can run into the
+        part: the part is tilted). Automatic mode: the last move was a descent; up is the way out."""
+        tip = self.rig.arm.tip_position()
+        if z_safe is None:
+            q = self.model.query(self.to_object(tip)[None])
+            if q.distance[0] < self.standoff:
+                out = tip + (self.standoff - q.distance[0]) * (self._R_ro @ q.normal[0])
+                self.rig.move_to(out, self.speed)
+                tip = out
+        z_safe = max(self.safe_z() if z_safe is None else z_safe, target[2])
+        if tip[2] < z_safe:
+            self.rig.move_to([tip[0], tip[1], z_safe], self.speed)
+        self.rig.move_to([target[0], target[1], z_safe], self.speed)
+        if target[2] < z_safe:
+            self.rig.move_to(target, self.speed)
+
+    # -- the loop ------------------------------------------------------------------------------------------
+    def run(self) -> View:
+        """Register from the first touch to convergence (or ``max_contacts``); returns the final view."""
+        view = self.target.view()
+        mode = view.settings.mode
+        if view.phase == "ready":
+            c0 = self.first_touch()
+            self.target.start(c0, self.indicate(c0) if mode == "human" else None)
+        skips = 0
+        z_auto = None
+        while not self.stop_event.is_set():
+            view = self.target.view()
+            if view.phase != "running" or view.n_contacts >= self.max_contacts:
+                break
+            sug = view.suggestion
+            if sug is None:
+                break
+            if mode == "human":
+                contact = self.touch_surface(sug.point, sug.normal)
+            else:
+                if z_auto is None:
+                    z_auto = self.auto_height(view.contacts[0].position)
+                contact = self.descend_at(sug.robot_xy, z_auto)
+            if self.stop_event.is_set():
+                break
+            if contact is None:
+                self.stats.skipped += 1
+                skips += 1
+                if skips > 50:
+                    raise RuntimeError("50 suggestions in a row could not be touched: check the scenario")
+                self.target.skip()
+                continue
+            skips = 0
+            self.target.confirm(contact)
+        return self.target.view()
+
+
+def register(session: Session, rig: Rig, **operator_kw) -> tuple[View, ScriptedOperator]:
+    """Run a whole scripted registration on a session (convenience for tests and the benchmark)."""
+    op = ScriptedOperator(SessionTarget(session), rig, seed=session.settings.seed, **operator_kw)
+    try:
+        view = op.run()
+    except SessionError:
+        raise
+    return view, op

@@ -1,0 +1,421 @@
+"""The hardware the app talks to: a force/torque sensor, an arm and a contact detector.
+
+``--ft sim --arm sim`` (the default) builds a :class:`touchreg.hardware.sim.SimulatedWorld` with a hidden
+true pose of the object drawn as in the paper's simulations (``core.simulation.draw_world``: the
+human-guided prior, yaw anywhere in +-180 deg, or the automatic one); its arm starts above the part.
+``--ft robotiq:URL|ascii:URL --arm manual`` is the human-guided set-up with real hardware: the operator
+jogs the robot with its teach pendant and types the tip position.
+
+A monitor thread (``realtime``) polls the contact detector every 5 ms. The detector works on the force
+magnitude (in the human-guided mode the approach direction is whatever the operator chose). At an onset it
+stops a running jog and records the *pending contact*: the tip position at detection, which is what the
+operator confirms. A pending contact stays valid until it is confirmed, replaced by a new onset, or the
+tip moves more than ``pending_radius`` away from it. Guarded moves (the automatic mode, the simulated
+operator) run their own two-speed detector and report the fine-phase position, as the paper's robot did.
+
+Without ``realtime`` (tests) nothing runs in the background: the caller steps the simulated world (a
+guarded move steps it itself) and calls :meth:`Rig.poll`.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..hardware.arm import GuardedMoveConfig, GuardedMoveResult, ManualArm, guarded_move
+from ..hardware.contact import ContactConfig, ContactDetector, ContactEventKind, DetectorState
+from ..hardware.errors import HardwareError
+from ..hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld
+from ..hardware.wrench import SensorState
+
+# Guarded moves for the app: the coarse phase faster than the hardware default (20 units/s; its
+# overtravel, ~0.7, stays below the 1.0 retract), the fine phase at the default 1 unit/s: the reported
+# contact then lies ~0.06 inside the surface (hardware/README.md). At 3 units/s that bias was ~0.12 and
+# a declared convergence on object B came out 1.06 deg off (tolerance 1 deg).
+APP_GUARDED = GuardedMoveConfig(coarse_speed=20.0, fine_speed=1.0, retract=1.0, max_travel=60.0, back_off=0.5)
+
+
+@dataclass(frozen=True)
+class PendingContact:
+    """A detected, not yet confirmed contact."""
+
+    serial: int  # increments with every detection
+    position: np.ndarray | None  # tip (ball centre) at detection, robot frame; None: manual arm, not typed
+    wrench: np.ndarray  # (6,) bias-subtracted at detection
+    t: float  # time.monotonic() of the detection
+    source: str  # "detector" (monitor onset) | "guarded" (guarded move) | "manual"
+
+
+@dataclass(frozen=True)
+class RigState:
+    """What the force and contact panels show (a snapshot; cheap to build)."""
+
+    sensor_state: SensorState
+    sensor_error: str | None
+    rate_hz: float
+    wrench: np.ndarray | None  # (6,) bias-subtracted (detector rest bias), N and N m
+    contact: str  # "biasing" | "free" | "touching" | "contact detected" | "over-force" | "sensor fault"
+    signal: float  # |F - F0| (N)
+    threshold: float  # F_on (N)
+    detector: DetectorState
+    pending: PendingContact | None
+    tip: np.ndarray | None  # robot frame
+    moving: bool
+    busy: str | None  # name of a running motion ("guarded move", ...)
+    steady: float  # seconds the contact force has been steady (auto-confirm)
+
+
+class Rig:
+    """Sensor + arm (+ simulated world) + the monitor's contact detector; see the module docstring."""
+
+    def __init__(self, sensor, arm, world: SimulatedWorld | None = None, *, realtime: bool = True,
+                 detector: ContactConfig | None = None, guarded: GuardedMoveConfig = APP_GUARDED,
+                 jog_speed: float = 10.0, pending_radius: float = 2.0, description: str = "") -> None:
+        self.sensor = sensor
+        self.arm = arm
+        self.world = world
+        self.realtime = realtime
+        self.guarded_config = guarded
+        self.jog_speed = jog_speed
+        self.pending_radius = pending_radius
+        self.description = description
+        self.detector_config = detector or ContactConfig(direction=None, f_max=40.0, stale_timeout=0.3)
+        self.detector = ContactDetector(self.detector_config)
+        self.lock = threading.RLock()
+        self.pending: PendingContact | None = None
+        self._serial = 0
+        self._busy: str | None = None
+        self._jogging = False
+        self._abort_kind: ContactEventKind | None = None
+        self._abort_baseline = np.zeros(6)
+        self._last_seq_for_state = 0
+        self._steady_since: float | None = None
+        self._history: deque = deque(maxlen=2000)  # (t, fx, fy, fz) bias-subtracted, for the plot
+        self._tips: deque = deque(maxlen=200)  # (t, tip) arm readings of the last ~second (monitor polls)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.faults: list[tuple[float, str, str | None]] = []  # (time, state, message): shown and logged
+        self._last_state: SensorState | None = None
+
+    # -- construction --------------------------------------------------------------------------------------
+    @property
+    def simulated(self) -> bool:
+        return self.world is not None
+
+    @property
+    def can_move(self) -> bool:
+        return bool(getattr(self.arm, "supports_motion", False))
+
+    @property
+    def truth_T(self) -> np.ndarray | None:
+        """Simulation only: the hidden object-in-robot transform (for the simulated operator's eyes)."""
+        return None if self.world is None else self.world.T_robot_object
+
+    # -- lifecycle -----------------------------------------------------------------------------------------
+    def start(self) -> Rig:
+        self.sensor.start()
+        if self.realtime and self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="touchreg-rig", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        try:
+            if self.can_move:
+                self.arm.stop()
+            self.sensor.stop()
+        finally:
+            if self.world is not None and self.world.realtime:
+                self.world.stop()
+            fake = getattr(self, "fake_device", None)
+            if fake is not None:
+                fake.stop()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.005):
+            try:
+                self.poll()
+            except Exception as exc:  # noqa: BLE001 - the monitor must survive any driver hiccup
+                self.faults.append((time.time(), "error", f"contact monitor: {exc}"))
+
+    # -- monitor -------------------------------------------------------------------------------------------
+    def poll(self) -> None:
+        """Feed the detector every new sample; handle onsets, aborts, re-bias and the pending contact."""
+        with self.lock:
+            st = self.sensor.state
+            if st is not self._last_state:
+                self._last_state = st
+                self.faults.append((time.time(), st.value, self.sensor.health().last_error))
+            det = self.detector
+            now = self._now()
+            if self.can_move:  # a live position reading (a manual arm only has what was typed)
+                tip = self._tip()
+                if tip is not None:
+                    self._tips.append((now, tip))
+            for ev in det.poll(self.sensor, now=now):
+                if ev.kind is ContactEventKind.ONSET and self._busy is None:
+                    if self._jogging and self.can_move:
+                        self.arm.stop()  # a jog into the part stops at the contact, like a guarded jog
+                    self._set_pending(ev.wrench, "detector", self._tip_at(ev.t))
+                elif ev.is_abort:
+                    self._abort_kind = ev.kind
+                    self._abort_baseline = det.baseline.copy()
+                    if self.can_move and self._busy is None:
+                        self.arm.stop()
+            if det.state is DetectorState.ABORTED:
+                self._maybe_rebias()
+            p = self.pending
+            if p is not None and p.position is not None and det.state is not DetectorState.CONTACT:
+                tip = self._tip()
+                if tip is not None and np.linalg.norm(tip - self.pending.position) > self.pending_radius:
+                    self.pending = None  # the probe left: that contact was not confirmed
+            w = self.sensor.latest(raw=True)
+            if w is not None and w.seq != self._last_seq_for_state:
+                self._last_seq_for_state = w.seq
+                f = w.force - det.baseline[:3]
+                self._history.append((w.t, f[0], f[1], f[2]))
+                self._track_steady(w.t, f)
+
+    def _tip_at(self, t: float) -> np.ndarray | None:
+        """The tip position at time ``t`` (the detector's interpolated threshold crossing), linearly
+        interpolated in the monitor's 5 ms history of arm readings: a jog detected ~30 ms late at
+        10 units/s would otherwise report a contact ~0.3 inside the surface."""
+        if len(self._tips) < 2:
+            return None
+        ts = np.array([a for a, _ in self._tips])
+        ps = np.array([b for _, b in self._tips])
+        if t <= ts[0]:
+            return ps[0]
+        if t >= ts[-1]:
+            return ps[-1]
+        return np.array([np.interp(t, ts, ps[:, k]) for k in range(3)])
+
+    def _now(self) -> float:
+        return self.world.now() if self.world is not None else time.monotonic()
+
+    def _track_steady(self, t: float, f: np.ndarray) -> None:
+        """How long the force has stayed within 10% (or 0.2 N) of its value: auto-confirm waits for this."""
+        if self.detector.state is not DetectorState.CONTACT or self.pending is None:
+            self._steady_since = None
+            self._steady_ref = None
+            return
+        ref = getattr(self, "_steady_ref", None)
+        if ref is None or np.linalg.norm(f - ref) > max(0.2, 0.1 * np.linalg.norm(ref)):
+            self._steady_ref, self._steady_since = f.copy(), t
+        self._steady_t = t
+
+    def _maybe_rebias(self) -> None:
+        """After a stale-data abort, re-tare once the stream is back; after an over-force, once the probe is
+        unloaded (force back near the old rest bias)."""
+        if self.sensor.state is not SensorState.STREAMING:
+            return
+        w = self.sensor.latest(raw=True)
+        if w is None or (self._now() - w.t) > 0.05:
+            return
+        if self._abort_kind is ContactEventKind.OVERFORCE:
+            if np.linalg.norm(w.force - self._abort_baseline[:3]) > max(1.0, self.detector_config.f_min):
+                return
+        if self.can_move and self.arm.is_moving():
+            return
+        self.rebias()
+
+    def rebias(self) -> None:
+        """Re-tare the contact detector from the next rest samples (keep the probe still and free)."""
+        with self.lock:
+            self.detector.rebias()
+            self.detector.skip_to(self.sensor.last_seq)
+            self._abort_kind = None
+
+    def _tip(self) -> np.ndarray | None:
+        try:
+            return np.asarray(self.arm.tip_position(), float)
+        except HardwareError:
+            return None
+
+    def _set_pending(self, wrench: np.ndarray, source: str, position: np.ndarray | None = None) -> PendingContact:
+        """Record a detection. With a manual arm the position stays empty until the operator types the
+        tip position for this contact (a position typed before the touch must not be reused)."""
+        self._serial += 1
+        if isinstance(self.arm, ManualArm):
+            pos = None
+        else:
+            pos = position if position is not None else self._tip()
+        self.pending = PendingContact(self._serial, None if pos is None else np.asarray(pos, float).copy(),
+                                      np.asarray(wrench, float).copy(), time.monotonic(),
+                                      "manual" if isinstance(self.arm, ManualArm) else source)
+        return self.pending
+
+    def take_pending(self) -> PendingContact | None:
+        with self.lock:
+            p, self.pending = self.pending, None
+            return p
+
+    def clear_pending(self) -> None:
+        with self.lock:
+            self.pending = None
+
+    def state(self) -> RigState:
+        with self.lock:
+            det = self.detector
+            h = self.sensor.health()
+            w = self.sensor.latest(raw=True)
+            wr = None if w is None else w.vector - det.baseline
+            sig = 0.0 if wr is None else float(np.linalg.norm(wr[:3]))
+            if h.state in (SensorState.DISCONNECTED, SensorState.STALLED, SensorState.ERROR):
+                contact = "sensor fault"
+            elif self.pending is not None:
+                contact = "contact detected"
+            elif det.state is DetectorState.ABORTED:
+                contact = "over-force" if self._abort_kind is ContactEventKind.OVERFORCE else "sensor fault"
+            elif det.state is DetectorState.BIASING:
+                contact = "biasing"
+            elif det.state is DetectorState.CONTACT or (np.isfinite(det.f_off) and sig > det.f_off):
+                contact = "touching"
+            else:
+                contact = "free"
+            steady = 0.0
+            if self._steady_since is not None:
+                steady = max(0.0, getattr(self, "_steady_t", self._steady_since) - self._steady_since)
+            return RigState(h.state, h.last_error, h.rate_hz, wr, contact, sig, float(det.f_on), det.state,
+                            self.pending, self._tip(), self.can_move and self.arm.is_moving(), self._busy, steady)
+
+    def force_history(self, seconds: float = 10.0) -> np.ndarray:
+        """(N,4) rows (t, fx, fy, fz) of the last ``seconds`` (bias-subtracted), oldest first."""
+        with self.lock:
+            if not self._history:
+                return np.zeros((0, 4))
+            h = np.asarray(self._history)
+        return h[h[:, 0] >= h[-1, 0] - seconds]
+
+    # -- motion --------------------------------------------------------------------------------------------
+    def _require_motion(self) -> None:
+        if not self.can_move:
+            raise HardwareError("this arm cannot be moved by touchreg (manual arm): jog it with the pendant")
+        if self._busy is not None:
+            raise HardwareError(f"the arm is busy ({self._busy}): wait for it or press Stop")
+
+    def jog(self, delta, speed: float | None = None) -> None:
+        """Start a relative move (robot frame); it stops by itself at a detected contact."""
+        with self.lock:
+            self._require_motion()
+            self._jogging = True
+            self.arm.start_move(np.asarray(delta, float), speed or self.jog_speed)
+
+    def move_to(self, target, speed: float = 60.0) -> None:
+        """Free move to ``target`` (blocking). Use only through free space."""
+        self._require_motion()
+        self._jogging = False
+        self.arm.move_to(np.asarray(target, float), speed)
+
+    def halt(self) -> None:
+        if self.can_move:
+            self.arm.stop()
+
+    def guarded(self, direction, max_travel: float | None = None, name: str = "guarded move") -> GuardedMoveResult:
+        """A two-speed guarded move along ``direction`` from where the tip is (blocking). On contact the
+        fine-phase position becomes the pending contact."""
+        with self.lock:
+            self._require_motion()
+            self._busy = name
+            self._jogging = False
+        try:
+            cfg = self.guarded_config if max_travel is None else replace(self.guarded_config, max_travel=max_travel)
+            res = guarded_move(self.arm, self.sensor, np.asarray(direction, float), cfg)
+        finally:
+            with self.lock:
+                self._busy = None
+                # the guarded move's own detector saw this contact; the monitor's must not re-report it
+                self.detector.skip_to(self.sensor.last_seq)
+        if res.ok:
+            with self.lock:
+                wr = res.onset.wrench if res.onset is not None else np.zeros(6)
+                self._set_pending(wr, "guarded", res.position)
+        return res
+
+    def set_manual_position(self, text: str) -> np.ndarray:
+        """Manual arm: the tip position typed from the pendant (also fills a pending contact that waits
+        for it)."""
+        if not isinstance(self.arm, ManualArm):
+            raise HardwareError("this arm reports its own position; typing one is for --arm manual")
+        p = self.arm.set_tip_position(text)
+        with self.lock:
+            if self.pending is not None and self.pending.position is None:
+                self.pending = replace(self.pending, position=p.copy())
+        return p
+
+
+# -- factories -------------------------------------------------------------------------------------------------
+def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_noise: float = 0.01,
+                  sensor: SimSensorConfig | None = None, clearance: float | None = None,
+                  guarded: GuardedMoveConfig = APP_GUARDED) -> Rig:
+    """A simulated sensor + arm around a hidden pose drawn like the paper's trials (``draw_world``).
+
+    The tip starts ``clearance`` (default 5% of the part's diagonal, >= 5) above the part: in the
+    automatic mode straight above the true first contact of the paper's protocol (a descent from there
+    hits it), in the human-guided mode above a random spot of the part's top, higher than the whole part.
+    """
+    from ..core.simulation import draw_world
+
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 77])
+    core_world, _, _ = draw_world(model, scenario, rng)
+    R, b = core_world.truth.R, core_world.truth.b  # x_O = R x_R + b
+    T = np.eye(4)
+    T[:3, :3] = R.T
+    T[:3, 3] = -R.T @ b
+    lift = clearance if clearance is not None else max(5.0, 0.05 * model.scale)
+    if scenario.mode == "auto":
+        start = core_world.c0_true + np.array([0.0, 0.0, lift])
+    else:
+        p, _ = model.sample_surface(1, rng, face_mask=scenario.auto_faces)  # a spot a descent can reach
+        top = float((model.vertices @ R).max(axis=0)[2] - (b @ R)[2])  # highest robot z of the true part
+        start = np.array([*core_world.truth.to_robot(p[0])[:2], top + model.probe_radius + lift])
+    # The protective stop acts in the simulation's own thread: on a loaded machine the guarded move's
+    # thread can be late by ~0.1 s (2 units at the coarse speed, 40 N); a cobot stops itself at ~45 N.
+    arm_cfg = SimArmConfig(position_noise=arm_noise, protective_stop_force=45.0)
+    world = SimulatedWorld(model, T, sensor=sensor or SimSensorConfig(), arm=arm_cfg,
+                           start_position=start, seed=int(seed) & 0xFFFFFFFF, realtime=realtime)
+    return Rig(world.sensor, world.arm, world, realtime=realtime, guarded=guarded,
+               jog_speed=max(5.0, 0.05 * model.scale),
+               description=f"simulated F/T sensor and arm ({scenario.mode} prior)")
+
+
+def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
+                 baud: int | None = None) -> Rig:
+    """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.webapp.add_parser`)."""
+    ft = (ft or "sim").strip()
+    arm = (arm or "sim").strip().lower()
+    if ft == "sim" or arm == "sim":
+        if not (ft == "sim" and arm == "sim"):
+            raise HardwareError("the simulated sensor needs the simulated arm (--ft sim --arm sim); with a real "
+                                "sensor use --arm manual")
+        return simulated_rig(model, scenario, seed, realtime)
+    if arm != "manual":
+        raise HardwareError(f"unknown arm {arm!r}: use --arm sim or --arm manual")
+    from .sensor_cli import _start_fake, parse_spec
+
+    kind, url = parse_spec(ft)
+    fake = None
+    if url == "fake":  # a built-in fake device on a pty (touchreg sensor robotiq:fake does the same)
+        fake = _start_fake(kind)
+        url = fake.url
+    if kind == "robotiq":
+        from ..hardware.robotiq import FT300_BAUD, RobotiqFT300
+
+        sensor = RobotiqFT300(url, baudrate=baud or FT300_BAUD)
+    else:
+        from ..hardware.ascii_sensor import AsciiLineSensor
+
+        sensor = AsciiLineSensor(url, baudrate=baud or 115200)
+    rig = Rig(sensor, ManualArm(), None, realtime=realtime,
+              description=f"{sensor.device_name} on {url}, manual arm (type the tip position)")
+    rig.fake_device = fake  # kept alive with the rig
+    return rig

@@ -1,0 +1,240 @@
+"""The web app in a real headless Chromium (Debian's package, driven by Playwright).
+
+One app (real-time simulated sensor and arm, 1000 particles, all drawn) and one browser for the module;
+the tests run in file order and build on each other like an operator's session: the page renders the
+part, the force readout follows the probe pressing the part, a real mouse click on the mesh indicates
+the first touch and Start starts there, Confirm adds a contact and the suggestion moves, and a second
+tab cannot command.
+
+If Playwright or Chromium is missing the tests are skipped, unless ``TOUCHREG_REQUIRE_BROWSER=1`` or
+``CI`` is set: then they fail (CI must not silently skip them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import io
+import os
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = os.environ.get("TOUCHREG_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-gpu",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+CANVAS = 'canvas[data-engine^="three.js"]'
+
+
+def _require_browser():
+    missing = None
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        missing = "playwright is not installed (pip install playwright)"
+    if missing is None and not os.path.exists(CHROMIUM):
+        missing = f"chromium not found at {CHROMIUM} (apt-get install chromium)"
+    if missing:
+        if os.environ.get("TOUCHREG_REQUIRE_BROWSER") == "1" or os.environ.get("CI"):
+            pytest.fail(f"browser tests are required here but {missing}")
+        pytest.skip(missing)
+
+
+def wait_for(pred, timeout=20.0, what="condition", app=None):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.05)
+    notes = "" if app is None else f"; notifications: {app.notes[-3:]}"
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}{notes}")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    _require_browser()
+    from playwright.sync_api import sync_playwright
+    from touchreg.app import webapp
+
+    p = argparse.ArgumentParser()
+    webapp.add_parser(p.add_subparsers())
+    log = tmp_path_factory.mktemp("browser") / "session.jsonl"
+    args = p.parse_args(["serve", "--particles", "1000", "--draw", "1000", "--seed", "3", "--log", str(log)])
+    server, app = webapp.build(args)
+    notes = []
+    real_notify = app.notify
+    app.notify = lambda *a, **k: (notes.append(a), real_notify(*a, **k))
+    app.notes = notes  # shown when a wait times out
+    pw = sync_playwright().start()
+    browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+    page = browser.new_page(viewport={"width": 1100, "height": 760})
+    page.goto(f"http://127.0.0.1:{server.get_port()}")
+    page.wait_for_selector(CANVAS, timeout=30000)
+    wait_for(lambda: len(server.get_clients()) == 1, what="the tab to connect")
+    yield {"app": app, "server": server, "page": page, "browser": browser}
+    browser.close()
+    pw.stop()
+    app.close()
+    server.stop()
+
+
+def shot(page) -> np.ndarray:
+    """The 3D view as an (H, W, 4) float RGBA array, read from the WebGL canvas after the next frame
+    (20x faster than a page screenshot under software WebGL)."""
+    import matplotlib.image as mpimg
+
+    url = page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => "
+                        "r(window.__viserMutable.canvas.toDataURL('image/png')))))")
+    return mpimg.imread(io.BytesIO(base64.b64decode(url.split(",", 1)[1])), format="png")
+
+
+def changed_after(page, toggle, settle=0.8) -> float:
+    """Fraction of the 3D view's pixels that change when ``toggle(False)`` hides something (retried if
+    the canvas was resized in between: the page may still be laying out)."""
+    for _ in range(3):
+        before = shot(page)
+        toggle(False)
+        time.sleep(settle)
+        after = shot(page)
+        toggle(True)
+        if before.shape == after.shape:
+            return float(np.mean(np.abs(before - after).max(axis=2) > 0.1))
+        time.sleep(settle)
+    raise AssertionError(f"the canvas keeps changing size ({before.shape} vs {after.shape})")
+
+
+def press(page, name: str) -> None:
+    """A real mouse click on a panel button (``force``: no actionability polling, which costs seconds
+    per click when software WebGL keeps the page busy)."""
+    page.get_by_role("button", name=name, exact=True).click(force=True)
+
+
+def text_of(page, needle: str) -> str:
+    return page.get_by_text(needle).first.inner_text()
+
+
+def test_page_renders_the_part(env):
+    page, app = env["page"], env["app"]
+    time.sleep(2.0)  # first frames under software WebGL
+    img = shot(page)
+    assert img[..., 3].mean() > 0.02 and img[..., :3].std() > 0.02, "the 3D view is blank"
+
+    def mesh(visible):
+        app.h["mesh"].visible = visible
+        app.h["edges"].visible = visible
+
+    assert changed_after(page, mesh) > 0.02, "hiding the mesh changed nothing: it was not rendered"
+    assert page.evaluate("window.__viserMutable.nodeRefFromName['/object'] !== undefined")
+
+
+def test_force_readout_follows_the_probe_pressing_the_part(env):
+    page, app = env["page"], env["app"]
+
+    def force():
+        t = text_of(page, "|F| =")
+        return float(t.split("|F| =")[1].split("N")[0])
+
+    f_free = force()
+    press(page, "Descend until contact")
+    wait_for(lambda: app.rig.state().pending is not None and not app.rig.state().busy, 25, "the descent", app)
+    wait_for(lambda: page.get_by_text("contact detected", exact=True).count() > 0, 10, "the badge in the page")
+    # press: two 1-unit jogs down (the first stops at the contact, the second pushes on)
+    page.get_by_label("Jog step").fill("1")
+    serial = app.rig.state().pending.serial
+    press(page, "-Z")
+    wait_for(lambda: app.rig.state().pending is not None and app.rig.state().pending.serial > serial
+             and not app.rig.state().moving, 10, "the jog to stop at the contact", app)
+    press(page, "-Z")
+    wait_for(lambda: force() > f_free + 12.0, 10, "the force readout to rise")  # ~20 N per unit pressed
+    for _ in range(2):  # back to where the first jog stopped (still touching), then free
+        wait_for(lambda: not app.rig.state().moving, 5, "the jog to end")
+        press(page, "+Z")
+        time.sleep(0.3)
+    wait_for(lambda: force() < f_free + 1.0, 10, "the force readout to drop after releasing")
+
+
+def test_mouse_click_on_the_mesh_starts_there(env):
+    page, app, server = env["page"], env["app"], env["server"]
+    # the press detected a contact (still pending: the probe is 1 unit above it); look at where it
+    # touched, as the operator does, then click the centre of the view
+    wait_for(lambda: app.rig.state().pending is not None and not app.rig.state().moving, 10, "a detected contact", app)
+    p = app.rig.world.to_object(app.rig.state().pending.position)[0]
+    client = next(iter(server.get_clients().values()))
+    client.camera.position = tuple(p + np.array([30.0, -60.0, 90.0]))
+    client.camera.look_at = tuple(p)  # after the position: setting the position moves look_at along
+    time.sleep(1.0)
+    box = page.locator(CANVAS).bounding_box()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    wait_for(lambda: app.indicated is not None, 10, "the click to reach the server")
+    # the click became the surface point on the ray through the view's centre
+    ray_hit = app._ray_model.raycast(np.asarray(client.camera.position)[None],
+                                     (p - np.asarray(client.camera.position))[None])
+    assert ray_hit.hit[0] and np.linalg.norm(app.indicated - ray_hit.points[0]) < 3.0
+    assert np.linalg.norm(app.indicated - p) < 4.0
+    press(page, "Start")
+    wait_for(lambda: app.session.view.phase == "running", 20, "the registration to start")
+    np.testing.assert_allclose(app.session.view.indicated_point, app.indicated)
+    wait_for(lambda: page.get_by_text("Contacts 1").count() > 0, 10, "the status panel")
+    assert len(app.h["particles"].batched_positions) == 1000  # all within +-3 of the click: see below
+
+
+def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
+    page, app = env["page"], env["app"]
+    get_pos = "window.__viserMutable.nodeRefFromName['/suggestion'].position.toArray()"
+    wait_for(lambda: page.evaluate("window.__viserMutable.nodeRefFromName['/suggestion'] !== undefined"), 10,
+             "the suggestion region in the browser")
+    before = np.array(page.evaluate(get_pos))
+    np.testing.assert_allclose(before, app.session.view.suggestion.point, atol=1e-3)
+    for _ in range(3):  # a simulated touch can miss the part (then ask for another suggestion)
+        n_notes = len(app.notes)
+        press(page, "Touch suggestion (simulated operator)")
+        wait_for(lambda k=n_notes: (app.rig.state().pending is not None and not app.rig.state().busy)
+                 or len(app.notes) > k, 30, "the touch", app)
+        if app.rig.state().pending is not None:
+            break
+        press(page, "New suggestion")
+        time.sleep(1.0)
+        before = np.array(page.evaluate(get_pos))
+    press(page, "Confirm contact")
+    wait_for(lambda: len(app.session.contacts) == 2, 20, "the contact to be added")
+    wait_for(lambda: page.get_by_text("Contacts 2").count() > 0, 10, "the status panel to show it")
+    wait_for(lambda: np.linalg.norm(np.array(page.evaluate(get_pos)) - before) > 1e-3, 10, "the suggestion to move")
+    np.testing.assert_allclose(page.evaluate(get_pos), app.session.view.suggestion.point, atol=1e-3)
+    assert app.latencies and app.latencies[-1] < 5.0
+    # after two contacts the particles spread over the part: back to the overview, hide them, compare
+    client = next(iter(env["server"].get_clients().values()))
+    cam = env["server"].initial_camera
+    client.camera.position = tuple(cam.position)
+    client.camera.look_at = tuple(cam.look_at)
+    time.sleep(1.0)
+
+    def particles(visible):
+        app.h["particles"].visible = visible
+
+    count = page.evaluate("""() => { let n = 0; window.__viserMutable.nodeRefFromName['/particles']
+        .traverse(o => { if (o.isInstancedMesh) n += o.count; }); return n; }""")
+    assert count == 1000  # the browser holds all the drawn particles ...
+    assert changed_after(page, particles) > 0.0005, "the particles were not rendered"  # ... and draws them
+
+
+def test_a_second_tab_watches_and_cannot_command(env):
+    page, app, browser = env["page"], env["app"], env["browser"]
+    n = len(app.session.contacts)
+    assert page.get_by_text("This tab is the operator").count() > 0
+    page.set_viewport_size({"width": 480, "height": 360})  # two software-rendered tabs share 2 cores
+    t0 = time.monotonic()
+    page2 = browser.new_page(viewport={"width": 900, "height": 640})
+    page2.goto(page.url)
+    page2.wait_for_selector(CANVAS, timeout=30000)
+    wait_for(lambda: page2.get_by_text("Watching").count() > 0, 15, "the second tab to be told it watches")
+    print(f"second tab up after {time.monotonic() - t0:.1f} s")
+    press(page2, "Confirm contact")
+    wait_for(lambda: page2.get_by_text("This tab is watching").count() > 0, 10, "the refusal notification")
+    press(page2, "Undo")
+    wait_for(lambda: sum("watching" in str(a).lower() for a in app.notes) >= 2, 10, "the second refusal")
+    assert len(app.session.contacts) == n
+    page2.close()

@@ -1,0 +1,329 @@
+"""The web app without a browser: its handlers driven directly, a stepped simulated rig, no UI thread.
+
+(Real-browser tests are in test_browser.py.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import pytest
+import viser
+from scipy.spatial.transform import Rotation
+from touchreg.app import webapp
+from touchreg.app.operator import ScriptedOperator, SessionTarget
+from touchreg.app.rig import simulated_rig
+from touchreg.app.session import Session, SessionSettings, read_log
+from touchreg.app.webapp import WebApp, quat_z_to, surface_patch
+
+
+@pytest.fixture
+def make_app(tmp_path):
+    made = []
+
+    def make(obj="demo", mode="human", particles=400, n_draw=300, method="random", seed=4):
+        sess = Session(SessionSettings(object=obj, mode=mode, particles=particles, seed=seed, method=method,
+                                       probe_radius=1.0), log=tmp_path / f"{obj}-{mode}.jsonl")
+        rig = simulated_rig(sess.model, sess.scenario, seed=seed, realtime=False).start()
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        app = WebApp(server, sess, rig, n_draw=n_draw, threads=False,
+                     rig_factory=lambda m, sc, sd: simulated_rig(m, sc, sd, realtime=False))
+        notes = []
+        app.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((cid, title, body))
+        app.notes = notes
+        made.append((app, server))
+        return app
+
+    yield make
+    for app, server in made:
+        app.close()
+        server.stop()
+
+
+def first_touch(app: WebApp) -> np.ndarray:
+    """Descend until contact (the app's button), click where it touched, press Start."""
+    app.descend(None).join()
+    app.tick()
+    st = app.rig.state()
+    assert st.contact == "contact detected"
+    p_obj = app.rig.world.to_object(st.pending.position)[0]  # where it really touched, seen from above
+    assert app.click(None, p_obj + np.array([0.0, 0.0, 80.0]), [0.0, 0.0, -1.0]) is not None
+    app.start(None).result()
+    return st.pending.position
+
+
+def test_share_tunnel_is_disabled_and_defaults_are_safe(make_app):
+    app = make_app()
+    from viser import _messages
+
+    assert _messages.ShareUrlRequest not in app.server._websock_server._incoming_handlers
+    assert app.server.request_share_url() is None and app.server._share_tunnel is None
+    assert app.server.get_host() == "127.0.0.1"
+    p = argparse.ArgumentParser()
+    webapp.add_parser(p.add_subparsers())
+    a = p.parse_args(["serve"])
+    assert (a.host, a.port, a.ft, a.arm, a.object, a.mode) == ("127.0.0.1", 0, "sim", "sim", "demo", "human")
+
+
+def test_human_guided_flow_click_start_confirm(make_app):
+    app = make_app(method="kde")
+    sess = app.session
+    c0 = first_touch(app)
+    assert sess.view.phase == "running"
+    np.testing.assert_array_equal(sess.contacts[0].position, c0)
+    np.testing.assert_allclose(sess.view.indicated_point, app.indicated)
+    assert app.rig.world.true_distance(c0)[0] < 0.2  # a real detection, not a made-up point
+    op = ScriptedOperator(SessionTarget(sess), app.rig, seed=2)
+    for k in range(3):
+        before = sess.view.suggestion.point.copy()
+        assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
+        app.tick()  # the detection starts the speculative update
+        fut = app.confirm(None)
+        assert fut is not None
+        fut.result()
+        assert len(sess.contacts) == k + 2
+        assert not np.allclose(sess.view.suggestion.point, before)  # the suggestion moved
+    assert len(app.latencies) == 3
+    # the scene: top-N particles, one sphere per contact, the yellow region where the suggestion is
+    h = app.h["particles"]
+    assert len(h.batched_positions) == 300
+    assert len(app.h["contacts"].batched_positions) == 4
+    np.testing.assert_allclose(app.h["suggestion"].position, sess.view.suggestion.point)
+    cands = np.asarray(app.h["candidates"].points)  # Algorithm 1's scored candidates, green
+    assert len(cands) == len(sess.view.suggestion.candidates) == 10
+    kinds = [e["event"] for e in read_log(sess.log.path)]
+    assert kinds.count("contact") == 3
+
+
+def test_particles_are_drawn_along_the_probe_axis_with_weight_opacity(make_app):
+    app = make_app()
+    first_touch(app)
+    pos, axis, w = app.session.particles_for_display(app.n_draw)
+    h = app.h["particles"]
+    q = np.asarray(h.batched_wxyzs, float)
+    z = Rotation.from_quat(np.column_stack([q[:, 1:], q[:, :1]])).apply([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(z, axis, atol=1e-5)
+    np.testing.assert_allclose(h.batched_opacities, 0.12 + 0.88 * np.sqrt(w), atol=1e-6)
+    L = 0.05 * app.unit
+    np.testing.assert_allclose(h.batched_positions, pos + 0.5 * L * axis, atol=1e-3)  # float32
+    app.num_draw.value = 50
+    assert len(app.h["particles"].batched_positions) == 50
+    app.cb_particles.value = False
+    assert app.h["particles"] is None
+
+
+def test_bad_input_gets_a_clear_notification_and_loses_nothing(make_app, tmp_path):
+    app = make_app()
+    notes = app.notes
+    # a click off the mesh
+    assert app.click(None, [1e4, 1e4, 100.0], [0.0, 0.0, -1.0]) is None
+    assert notes[-1][1] == "Missed the part"
+    # start without touching / without clicking
+    app.start(None)
+    assert notes[-1][1] == "Where did it touch?"
+    first_touch(app)
+    n = len(app.session.contacts)
+    # confirming with no contact detected
+    assert app.confirm(None) is None and notes[-1][1] == "No contact detected"
+    # undo with nothing to undo (after undoing the first touch)
+    app.undo(None).result()
+    assert app.session.view.phase == "ready"
+    app.undo(None).result()
+    assert notes[-1][1] == "Undo failed" and "nothing to undo" in notes[-1][2]
+    first_touch(app)
+    # a mesh that fails to load
+    bad = tmp_path / "broken.stl"
+    bad.write_bytes(b"\x00" * 10)
+    app.load_mesh(None, str(bad)).result()
+    assert notes[-1][1] == "Loading mesh failed" and "broken.stl" in notes[-1][2]
+    assert app.session.mesh_spec == "demo" and len(app.session.contacts) == n
+    app.load_mesh(None, "")
+    assert notes[-1][1] == "No mesh given"
+
+
+def test_only_the_operator_tab_commands(make_app):
+    app = make_app()
+    app.operator_id = 1
+    assert app.may_command(1) and app.may_command(None)
+    assert not app.may_command(2)
+    assert app.notes[-1][:2] == (2, "This tab is watching")
+    first_touch(app)
+    n = len(app.session.contacts)
+    assert app.confirm(2) is None and app.undo(2) is None and app.reset(2) is None and app.export(2) is None
+    app.jog_step(2, np.array([0.0, 0.0, 5.0]))
+    assert not app.rig.arm.is_moving()
+    assert len(app.session.contacts) == n
+    app.take_control(2)
+    assert app.may_command(2) and not app.may_command(1)
+
+
+def test_sensor_fault_is_shown_and_no_contact_is_lost(make_app):
+    app = make_app()
+    first_touch(app)
+    world = app.rig.world
+    n = len(app.session.contacts)
+    app.rig.sensor.inject_fault("disconnect")
+    world.step(0.5)
+    app.tick()
+    assert "disconnected" in app.md_contact.content and "Contacts so far are kept" in app.md_contact.content
+    assert app.rig.state().contact == "sensor fault"
+    assert len(app.session.contacts) == n
+    assert any(e["event"] == "hardware" and e["state"] == "disconnected" for e in read_log(app.session.log.path))
+    app.rig.sensor.inject_fault(None)
+    world.step(1.0)
+    app.tick()
+    world.step(1.0)  # the detector re-tares once data flows again
+    app.tick()
+    assert app.rig.state().contact in ("free", "biasing")
+    assert len(app.session.contacts) == n
+
+
+def test_automatic_mode_descends_at_the_selected_xy(make_app):
+    app = make_app(obj="A", mode="human", particles=400)
+    sess = app.session
+    human_truth = app.rig.world.T_robot_object.copy()
+    suggested = []
+
+    real = sess.add_contact
+
+    def spy(position, source="operator", wrench=None):
+        suggested.append(sess.view.suggestion.robot_xy.copy())
+        out = real(position, source, wrench)
+        if len(sess.contacts) >= 4:
+            app._motion_stop.set()
+        return out
+
+    sess.add_contact = spy
+    th = app.run_auto(None)  # switches to the automatic mode first (before the first touch)
+    th.join(60)
+    assert not th.is_alive()
+    assert sess.settings.mode == "auto" and app.dd_mode.value == "auto"
+    assert not np.allclose(app.rig.world.T_robot_object, human_truth)  # a part placed per the auto prior
+    assert len(sess.contacts) >= 4
+    got = np.array([c.position[:2] for c in sess.contacts[1:4]])
+    np.testing.assert_allclose(got, np.array(suggested[:3]), atol=0.1)  # descents along -z at those x-y
+    assert all(c.source == "scripted" for c in sess.contacts)
+
+
+def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
+    app = make_app()
+    first_touch(app)
+    op = ScriptedOperator(SessionTarget(app.session), app.rig, seed=3)
+    sug = app.session.view.suggestion
+    op.touch_surface(sug.point, sug.normal)
+    app.confirm(None).result()
+    out = tmp_path / "reg.json"
+    app.export(None, str(out)).result()
+    assert json.loads(out.read_text())["contacts"][1]["id"] == app.session.contacts[1].id
+    log = app.session.log.path
+    ids = [c.id for c in app.session.contacts]
+    app.session.close()
+    p = argparse.ArgumentParser()
+    webapp.add_parser(p.add_subparsers())
+    args = p.parse_args(["serve", "--resume", str(log)])
+    server, again = webapp.build(args, threads=False)
+    try:
+        assert [c.id for c in again.session.contacts] == ids
+        assert again.session.settings.seed == app.session.settings.seed  # same simulated part
+        np.testing.assert_array_equal(again.rig.world.T_robot_object, app.rig.world.T_robot_object)
+    finally:
+        again.close()
+        server.stop()
+    for bad in (["--ft", "sim", "--arm", "manual"], ["--object", str(tmp_path / "nope.stl")],
+                ["--method", "nonsense"], ["--resume", str(tmp_path / "none.jsonl")]):
+        with pytest.raises(SystemExit) as e:
+            webapp.build(p.parse_args(["serve", "--log", str(tmp_path / "x.jsonl"), *bad]), threads=False)
+        assert isinstance(e.value.code, str) and e.value.code.startswith("touchreg serve:")
+
+
+def test_geometry_helpers():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(50, 3))
+    d = np.vstack([d, [[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    q = quat_z_to(d)
+    np.testing.assert_allclose(Rotation.from_quat(np.column_stack([q[:, 1:], q[:, :1]])).apply([0, 0, 1.0]), d,
+                               atol=1e-12)
+    from touchreg.app.simulate import get_model
+
+    model = get_model("demo", 0.0)
+    point, normal = np.array([40.0, 30.0, 30.0]), np.array([0.0, 0.0, 1.0])  # on the demo block's top
+    verts, faces = surface_patch(model, point, normal, radius=6.0, lift=0.3)
+    assert len(faces) > 100
+    world = verts + point
+    assert np.all(np.linalg.norm((world - point)[:, :2], axis=1) <= 6.0 + 1e-9)
+    np.testing.assert_allclose(model.signed_distance(world), 0.3, atol=1e-9)
+
+
+def test_tick_is_cheap(make_app):
+    app = make_app()
+    first_touch(app)
+    t = time.perf_counter()
+    for _ in range(30):
+        app.rig.world.step(1 / 30)
+        app.tick()
+    assert (time.perf_counter() - t) / 30 < 0.02  # one UI frame well under its 33 ms budget
+
+
+def test_manual_arm_needs_the_typed_tip_position_of_each_contact(tmp_path):
+    """--arm manual: the sensor detects the touch, the operator types the position off the pendant."""
+    from touchreg.app.rig import Rig
+    from touchreg.hardware.arm import ManualArm
+
+    sess = Session(SessionSettings(object="demo", particles=300, seed=4, method="random", probe_radius=1.0),
+                   log=tmp_path / "manual.jsonl")
+    sim = simulated_rig(sess.model, sess.scenario, seed=4, realtime=False)
+    rig = Rig(sim.sensor, ManualArm(), sim.world, realtime=False).start()  # the pendant moves sim.world.arm
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    app = WebApp(server, sess, rig, threads=False)
+    notes = []
+    app.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((title, body))
+    try:
+        assert not hasattr(app, "jog") and hasattr(app, "txt_tip")
+        sim.world.step(1.0)
+        app.tick()  # rest bias
+        arm = sim.world.arm
+        arm.start_move([0.0, 0.0, -200.0], 10.0)  # jogging down with the pendant
+        for _ in range(2000):
+            sim.world.step(0.01)
+            app.tick()
+            if rig.state().pending is not None:
+                break
+        arm.stop()
+        st = rig.state()
+        assert st.contact == "contact detected" and st.pending.position is None
+        p_obj = sim.world.to_object(arm.true_tip_position())[0]
+        app.click(None, p_obj + np.array([0.0, 0.0, 80.0]), [0.0, 0.0, -1.0])
+        app.start(None)
+        assert notes[-1][0] == "No contact detected"  # no position yet: nothing to start with
+        typed = arm.true_tip_position()
+        app.set_tip(None, " ".join(f"{v:.3f}" for v in typed))
+        np.testing.assert_allclose(rig.state().pending.position, np.round(typed, 3))
+        app.start(None).result()
+        assert sess.view.phase == "running"
+        np.testing.assert_allclose(sess.contacts[0].position, np.round(typed, 3))
+        app.set_tip(None, "not a position")
+        assert notes[-1][0] == "Tip position" and "three numbers" in notes[-1][1]
+    finally:
+        app.close()
+        server.stop()
+
+
+def test_auto_confirm_after_a_steady_contact(make_app):
+    app = make_app()
+    first_touch(app)
+    app.cb_auto_confirm.value = True
+    sess = app.session
+    op = ScriptedOperator(SessionTarget(sess), app.rig, seed=5)
+    assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
+    for _ in range(40):  # 0.5 s of a steady, detected contact (the guarded move's, here)
+        app.rig.world.step(0.025)
+        app.tick()
+        if len(sess.contacts) == 2:
+            break
+        time.sleep(0.025)  # the detection's wall-clock age is what auto-confirm waits for
+    app.worker.submit(lambda: None).result()
+    assert len(sess.contacts) == 2 and sess.contacts[1].source == "operator"
