@@ -193,16 +193,20 @@ class EntropySelector:
             opts["n"] = self.n
         return opts
 
+    def _top_set(self, filt: RBPF, rng: np.random.Generator) -> tuple[int, np.ndarray, np.ndarray]:
+        """Algorithm 1's Y: the K highest-weight particles, and their renormalized weights."""
+        K = self.K(filt)
+        Y = top_particles(filt, K, rng)
+        wY = filt.particles.weights[Y]
+        return K, Y, wY / wY.sum()
+
     def score(
         self, filt: RBPF, scenario: Scenario, candidates: list[Touch], rng: np.random.Generator
     ) -> SelectionResult:
         """Expected entropy of every candidate (Algorithm 1's inner loops, batched) and the argmin."""
         t0 = time.perf_counter()
         ps = filt.particles
-        K = self.K(filt)
-        Y = top_particles(filt, K, rng)
-        wY = ps.weights[Y]
-        wY = wY / wY.sum()
+        K, Y, wY = self._top_set(filt, rng)
         M, C = len(candidates), self.C
         draws_local = _draw(wY, (M, C), rng)
         u, hit, pts = expected_displacements(filt, scenario, candidates, Y[draws_local])
@@ -259,10 +263,7 @@ class EntropySelector:
         """
         t0 = time.perf_counter()
         ps = filt.particles
-        K = self.K(filt)
-        Y = top_particles(filt, K, rng)
-        wY = ps.weights[Y]
-        wY = wY / wY.sum()
+        K, Y, wY = self._top_set(filt, rng)
         P, C = len(candidates), self.C
         L = min(self.proxy_particles, K)
         if L < K:  # a subsample drawn by weight, then equally weighted
