@@ -25,13 +25,15 @@ One update (2.3 (i)), vectorized over rows:
 4. covariance in Joseph form, ``Sigma <- (I - K H) Sigma (I - K H)^T + K R K^T``; fold ``delta`` into ``R_bar``.
 
 A contact that the outlier term explains (inlier responsibility ``r`` small) updates the rotation with
-an inflated noise ``R / r``, so a touch on a fixture cannot drag the estimate.
+an inflated noise ``R / r``, so a touch on a fixture cannot drag the estimate. After each contact every
+particle's rotation is re-linearized over its whole history (:func:`refine_rotations`).
 
-Resampling (systematic) when the effective sample size falls below a threshold, followed by roughening
-of the duplicated particles with a kernel shaped like each particle's local posterior over ``p0``
-(the marginal of its accumulated Fisher information), and the rotation mean moved along with the
-anchor by the conditional ``E[delta | p0]``. This keeps duplicates from staying identical without
-blurring the distribution in directions the contacts have already pinned down.
+Resample-move: systematic resampling when the effective sample size falls below a threshold, then
+Metropolis-Hastings moves of the anchors with a proposal shaped like each particle's local posterior
+over ``p0`` (the marginal of its joint information), the rotation mean carried along by
+``E[delta | p0]`` and re-solved, accepted on the Laplace evidence (:func:`move_anchors`). After a
+collapse onto a few ancestors this spreads the particles over the true local posterior instead of a
+kernel of guessed width.
 """
 
 from __future__ import annotations
@@ -132,7 +134,7 @@ class ParticleSet:
     rotation: np.ndarray  # (J,3,3) nominal rotation R_bar (object-from-robot)
     cov: np.ndarray  # (J,3,3) covariance of the rotation error (rad^2)
     log_weight: np.ndarray  # (J,)
-    info: np.ndarray  # (J,6,6) information about (p0, delta) from prior and contacts (for roughening)
+    info: np.ndarray  # (J,6,6) information about (p0, delta) from prior and contacts (move proposals)
     prior_rotation: np.ndarray  # (J,3,3) mean of the particle's rotation prior
     plane_n: np.ndarray  # (J,T,3) contact planes: normal ...
     plane_o: np.ndarray  # (J,T)   ... and offset
@@ -403,11 +405,6 @@ def residual_resample(weights: np.ndarray, n: int, rng: np.random.Generator) -> 
         resid = n * weights - counts
         counts += rng.multinomial(rest, resid / resid.sum())
     return np.repeat(np.arange(len(weights)), counts)
-
-
-def silverman_bandwidth(n: int, dim: int = 3) -> float:
-    """Silverman's rule factor for a Gaussian kernel in ``dim`` dimensions with ``n`` samples."""
-    return (4.0 / ((dim + 2.0) * n)) ** (1.0 / (dim + 4.0))
 
 
 def roughen(particles: ParticleSet, jitter: np.ndarray, h: float, rng: np.random.Generator) -> None:

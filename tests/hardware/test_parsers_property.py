@@ -13,22 +13,12 @@ import time
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_modbus import crc_bitwise  # the independent bit-by-bit reference
 from touchreg.hardware.ascii_sensor import LineParser
 from touchreg.hardware.fake_ft300 import FaultyLink
 from touchreg.hardware.modbus import STREAM_HEADER, StreamFrameParser, encode_stream_frames
 from touchreg.hardware.robotiq import RobotiqFT300
 from touchreg.hardware.wrench import SensorState
-
-
-def crc_bitwise(data: bytes) -> int:
-    """Independent reference: the bit-by-bit CRC-16/MODBUS (reflected 0xA001, init 0xFFFF)."""
-    crc = 0xFFFF
-    for b in data:
-        crc ^= b
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
-    return crc
-
 
 # Streams that actually exercise the parser: random bytes with headers, real frames and line pieces mixed in.
 frame_values = st.lists(st.floats(-300, 300, allow_nan=False), min_size=6, max_size=6)
