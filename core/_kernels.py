@@ -681,6 +681,106 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
 
 
 @njit(**_JIT)
+def _resolve(px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps):
+    """Closest point, signed distance (before the probe radius), gradient normal and feature type of p,
+    given its nearest primitive ``k`` with barycentrics ``(v, w)`` and Voronoi region ``reg``.
+
+    Sign: ``sign((p - c) . n_c)`` with ``n_c`` the angle-weighted pseudonormal of the feature containing
+    ``c`` (Baerentzen & Aanaes 2005). The normal is ``sign (p - c) / |p - c|`` (the gradient of the
+    distance) unless ``|p - c| <= normal_eps``, where it is ``n_c``. Feature: number of barycentrics of
+    ``c`` that are ``<= feature_tol`` (0 face, 1 edge, 2 vertex).
+    Returns ``(sd, nx, ny, nz, cx, cy, cz, feature)``.
+    """
+    if reg == 0:  # interior: orthogonal projection (accurate even for thin triangles)
+        s = (px - tri[k, 0]) * tri[k, 9] + (py - tri[k, 1]) * tri[k, 10]
+        s += (pz - tri[k, 2]) * tri[k, 11]
+        cx = px - s * tri[k, 9]
+        cy = py - s * tri[k, 10]
+        cz = pz - s * tri[k, 11]
+    else:
+        cx = tri[k, 0] + v * tri[k, 3] + w * tri[k, 6]
+        cy = tri[k, 1] + v * tri[k, 4] + w * tri[k, 7]
+        cz = tri[k, 2] + v * tri[k, 5] + w * tri[k, 8]
+    u = 1.0 - v - w
+    zu = u <= feature_tol
+    zv = v <= feature_tol
+    zw = w <= feature_tol
+    nzero = int(zu) + int(zv) + int(zw)
+    if nzero == 0:
+        feat = 0
+        gx = tri[k, 9]
+        gy = tri[k, 10]
+        gz = tri[k, 11]
+    elif nzero == 1:
+        feat = 1
+        # edge e joins face corners e and (e + 1) % 3, i.e. is opposite corner (e + 2) % 3
+        if zu:
+            e = 1
+        elif zv:
+            e = 2
+        else:
+            e = 0
+        g = prim_topo[k, e]
+        gx = edge_normal[g, 0]
+        gy = edge_normal[g, 1]
+        gz = edge_normal[g, 2]
+    else:
+        feat = 2
+        j = 0
+        if v >= u and v >= w:
+            j = 1
+        elif w >= u and w >= v:
+            j = 2
+        g = prim_topo[k, 3 + j]
+        gx = vert_normal[g, 0]
+        gy = vert_normal[g, 1]
+        gz = vert_normal[g, 2]
+    dx = px - cx
+    dy = py - cy
+    dz = pz - cz
+    dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+    sgn = 1.0
+    if dx * gx + dy * gy + dz * gz < 0.0:
+        sgn = -1.0
+    if dist > normal_eps:
+        nx = sgn * dx / dist
+        ny = sgn * dy / dist
+        nz = sgn * dz / dist
+    else:
+        nx = gx
+        ny = gy
+        nz = gz
+    return sgn * dist, nx, ny, nz, cx, cy, cz, feat
+
+
+@njit(**_JIT)
+def signed_distance_point(
+    px, py, pz, hint, box, child, count, tri, st_node, st_d, prim_topo, edge_normal, vert_normal,
+    feature_tol, normal_eps, radius,
+):
+    """``d = sd(p) - r`` and its gradient normal for one point, warm-started from primitive ``hint``.
+
+    The exact distance to any primitive is an upper bound of the nearest distance, so starting the
+    traversal with the hint's distance (e.g. the previous pass's nearest primitive of a point that
+    moved a little) prunes almost every node and the result is still the exact nearest primitive.
+    ``hint < 0``: an unbounded search. Returns ``(d, nx, ny, nz, k)`` with ``k`` the nearest primitive.
+    """
+    bound = np.inf
+    hv = 0.0
+    hw = 0.0
+    hreg = 0
+    if hint >= 0:
+        bound, hv, hw, hreg = point_triangle(px, py, pz, tri, hint)
+        bound = bound * (1.0 + 1e-12) + 1e-300  # the hint itself stays a candidate
+    k, d2, v, w, reg = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound)
+    if k < 0:
+        k, v, w, reg = hint, hv, hw, hreg
+    sd, nx, ny, nz, cx, cy, cz, feat = _resolve(
+        px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps)
+    return sd - radius, nx, ny, nz, k
+
+
+@njit(**_JIT)
 def _closest_points_chunk(
     ci, pts, order, box, child, count, tri, stack_size, prim_face, prim_topo, edge_normal, vert_normal,
     feature_tol, normal_eps, radius, out_dist, out_closest, out_normal, out_feature, out_face,
@@ -695,72 +795,17 @@ def _closest_points_chunk(
         py = pts[i, 1]
         pz = pts[i, 2]
         k, d2, v, w, reg = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf)
-        f = prim_face[k]
-        if reg == 0:  # interior: orthogonal projection (accurate even for thin triangles)
-            s = (px - tri[k, 0]) * tri[k, 9] + (py - tri[k, 1]) * tri[k, 10]
-            s += (pz - tri[k, 2]) * tri[k, 11]
-            cx = px - s * tri[k, 9]
-            cy = py - s * tri[k, 10]
-            cz = pz - s * tri[k, 11]
-        else:
-            cx = tri[k, 0] + v * tri[k, 3] + w * tri[k, 6]
-            cy = tri[k, 1] + v * tri[k, 4] + w * tri[k, 7]
-            cz = tri[k, 2] + v * tri[k, 5] + w * tri[k, 8]
-        u = 1.0 - v - w
-        zu = u <= feature_tol
-        zv = v <= feature_tol
-        zw = w <= feature_tol
-        nzero = int(zu) + int(zv) + int(zw)
-        if nzero == 0:
-            feat = 0
-            gx = tri[k, 9]
-            gy = tri[k, 10]
-            gz = tri[k, 11]
-        elif nzero == 1:
-            feat = 1
-            # edge e joins face corners e and (e + 1) % 3, i.e. is opposite corner (e + 2) % 3
-            if zu:
-                e = 1
-            elif zv:
-                e = 2
-            else:
-                e = 0
-            g = prim_topo[k, e]
-            gx = edge_normal[g, 0]
-            gy = edge_normal[g, 1]
-            gz = edge_normal[g, 2]
-        else:
-            feat = 2
-            j = 0
-            if v >= u and v >= w:
-                j = 1
-            elif w >= u and w >= v:
-                j = 2
-            g = prim_topo[k, 3 + j]
-            gx = vert_normal[g, 0]
-            gy = vert_normal[g, 1]
-            gz = vert_normal[g, 2]
-        dx = px - cx
-        dy = py - cy
-        dz = pz - cz
-        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
-        sgn = 1.0
-        if dx * gx + dy * gy + dz * gz < 0.0:
-            sgn = -1.0
-        out_dist[i] = sgn * dist - radius
+        sd, nx, ny, nz, cx, cy, cz, feat = _resolve(
+            px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps)
+        out_dist[i] = sd - radius
         out_closest[i, 0] = cx
         out_closest[i, 1] = cy
         out_closest[i, 2] = cz
-        if dist > normal_eps:
-            out_normal[i, 0] = sgn * dx / dist
-            out_normal[i, 1] = sgn * dy / dist
-            out_normal[i, 2] = sgn * dz / dist
-        else:
-            out_normal[i, 0] = gx
-            out_normal[i, 1] = gy
-            out_normal[i, 2] = gz
+        out_normal[i, 0] = nx
+        out_normal[i, 1] = ny
+        out_normal[i, 2] = nz
         out_feature[i] = feat
-        out_face[i] = f
+        out_face[i] = prim_face[k]
 
 
 @njit(**_JIT, parallel=True)

@@ -42,7 +42,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .rotations import exp_so3, log_so3
+from . import _filter_kernels as FK
+from .rotations import exp_so3
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -198,54 +199,62 @@ def contact_update(
     measurement: MeasurementModel,
     passes: int = 3,
     approach: np.ndarray | None = None,
+    state_index: np.ndarray | None = None,
+    displacement_index: np.ndarray | None = None,
 ) -> ContactUpdate:
     """One contact's iterated-EKF rotation update and marginal weight, for N rows at once.
 
-    ``displacement`` (N,3) is ``c_t - c_0`` in robot coordinates (one per row, so the M*C hypothetical
-    updates of motion selection go through here in one batch). ``model`` is a
+    Per row (steps 1-4 of the module docstring): ``v = R_i u``, ``m = p0 + v``, ``d, n`` at ``m``,
+    ``H = (v x n)^T``, ``y = -d + H delta_i``, ``S = H Sigma H^T + R``, robust responsibility ``r``,
+    ``K = Sigma H^T / (H Sigma H^T + R / r)``, ``delta_{i+1} = K y``; Joseph-form covariance; the weight
+    ``log[(1-eps) N(y; 0, S) + eps/V]`` at the final linearization.
+
+    ``displacement`` (N,3) is ``c_t - c_0`` in robot coordinates, one per row. ``model`` is a
     :class:`touchreg.core.geometry.MeshModel` (signed distance to the probe-offset surface).
     ``approach`` ((3,) or (N,3), robot frame, unit; optional) is the direction the probe moved into the
     contact; the weight then includes the facing term of :meth:`MeasurementModel.log_facing`.
+
+    Row indirection (motion selection's ``M*C*K`` hypothetical updates, without copying the states):
+    with ``state_index`` (N,), row ``i`` is state ``state_index[i]`` of ``anchor, rotation, cov``; with
+    ``displacement_index`` (N,), its displacement is ``displacement[displacement_index[i]]``.
+
+    Compiled (``_filter_kernels.iekf_rows``; the numpy reference is ``tests/core/reference_filter.py``);
+    passes after the first warm-start their closest-point query from the previous pass's nearest
+    primitive.
     """
-    R_noise = measurement.variance
-    log_eps_in = float(np.log1p(-measurement.outlier_prob))
-    log_out = measurement.log_outlier_density
-    n_rows = len(anchor)
-    delta = np.zeros((n_rows, 3))
-    R_i = rotation
-    d0 = None
-    for i in range(max(1, passes)):
-        v = np.einsum("nab,nb->na", R_i, displacement)
-        m = anchor + v
-        q = model.query(m)
-        d, normal = q.distance, q.normal
-        if d0 is None:
-            d0 = d
-        H = _cross(v, normal)  # n^T(-[v]x) = (v x n)^T
-        PHt = np.einsum("nab,nb->na", cov, H)
-        HPHt = np.einsum("na,na->n", H, PHt)
-        S = HPHt + R_noise
-        y = -d + np.einsum("na,na->n", H, delta)  # IEKF innovation at the current linearization point
-        log_in = log_eps_in - 0.5 * (LOG_2PI + np.log(S) + y * y / S)
-        log_lik = np.logaddexp(log_in, log_out)
-        r = np.exp(log_in - log_lik)
-        noise = R_noise / np.maximum(r, 1e-12)
-        K = PHt / (HPHt + noise)[:, None]
-        delta_new = K * y[:, None]
-        if i < passes - 1:
-            R_i = exp_so3(delta_new) @ rotation
-        delta = delta_new
-    # Joseph form keeps Sigma symmetric positive definite.
-    A = np.eye(3)[None] - K[:, :, None] * H[:, None, :]
-    cov_new = A @ cov @ np.swapaxes(A, 1, 2) + noise[:, None, None] * (K[:, :, None] * K[:, None, :])
-    cov_new = 0.5 * (cov_new + np.swapaxes(cov_new, 1, 2))
-    rotation_new = exp_so3(delta) @ rotation
-    gradient = np.concatenate([normal, H], axis=1)
-    offset = np.einsum("na,na->n", normal, m) - d
+    anchor = np.ascontiguousarray(anchor, dtype=float)
+    rotation = np.ascontiguousarray(rotation, dtype=float)
+    cov = np.ascontiguousarray(cov, dtype=float)
+    displacement = np.ascontiguousarray(np.asarray(displacement, float).reshape(-1, 3))
+    si = np.arange(len(anchor)) if state_index is None else np.ascontiguousarray(state_index, dtype=np.int64)
+    n_rows = len(si)
+    if displacement_index is None:
+        if len(displacement) != n_rows:
+            raise ValueError(f"need one displacement per row ({n_rows}), got {len(displacement)}")
+        ui = np.arange(n_rows)
+    else:
+        ui = np.ascontiguousarray(displacement_index, dtype=np.int64)
+    rot_new = np.empty((n_rows, 3, 3))
+    cov_new = np.empty((n_rows, 3, 3))
+    log_lik = np.empty(n_rows)
+    r = np.empty(n_rows)
+    d0 = np.empty(n_rows)
+    gradient = np.empty((n_rows, 6))
+    noise = np.empty(n_rows)
+    offset = np.empty(n_rows)
+    m = np.empty((n_rows, 3))
+    if n_rows:
+        kernel = model._pick(FK.iekf_rows, FK.iekf_rows_serial, n_rows)
+        first = anchor[si] + np.einsum("nab,nb->na", rotation[si], displacement[ui])  # first-pass points
+        kernel(model._query_order(first), anchor, rotation, cov, si, displacement, ui, int(passes),
+               measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
+               *model._geometry_args(), rot_new, cov_new, log_lik, r, d0, gradient, noise, offset, m)
+    normal = gradient[:, :3]
     if approach is not None:
-        a_obj = np.einsum("nab,nb->na", rotation_new, np.broadcast_to(approach, (n_rows, 3)))
-        log_lik = log_lik + measurement.log_facing(np.einsum("na,na->n", normal, a_obj))
-    return ContactUpdate(rotation_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
+        a = np.broadcast_to(np.asarray(approach, float), (n_rows, 3))
+        cos = np.einsum("na,nab,nb->n", normal, rot_new, a)  # n . (R a): the approach in object coordinates
+        log_lik = log_lik + measurement.log_facing(cos)
+    return ContactUpdate(rot_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
 
 
 def robust_noise(residual: np.ndarray, measurement: MeasurementModel) -> np.ndarray:
@@ -281,48 +290,34 @@ def refine_rotations(
     ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
     (particle, contact) pairs.
     """
-    U = np.asarray(displacements, float)
-    requeried = 0
-    R_t = np.swapaxes(ps.rotation, 1, 2)
-    for _ in range(max(1, iterations)):
-        v = U[None] @ R_t  # (J,T,3): R u_t
-        x = ps.anchor[:, None, :] + v
-        requeried += _reassociate(ps, x, model, reassociate)
-        n = ps.plane_n
-        r = (n * x).sum(axis=2) - ps.plane_o
-        H = _cross(v, n)  # d r / d delta = (R u x n)^T
-        W = 1.0 / robust_noise(r, measurement)
-        WH_T = np.swapaxes(H * W[:, :, None], 1, 2)
-        A = prior_info_rotation[None] + WH_T @ H  # H^T W H as batched matmul
-        e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
-        g = e @ prior_info_rotation.T + (WH_T @ r[:, :, None])[:, :, 0]
-        delta = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
-        ps.rotation = exp_so3(delta) @ ps.rotation
-        R_t = np.swapaxes(ps.rotation, 1, 2)
-    # Covariance and information from the last linearization (Gauss-Newton); residuals and prior
-    # error at the solution predicted linearly from it.
-    cov = np.linalg.inv(A)
-    ps.cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    ps.noise = 1.0 / W
-    Wn_T = np.swapaxes(n * W[:, :, None], 1, 2)
-    ps.info[:, :3, :3] = prior_info_anchor[None] + Wn_T @ n
-    ps.info[:, :3, 3:] = Wn_T @ H
-    ps.info[:, 3:, :3] = np.swapaxes(ps.info[:, :3, 3:], 1, 2)
-    ps.info[:, 3:, 3:] = A
-    r = r + (H @ delta[:, :, None])[:, :, 0]
-    e = e + delta
-    var = measurement.variance
-    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(var) + r * r / var)
-    log_lik = np.logaddexp(log_in, measurement.log_outlier_density).sum(axis=1)
-    if approaches is not None:  # facing term of every contact whose approach direction is known
-        a_obj = np.asarray(approaches, float)[None] @ np.swapaxes(ps.rotation, 1, 2)  # (J,T,3)
-        log_lik = log_lik + measurement.log_facing((n * a_obj).sum(axis=2)).sum(axis=1)
-    _, logdet_A = np.linalg.slogdet(A)
-    _, logdet_0 = np.linalg.slogdet(prior_info_rotation)
-    ps.log_evidence = (
-        log_lik - 0.5 * np.einsum("ja,ab,jb->j", e, prior_info_rotation, e) - 0.5 * (logdet_A - logdet_0)
-    )
-    return requeried
+    U = np.ascontiguousarray(np.asarray(displacements, float).reshape(-1, 3))
+    J, T = len(ps), len(U)
+    if ps.plane_n.shape[1] != T:
+        raise ValueError(f"particles hold {ps.plane_n.shape[1]} contact planes for {T} displacements")
+    if approaches is None:
+        approaches = np.full((T, 3), np.nan)
+    approaches = np.ascontiguousarray(np.asarray(approaches, float).reshape(T, 3))
+    has_approach = np.isfinite(approaches).all(axis=1)
+    P0 = np.ascontiguousarray(prior_info_rotation, dtype=float)
+    P0_anchor = np.ascontiguousarray(prior_info_anchor, dtype=float)
+    for name in ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point"):
+        a = getattr(ps, name)
+        if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
+            setattr(ps, name, np.ascontiguousarray(a, dtype=np.float64).copy())
+    cov = np.empty((J, 3, 3))
+    noise = np.empty((J, T))
+    info = np.empty((J, 6, 6))
+    log_ev = np.empty(J)
+    requeried = np.zeros(J, dtype=np.int64)
+    tol2 = float(reassociate) ** 2 if np.isfinite(reassociate) else np.inf
+    kernel = model._pick(FK.refine, FK.refine_serial, J * max(T, 1))
+    kernel(ps.anchor, ps.rotation, ps.prior_rotation, U, approaches, has_approach, ps.plane_n, ps.plane_o,
+           ps.lin_point, P0, P0_anchor, float(np.linalg.slogdet(P0)[1]), int(iterations), tol2,
+           measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
+           measurement.facing_floor, measurement.facing_width, *model._geometry_args(),
+           cov, noise, info, log_ev, requeried)
+    ps.cov, ps.noise, ps.info, ps.log_evidence = cov, noise, info, log_ev
+    return int(requeried.sum())
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -332,23 +327,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
     out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return out
-
-
-def _reassociate(ps: ParticleSet, x: np.ndarray, model, tol: float) -> int:
-    """Re-query the planes of (particle, contact) pairs whose predicted point ``x`` (J,T,3) moved more
-    than ``tol`` from where their plane was taken."""
-    if not np.isfinite(tol):
-        return 0
-    dx = x - ps.lin_point
-    moved = (dx * dx).sum(axis=2) > tol * tol
-    if not moved.any():
-        return 0
-    jj, tt = np.nonzero(moved)
-    q = model.query(x[jj, tt])
-    ps.plane_n[jj, tt] = q.normal
-    ps.plane_o[jj, tt] = np.einsum("na,na->n", q.normal, x[jj, tt]) - q.distance
-    ps.lin_point[jj, tt] = x[jj, tt]
-    return len(jj)
 
 
 def move_anchors(

@@ -281,6 +281,16 @@ class MeshModel:
             return np.arange(len(p))
         return np.argsort(K.morton_codes(p, self.bounds[0], self._morton_inv_cell), kind="stable")
 
+    def _geometry_args(self) -> tuple:
+        """The tree and tables, in the argument order of the fused filter kernels (core/_filter_kernels.py):
+        ``(box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,
+        normal_eps, radius)``."""
+        return (self._box, self._child, self._count, self._tri, self._stack_size, self._prim_topo,
+                self._edge_normal, self._vert_normal, FEATURE_TOL, NORMAL_EPS * self.scale, self.probe_radius)
+
+    # parallel kernel or its serial twin, by batch size and numba's thread count (module function _pick)
+    _pick = staticmethod(_pick)
+
     def query(self, points: np.ndarray) -> SurfaceQuery:
         """Closest point, signed offset distance ``d = sd(x) - r``, its gradient, feature and face of
         every point (..., 3), float32 or float64 (computed in float64). Exact for any finite point."""

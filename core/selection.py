@@ -406,14 +406,14 @@ def hypothetical_entropies(
     B, K = len(u), len(anchor)
     if B == 0:
         return np.zeros(0)
-    rows_anchor = np.broadcast_to(anchor, (B, K, 3)).reshape(-1, 3)
-    rows_rot = np.broadcast_to(rotation, (B, K, 3, 3)).reshape(-1, 3, 3)
-    rows_cov = np.broadcast_to(cov, (B, K, 3, 3)).reshape(-1, 3, 3)
-    rows_u = np.broadcast_to(u[:, None, :], (B, K, 3)).reshape(-1, 3)
+    # rows (b, k) by index into the K states and the B displacements: no (B*K, 3, 3) copies
+    state_index = np.tile(np.arange(K), B)
+    displacement_index = np.repeat(np.arange(B), K)
     rows_a = None
     if approach is not None:
-        rows_a = np.broadcast_to(np.asarray(approach, float).reshape(-1, 3)[:, None, :], (B, K, 3)).reshape(-1, 3)
-    up = contact_update(rows_anchor, rows_rot, rows_cov, rows_u, model, measurement, passes, rows_a)
+        rows_a = np.asarray(approach, float).reshape(-1, 3)[displacement_index]
+    up = contact_update(anchor, rotation, cov, u, model, measurement, passes, rows_a, state_index,
+                        displacement_index)
     ll = up.log_likelihood.reshape(B, K)
     lw = np.log(np.maximum(weights, 1e-300))[None] + ll
     w_new = np.exp(lw - lw.max(axis=1, keepdims=True))

@@ -1,0 +1,456 @@
+"""Compiled kernels behind :mod:`touchreg.core.filter` (numba, ``cache=True``): the per-row iterated EKF of
+one contact and the per-particle batch Gauss-Newton over all contacts, each fused with its mesh queries.
+
+Why compiled: both are 3x3 algebra repeated over 10^3-10^5 rows. As numpy they were ~40 small array
+operations per pass, each allocating an (N, 3) or (N, 3, 3) temporary, so half the time went to numpy's
+per-call overhead and memory traffic rather than to arithmetic or to the geometry kernel. Here each row
+stays in registers, and the iterated passes warm-start their closest-point query from the previous
+pass's nearest primitive (exact, see :func:`touchreg.core._kernels.signed_distance_point`).
+
+The equations are those of the numpy reference (``tests/core/reference_filter.py``, which the tests
+compare against to round-off) and of the docstrings of :func:`touchreg.core.filter.contact_update` and
+:func:`touchreg.core.filter.refine_rotations`. Geometry arguments ``geo`` are
+``MeshModel._geometry_args()``: ``(box, child, count, tri, stack_size, prim_topo, edge_normal,
+vert_normal, feature_tol, normal_eps, radius)``.
+
+Every kernel comes as a ``parallel=True`` driver over chunks and a ``*_serial`` twin (see
+:mod:`touchreg.core._kernels` for why).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ._kernels import signed_distance_point
+
+_JIT = dict(cache=True, error_model="numpy", fastmath=False)
+LOG_2PI = math.log(2.0 * math.pi)
+CHUNK = 64
+
+
+# ----------------------------------------------------------------------------------------------------------
+# SO(3) and 3x3 helpers (scalars and small arrays; no allocation in the hot loops)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def exp_so3_into(dx, dy, dz, out):
+    """``out = Exp([delta]x)`` (Rodrigues; second-order series below 1e-8 rad)."""
+    th2 = dx * dx + dy * dy + dz * dz
+    th = math.sqrt(th2)
+    if th < 1e-8:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    out[0, 0] = 1.0 - b * (dy * dy + dz * dz)
+    out[1, 1] = 1.0 - b * (dx * dx + dz * dz)
+    out[2, 2] = 1.0 - b * (dx * dx + dy * dy)
+    out[0, 1] = -a * dz + b * dx * dy
+    out[1, 0] = a * dz + b * dx * dy
+    out[0, 2] = a * dy + b * dx * dz
+    out[2, 0] = -a * dy + b * dx * dz
+    out[1, 2] = -a * dx + b * dy * dz
+    out[2, 1] = a * dx + b * dy * dz
+
+
+@njit(**_JIT)
+def log_so3(R):
+    """Rotation vector of a rotation matrix, via the unit quaternion (Shepperd's method: stable at any
+    angle, including near pi where the skew part vanishes)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w = 0.25 * s
+        x = (R[2, 1] - R[1, 2]) / s
+        y = (R[0, 2] - R[2, 0]) / s
+        z = (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w = (R[2, 1] - R[1, 2]) / s
+        x = 0.25 * s
+        y = (R[0, 1] + R[1, 0]) / s
+        z = (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w = (R[0, 2] - R[2, 0]) / s
+        x = (R[0, 1] + R[1, 0]) / s
+        y = 0.25 * s
+        z = (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w = (R[1, 0] - R[0, 1]) / s
+        x = (R[0, 2] + R[2, 0]) / s
+        y = (R[1, 2] + R[2, 1]) / s
+        z = 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    vn = math.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * math.atan2(vn, w)
+    if angle < 1e-3:  # angle / sin(angle / 2) by its series (as scipy does)
+        scale = 2.0 + angle * angle / 12.0 + 7.0 * angle**4 / 2880.0
+    else:
+        scale = angle / math.sin(0.5 * angle)
+    return scale * x, scale * y, scale * z
+
+
+@njit(**_JIT)
+def _matmul3(A, B, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(**_JIT)
+def _cholesky3(A, L):
+    """Lower Cholesky factor of a symmetric positive-definite 3x3 matrix; False if it is not SPD."""
+    a = A[0, 0]
+    if not a > 0.0:
+        return False
+    L[0, 0] = math.sqrt(a)
+    L[1, 0] = A[1, 0] / L[0, 0]
+    L[2, 0] = A[2, 0] / L[0, 0]
+    b = A[1, 1] - L[1, 0] * L[1, 0]
+    if not b > 0.0:
+        return False
+    L[1, 1] = math.sqrt(b)
+    L[2, 1] = (A[2, 1] - L[2, 0] * L[1, 0]) / L[1, 1]
+    c = A[2, 2] - L[2, 0] * L[2, 0] - L[2, 1] * L[2, 1]
+    if not c > 0.0:
+        return False
+    L[2, 2] = math.sqrt(c)
+    L[0, 1] = L[0, 2] = L[1, 2] = 0.0
+    return True
+
+
+@njit(**_JIT)
+def _chol_solve3(L, b0, b1, b2):
+    """Solve ``L L^T x = b``."""
+    y0 = b0 / L[0, 0]
+    y1 = (b1 - L[1, 0] * y0) / L[1, 1]
+    y2 = (b2 - L[2, 0] * y0 - L[2, 1] * y1) / L[2, 2]
+    x2 = y2 / L[2, 2]
+    x1 = (y1 - L[2, 1] * x2) / L[1, 1]
+    x0 = (y0 - L[1, 0] * x1 - L[2, 0] * x2) / L[0, 0]
+    return x0, x1, x2
+
+
+@njit(**_JIT)
+def log_facing(c, floor, width):
+    """Facing term of ``MeasurementModel.log_facing`` for one finite ``cos = n . a``."""
+    return math.log(floor + (1.0 - floor) * 0.5 * (1.0 + math.tanh(-0.5 * c / width)))
+
+
+@njit(**_JIT)
+def _logaddexp(a, b):
+    m = max(a, b)
+    return m + math.log(math.exp(a - m) + math.exp(b - m))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# one contact, N rows: iterated EKF (contact_update)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in,
+                log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,
+                normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off,
+                out_m):
+    st_node = np.empty(stack_size, np.int64)
+    st_d = np.empty(stack_size)
+    Ri = np.empty((3, 3))
+    E = np.empty((3, 3))
+    P = np.empty((3, 3))
+    A = np.empty((3, 3))
+    AP = np.empty((3, 3))
+    for ii in range(ci * CHUNK, min(n_rows, (ci + 1) * CHUNK)):
+        row = order[ii]
+        j = state_index[row]
+        b = disp_index[row]
+        ux = disp[b, 0]
+        uy = disp[b, 1]
+        uz = disp[b, 2]
+        for a_ in range(3):
+            for c_ in range(3):
+                Ri[a_, c_] = rotation[j, a_, c_]
+                P[a_, c_] = cov[j, a_, c_]
+        dlx = dly = dlz = 0.0
+        hint = -1
+        d = nx = ny = nz = 0.0
+        hx = hy = hz = kx = ky = kz = y = noise = log_lik = r = 0.0
+        mx = my = mz = 0.0
+        for it in range(max(1, passes)):
+            vx = Ri[0, 0] * ux + Ri[0, 1] * uy + Ri[0, 2] * uz
+            vy = Ri[1, 0] * ux + Ri[1, 1] * uy + Ri[1, 2] * uz
+            vz = Ri[2, 0] * ux + Ri[2, 1] * uy + Ri[2, 2] * uz
+            mx = anchor[j, 0] + vx
+            my = anchor[j, 1] + vy
+            mz = anchor[j, 2] + vz
+            d, nx, ny, nz, hint = signed_distance_point(
+                mx, my, mz, hint, box, child, count, tri, st_node, st_d, prim_topo, edge_normal, vert_normal,
+                feature_tol, normal_eps, radius)
+            if it == 0:
+                out_d0[row] = d
+            # H = n^T (-[v]x) = (v x n)^T
+            hx = vy * nz - vz * ny
+            hy = vz * nx - vx * nz
+            hz = vx * ny - vy * nx
+            px_ = P[0, 0] * hx + P[0, 1] * hy + P[0, 2] * hz
+            py_ = P[1, 0] * hx + P[1, 1] * hy + P[1, 2] * hz
+            pz_ = P[2, 0] * hx + P[2, 1] * hy + P[2, 2] * hz
+            HPHt = hx * px_ + hy * py_ + hz * pz_
+            S = HPHt + R_noise
+            y = -d + hx * dlx + hy * dly + hz * dlz  # IEKF innovation at the current linearization point
+            log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(S) + y * y / S)
+            log_lik = _logaddexp(log_in, log_out)
+            r = math.exp(log_in - log_lik)
+            noise = R_noise / max(r, 1e-12)
+            g = 1.0 / (HPHt + noise)
+            kx = px_ * g
+            ky = py_ * g
+            kz = pz_ * g
+            dlx = kx * y
+            dly = ky * y
+            dlz = kz * y
+            if it < passes - 1:
+                exp_so3_into(dlx, dly, dlz, E)
+                for a_ in range(3):
+                    for c_ in range(3):
+                        Ri[a_, c_] = (E[a_, 0] * rotation[j, 0, c_] + E[a_, 1] * rotation[j, 1, c_]
+                                      + E[a_, 2] * rotation[j, 2, c_])
+        # Joseph form: (I - K H) P (I - K H)^T + noise K K^T, symmetrized
+        Kv = (kx, ky, kz)
+        Hv = (hx, hy, hz)
+        for a_ in range(3):
+            for c_ in range(3):
+                A[a_, c_] = (1.0 if a_ == c_ else 0.0) - Kv[a_] * Hv[c_]
+        _matmul3(A, P, AP)
+        for a_ in range(3):
+            for c_ in range(a_, 3):
+                v = (AP[a_, 0] * A[c_, 0] + AP[a_, 1] * A[c_, 1] + AP[a_, 2] * A[c_, 2]
+                     + noise * Kv[a_] * Kv[c_])
+                w = (AP[c_, 0] * A[a_, 0] + AP[c_, 1] * A[a_, 1] + AP[c_, 2] * A[a_, 2]
+                     + noise * Kv[c_] * Kv[a_])
+                out_cov[row, a_, c_] = 0.5 * (v + w)
+                out_cov[row, c_, a_] = 0.5 * (v + w)
+        exp_so3_into(dlx, dly, dlz, E)
+        for a_ in range(3):
+            for c_ in range(3):
+                out_rot[row, a_, c_] = (E[a_, 0] * rotation[j, 0, c_] + E[a_, 1] * rotation[j, 1, c_]
+                                        + E[a_, 2] * rotation[j, 2, c_])
+        out_ll[row] = log_lik
+        out_r[row] = r
+        out_noise[row] = noise
+        out_grad[row, 0] = nx
+        out_grad[row, 1] = ny
+        out_grad[row, 2] = nz
+        out_grad[row, 3] = hx
+        out_grad[row, 4] = hy
+        out_grad[row, 5] = hz
+        out_off[row] = nx * mx + ny * my + nz * mz - d
+        out_m[row, 0] = mx
+        out_m[row, 1] = my
+        out_m[row, 2] = mz
+
+
+@njit(**_JIT, parallel=True)
+def iekf_rows(order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in, log_out,
+              box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
+              radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m):
+    """Iterated EKF of one contact for every row: state ``state_index[row]`` of (anchor, rotation, cov),
+    displacement ``disp[disp_index[row]]``; rows processed in the sequence ``order`` (Morton order of the
+    first-pass points, so consecutive traversals share cache lines)."""
+    n_rows = state_index.shape[0]
+    for ci in prange((n_rows + CHUNK - 1) // CHUNK):
+        _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise,
+                    log_eps_in, log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
+                    feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise,
+                    out_off, out_m)
+
+
+@njit(**_JIT)
+def iekf_rows_serial(order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in, log_out,
+                     box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,
+                     normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off,
+                     out_m):
+    """Single-threaded twin of :func:`iekf_rows`."""
+    n_rows = state_index.shape[0]
+    for ci in range((n_rows + CHUNK - 1) // CHUNK):
+        _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise,
+                    log_eps_in, log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
+                    feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise,
+                    out_off, out_m)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# all contacts, J particles: batch Gauss-Newton re-linearization (refine_rotations)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point,
+                  P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
+                  facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
+                  feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
+    J = anchor.shape[0]
+    T = U.shape[0]
+    st_node = np.empty(stack_size, np.int64)
+    st_d = np.empty(stack_size)
+    R = np.empty((3, 3))
+    E = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    A = np.empty((3, 3))
+    L = np.empty((3, 3))
+    H = np.empty((T, 3))
+    res = np.empty(T)
+    W = np.empty(T)
+    for j in range(ci * CHUNK, min(J, (ci + 1) * CHUNK)):
+        requeried = 0
+        for a_ in range(3):
+            for c_ in range(3):
+                R[a_, c_] = rotation[j, a_, c_]
+        ex = ey = ez = 0.0
+        dlx = dly = dlz = 0.0
+        for _ in range(max(1, iterations)):
+            for a_ in range(3):
+                for c_ in range(3):
+                    A[a_, c_] = P0[a_, c_]
+            g0 = g1 = g2 = 0.0
+            for t in range(T):
+                vx = R[0, 0] * U[t, 0] + R[0, 1] * U[t, 1] + R[0, 2] * U[t, 2]
+                vy = R[1, 0] * U[t, 0] + R[1, 1] * U[t, 1] + R[1, 2] * U[t, 2]
+                vz = R[2, 0] * U[t, 0] + R[2, 1] * U[t, 1] + R[2, 2] * U[t, 2]
+                x0 = anchor[j, 0] + vx
+                x1 = anchor[j, 1] + vy
+                x2 = anchor[j, 2] + vz
+                q0 = x0 - lin_point[j, t, 0]
+                q1 = x1 - lin_point[j, t, 1]
+                q2 = x2 - lin_point[j, t, 2]
+                if q0 * q0 + q1 * q1 + q2 * q2 > tol2:  # moved: re-query this contact's plane
+                    d, nx, ny, nz, k = signed_distance_point(
+                        x0, x1, x2, -1, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
+                        vert_normal, feature_tol, normal_eps, radius)
+                    plane_n[j, t, 0] = nx
+                    plane_n[j, t, 1] = ny
+                    plane_n[j, t, 2] = nz
+                    plane_o[j, t] = nx * x0 + ny * x1 + nz * x2 - d
+                    lin_point[j, t, 0] = x0
+                    lin_point[j, t, 1] = x1
+                    lin_point[j, t, 2] = x2
+                    requeried += 1
+                nx = plane_n[j, t, 0]
+                ny = plane_n[j, t, 1]
+                nz = plane_n[j, t, 2]
+                r = nx * x0 + ny * x1 + nz * x2 - plane_o[j, t]
+                H[t, 0] = vy * nz - vz * ny  # d r / d delta = (R u x n)^T
+                H[t, 1] = vz * nx - vx * nz
+                H[t, 2] = vx * ny - vy * nx
+                # IRLS weight 1 / (R / inlier responsibility), as filter.robust_noise
+                log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise) + r * r / R_noise)
+                rr = math.exp(log_in - _logaddexp(log_in, log_out))
+                W[t] = 1.0 / (R_noise / max(rr, 1e-12))
+                res[t] = r
+                for a_ in range(3):
+                    for c_ in range(3):
+                        A[a_, c_] += W[t] * H[t, a_] * H[t, c_]
+                g0 += W[t] * H[t, 0] * r
+                g1 += W[t] * H[t, 1] * r
+                g2 += W[t] * H[t, 2] * r
+            # prior error e = Log(R R0^T)
+            for a_ in range(3):
+                for c_ in range(3):
+                    tmp[a_, c_] = (R[a_, 0] * prior_rotation[j, c_, 0] + R[a_, 1] * prior_rotation[j, c_, 1]
+                                   + R[a_, 2] * prior_rotation[j, c_, 2])
+            ex, ey, ez = log_so3(tmp)
+            g0 += P0[0, 0] * ex + P0[0, 1] * ey + P0[0, 2] * ez
+            g1 += P0[1, 0] * ex + P0[1, 1] * ey + P0[1, 2] * ez
+            g2 += P0[2, 0] * ex + P0[2, 1] * ey + P0[2, 2] * ez
+            _cholesky3(A, L)
+            s0, s1, s2 = _chol_solve3(L, g0, g1, g2)
+            dlx, dly, dlz = -s0, -s1, -s2
+            exp_so3_into(dlx, dly, dlz, E)
+            _matmul3(E, R, tmp)
+            for a_ in range(3):
+                for c_ in range(3):
+                    R[a_, c_] = tmp[a_, c_]
+        for a_ in range(3):
+            for c_ in range(3):
+                rotation[j, a_, c_] = R[a_, c_]
+        # covariance = A^-1 (columns by Cholesky solves), symmetrized
+        for c_ in range(3):
+            e0 = 1.0 if c_ == 0 else 0.0
+            e1 = 1.0 if c_ == 1 else 0.0
+            e2 = 1.0 if c_ == 2 else 0.0
+            s0, s1, s2 = _chol_solve3(L, e0, e1, e2)
+            tmp[0, c_] = s0
+            tmp[1, c_] = s1
+            tmp[2, c_] = s2
+        for a_ in range(3):
+            for c_ in range(3):
+                out_cov[j, a_, c_] = 0.5 * (tmp[a_, c_] + tmp[c_, a_])
+        # joint information of (p0, delta); residuals and prior error predicted linearly at the solution
+        for a_ in range(6):
+            for c_ in range(6):
+                out_info[j, a_, c_] = 0.0
+        for a_ in range(3):
+            for c_ in range(3):
+                out_info[j, a_, c_] = P0_anchor[a_, c_]
+                out_info[j, 3 + a_, 3 + c_] = A[a_, c_]
+        log_lik = 0.0
+        for t in range(T):
+            out_noise[j, t] = 1.0 / W[t]
+            n0 = plane_n[j, t, 0]
+            n1 = plane_n[j, t, 1]
+            n2 = plane_n[j, t, 2]
+            nv = (n0, n1, n2)
+            for a_ in range(3):
+                for c_ in range(3):
+                    out_info[j, a_, c_] += W[t] * nv[a_] * nv[c_]
+                    out_info[j, a_, 3 + c_] += W[t] * nv[a_] * H[t, c_]
+            r = res[t] + H[t, 0] * dlx + H[t, 1] * dly + H[t, 2] * dlz
+            log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise) + r * r / R_noise)
+            log_lik += _logaddexp(log_in, log_out)
+            if has_approach[t]:  # facing term under the final rotation: n . (R a)
+                ax = R[0, 0] * approaches[t, 0] + R[0, 1] * approaches[t, 1] + R[0, 2] * approaches[t, 2]
+                ay = R[1, 0] * approaches[t, 0] + R[1, 1] * approaches[t, 1] + R[1, 2] * approaches[t, 2]
+                az = R[2, 0] * approaches[t, 0] + R[2, 1] * approaches[t, 1] + R[2, 2] * approaches[t, 2]
+                log_lik += log_facing(n0 * ax + n1 * ay + n2 * az, facing_floor, facing_width)
+        for a_ in range(3):
+            for c_ in range(3):
+                out_info[j, 3 + c_, a_] = out_info[j, a_, 3 + c_]
+        ex += dlx
+        ey += dly
+        ez += dlz
+        quad = (ex * (P0[0, 0] * ex + P0[0, 1] * ey + P0[0, 2] * ez)
+                + ey * (P0[1, 0] * ex + P0[1, 1] * ey + P0[1, 2] * ez)
+                + ez * (P0[2, 0] * ex + P0[2, 1] * ey + P0[2, 2] * ez))
+        logdet_A = 2.0 * (math.log(L[0, 0]) + math.log(L[1, 1]) + math.log(L[2, 2]))
+        out_log_ev[j] = log_lik - 0.5 * quad - 0.5 * (logdet_A - logdet_P0)
+        out_requeried[j] = requeried
+
+
+@njit(**_JIT, parallel=True)
+def refine(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
+           P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box,
+           child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+           out_cov, out_noise, out_info, out_log_ev, out_requeried):
+    """Batch Gauss-Newton over every particle's contacts; ``rotation`` and the planes are updated in place."""
+    for ci in prange((anchor.shape[0] + CHUNK - 1) // CHUNK):
+        _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
+                      lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
+                      facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
+                      vert_normal, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
+                      out_requeried)
+
+
+@njit(**_JIT)
+def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
+                  P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width,
+                  box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
+                  radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
+    """Single-threaded twin of :func:`refine`."""
+    for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
+        _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
+                      lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
+                      facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
+                      vert_normal, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
+                      out_requeried)

@@ -1,0 +1,157 @@
+"""Numpy reference of the filter's two compiled hot paths (the implementation before they were fused into
+numba kernels, core/_filter_kernels.py). Tests compare the kernels against it row by row: same equations,
+written with whole-array operations, so an indexing or algebra slip in the kernels shows up as a mismatch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from touchreg.core.filter import LOG_2PI, ContactUpdate, MeasurementModel, ParticleSet, _cross, robust_noise
+from touchreg.core.rotations import exp_so3, log_so3
+
+
+def contact_update_reference(
+    anchor: np.ndarray,
+    rotation: np.ndarray,
+    cov: np.ndarray,
+    displacement: np.ndarray,
+    model,
+    measurement: MeasurementModel,
+    passes: int = 3,
+    approach: np.ndarray | None = None,
+) -> ContactUpdate:
+    """One contact's iterated-EKF rotation update and marginal weight, for N rows at once.
+
+    ``displacement`` (N,3) is ``c_t - c_0`` in robot coordinates (one per row, so the M*C hypothetical
+    updates of motion selection go through here in one batch). ``model`` is a
+    :class:`touchreg.core.geometry.MeshModel` (signed distance to the probe-offset surface).
+    ``approach`` ((3,) or (N,3), robot frame, unit; optional) is the direction the probe moved into the
+    contact; the weight then includes the facing term of :meth:`MeasurementModel.log_facing`.
+    """
+    R_noise = measurement.variance
+    log_eps_in = float(np.log1p(-measurement.outlier_prob))
+    log_out = measurement.log_outlier_density
+    n_rows = len(anchor)
+    delta = np.zeros((n_rows, 3))
+    R_i = rotation
+    d0 = None
+    for i in range(max(1, passes)):
+        v = np.einsum("nab,nb->na", R_i, displacement)
+        m = anchor + v
+        q = model.query(m)
+        d, normal = q.distance, q.normal
+        if d0 is None:
+            d0 = d
+        H = _cross(v, normal)  # n^T(-[v]x) = (v x n)^T
+        PHt = np.einsum("nab,nb->na", cov, H)
+        HPHt = np.einsum("na,na->n", H, PHt)
+        S = HPHt + R_noise
+        y = -d + np.einsum("na,na->n", H, delta)  # IEKF innovation at the current linearization point
+        log_in = log_eps_in - 0.5 * (LOG_2PI + np.log(S) + y * y / S)
+        log_lik = np.logaddexp(log_in, log_out)
+        r = np.exp(log_in - log_lik)
+        noise = R_noise / np.maximum(r, 1e-12)
+        K = PHt / (HPHt + noise)[:, None]
+        delta_new = K * y[:, None]
+        if i < passes - 1:
+            R_i = exp_so3(delta_new) @ rotation
+        delta = delta_new
+    # Joseph form keeps Sigma symmetric positive definite.
+    A = np.eye(3)[None] - K[:, :, None] * H[:, None, :]
+    cov_new = A @ cov @ np.swapaxes(A, 1, 2) + noise[:, None, None] * (K[:, :, None] * K[:, None, :])
+    cov_new = 0.5 * (cov_new + np.swapaxes(cov_new, 1, 2))
+    rotation_new = exp_so3(delta) @ rotation
+    gradient = np.concatenate([normal, H], axis=1)
+    offset = np.einsum("na,na->n", normal, m) - d
+    if approach is not None:
+        a_obj = np.einsum("nab,nb->na", rotation_new, np.broadcast_to(approach, (n_rows, 3)))
+        log_lik = log_lik + measurement.log_facing(np.einsum("na,na->n", normal, a_obj))
+    return ContactUpdate(rotation_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
+
+
+
+def refine_rotations_reference(
+    ps: ParticleSet,
+    displacements: np.ndarray,
+    prior_info_rotation: np.ndarray,
+    prior_info_anchor: np.ndarray,
+    measurement: MeasurementModel,
+    model,
+    iterations: int = 2,
+    reassociate: float = np.inf,
+    approaches: np.ndarray | None = None,
+) -> int:
+    """Batch Gauss-Newton re-linearization of every particle's rotation over all its contacts.
+
+    A sequential EKF freezes each contact's information at the linearization point of its time; with
+    10-20 deg of initial uncertainty and long lever arms those early points are wrong, and the filter
+    ends up confident about a biased rotation. Here each particle's rotation Gaussian is recomputed as
+    the Laplace approximation of ``p(delta | p0, contacts)``: minimize
+    ``e^T S0^-1 e + sum_t (n_t . (p0 + R u_t) - o_t)^2 / R_t`` with ``e = Log(R R0^T)`` (prior) over
+    the stored contact planes (robust weights ``R_t`` by IRLS), then
+    ``Sigma = (S0^-1 + sum_t H_t^T H_t / R_t)^-1``. Contacts whose predicted point moved more than
+    ``reassociate`` from where their plane was taken are re-queried (another facet may now be
+    nearest). Also sets the joint information of (p0, delta) and the Laplace log-evidence
+    ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
+    (particle, contact) pairs.
+    """
+    U = np.asarray(displacements, float)
+    requeried = 0
+    R_t = np.swapaxes(ps.rotation, 1, 2)
+    for _ in range(max(1, iterations)):
+        v = U[None] @ R_t  # (J,T,3): R u_t
+        x = ps.anchor[:, None, :] + v
+        requeried += _reassociate(ps, x, model, reassociate)
+        n = ps.plane_n
+        r = (n * x).sum(axis=2) - ps.plane_o
+        H = _cross(v, n)  # d r / d delta = (R u x n)^T
+        W = 1.0 / robust_noise(r, measurement)
+        WH_T = np.swapaxes(H * W[:, :, None], 1, 2)
+        A = prior_info_rotation[None] + WH_T @ H  # H^T W H as batched matmul
+        e = log_so3(ps.rotation @ np.swapaxes(ps.prior_rotation, 1, 2))
+        g = e @ prior_info_rotation.T + (WH_T @ r[:, :, None])[:, :, 0]
+        delta = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
+        ps.rotation = exp_so3(delta) @ ps.rotation
+        R_t = np.swapaxes(ps.rotation, 1, 2)
+    # Covariance and information from the last linearization (Gauss-Newton); residuals and prior
+    # error at the solution predicted linearly from it.
+    cov = np.linalg.inv(A)
+    ps.cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    ps.noise = 1.0 / W
+    Wn_T = np.swapaxes(n * W[:, :, None], 1, 2)
+    ps.info[:, :3, :3] = prior_info_anchor[None] + Wn_T @ n
+    ps.info[:, :3, 3:] = Wn_T @ H
+    ps.info[:, 3:, :3] = np.swapaxes(ps.info[:, :3, 3:], 1, 2)
+    ps.info[:, 3:, 3:] = A
+    r = r + (H @ delta[:, :, None])[:, :, 0]
+    e = e + delta
+    var = measurement.variance
+    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(var) + r * r / var)
+    log_lik = np.logaddexp(log_in, measurement.log_outlier_density).sum(axis=1)
+    if approaches is not None:  # facing term of every contact whose approach direction is known
+        a_obj = np.asarray(approaches, float)[None] @ np.swapaxes(ps.rotation, 1, 2)  # (J,T,3)
+        log_lik = log_lik + measurement.log_facing((n * a_obj).sum(axis=2)).sum(axis=1)
+    _, logdet_A = np.linalg.slogdet(A)
+    _, logdet_0 = np.linalg.slogdet(prior_info_rotation)
+    ps.log_evidence = (
+        log_lik - 0.5 * np.einsum("ja,ab,jb->j", e, prior_info_rotation, e) - 0.5 * (logdet_A - logdet_0)
+    )
+    return requeried
+
+
+
+def _reassociate(ps: ParticleSet, x: np.ndarray, model, tol: float) -> int:
+    """Re-query the planes of (particle, contact) pairs whose predicted point ``x`` (J,T,3) moved more
+    than ``tol`` from where their plane was taken."""
+    if not np.isfinite(tol):
+        return 0
+    dx = x - ps.lin_point
+    moved = (dx * dx).sum(axis=2) > tol * tol
+    if not moved.any():
+        return 0
+    jj, tt = np.nonzero(moved)
+    q = model.query(x[jj, tt])
+    ps.plane_n[jj, tt] = q.normal
+    ps.plane_o[jj, tt] = np.einsum("na,na->n", q.normal, x[jj, tt]) - q.distance
+    ps.lin_point[jj, tt] = x[jj, tt]
+    return len(jj)

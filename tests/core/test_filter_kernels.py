@@ -1,0 +1,127 @@
+"""The compiled filter kernels (core/_filter_kernels.py) against their numpy reference (reference_filter.py)
+and against scipy's SO(3) maps, on real filter states of the paper's objects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from reference_filter import contact_update_reference, refine_rotations_reference
+from scipy.spatial.transform import Rotation
+from touchreg.app.simulate import get_model, get_scenario
+from touchreg.core import _filter_kernels as FK
+from touchreg.core import _kernels as K
+from touchreg.core.filter import FilterConfig, ParticleSchedule, contact_update, refine_rotations
+from touchreg.core.prior import initialize
+from touchreg.core.simulation import RandomSelector, draw_world
+
+
+def filter_after(obj: str, mode: str, contacts: int, seed: int = 3, J: int = 600):
+    model = get_model(obj)
+    sc = get_scenario(obj, model, mode)
+    rng = np.random.default_rng(seed)
+    world, prior, c0 = draw_world(model, sc, rng)
+    filt = initialize(model, prior, c0, FilterConfig(schedule=ParticleSchedule(J, J)), rng,
+                      first_approach=world.first_approach)
+    touches = []
+    while len(touches) < contacts + 1:
+        t = RandomSelector().select(filt, sc, rng)
+        c = world.touch(t)
+        if c is not None:
+            touches.append((c, world.approach(t)))
+            if len(touches) <= contacts:
+                filt.update(c, world.approach(t))
+    return filt, touches[-1], rng
+
+
+def _close(a, b, rel=1e-8, abs_=1e-9):
+    a, b = np.asarray(a), np.asarray(b)
+    return np.all(np.abs(a - b) <= abs_ + rel * np.maximum(np.abs(a), np.abs(b)))
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
+def test_contact_update_matches_numpy_reference(obj, mode):
+    filt, (c, approach), _ = filter_after(obj, mode, 4)
+    ps, meas = filt.particles, filt.config.measurement
+    disp = np.broadcast_to(c - filt.c0, ps.anchor.shape)
+    for passes in (1, 3):
+        ref = contact_update_reference(ps.anchor, ps.rotation, ps.cov, disp, filt.model, meas, passes, approach)
+        new = contact_update(ps.anchor, ps.rotation, ps.cov, disp, filt.model, meas, passes, approach)
+        for f in ("rotation", "cov", "log_likelihood", "inlier_prob", "distance", "gradient", "noise",
+                  "plane_normal", "plane_offset", "lin_point"):
+            assert _close(getattr(new, f), getattr(ref, f)), (f, passes)
+
+
+def test_contact_update_row_indirection_equals_broadcast_rows():
+    """Selection's M*C*K rows by index arrays give exactly the rows of the broadcast (copied) form."""
+    filt, (c, approach), rng = filter_after("A", "auto", 3)
+    ps, meas = filt.particles, filt.config.measurement
+    Y = rng.choice(len(ps), 50, replace=False)
+    u = (c - filt.c0)[None] + rng.normal(0, 3, (7, 3))
+    si, ui = np.tile(Y, len(u)), np.repeat(np.arange(len(u)), len(Y))
+    a = np.repeat(rng.normal(size=(len(u), 3)), len(Y), axis=0)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    by_index = contact_update(ps.anchor, ps.rotation, ps.cov, u, filt.model, meas, 3, a, si, ui)
+    copied = contact_update(ps.anchor[si], ps.rotation[si], ps.cov[si], u[ui], filt.model, meas, 3, a)
+    for f in ("rotation", "cov", "log_likelihood", "gradient", "lin_point"):
+        assert np.array_equal(getattr(by_index, f), getattr(copied, f)), f
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("B", "human"), ("C", "human")])
+def test_refine_rotations_matches_numpy_reference(obj, mode):
+    filt, _, rng = filter_after(obj, mode, 6)
+    a = filt.approach_array
+    a[2] = np.nan  # a contact whose approach is unknown gets no facing term
+    ps = filt.particles
+    jitter = rng.normal(0, 0.5, ps.anchor.shape)  # moved anchors: many planes get re-queried
+    p_ref, p_new = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
+    p_ref.anchor += jitter
+    p_new.anchor += jitter
+    args = (filt.displacements, filt.prior_info_rotation, filt.prior_info_anchor, filt.config.measurement,
+            filt.model, 3, filt.reassociate_distance, a)
+    n_ref = refine_rotations_reference(p_ref, *args)
+    n_new = refine_rotations(p_new, *args)
+    assert n_ref == n_new > 0
+    for f in ("rotation", "cov", "log_evidence", "plane_n", "plane_o", "lin_point"):
+        assert _close(getattr(p_new, f), getattr(p_ref, f), rel=1e-7, abs_=1e-7), f
+    # noise and information carry 1/r for outlier-like residuals (up to 1e12 R): compare relatively
+    assert _close(p_new.noise, p_ref.noise, rel=1e-6, abs_=0)
+    assert _close(p_new.info, p_ref.info, rel=1e-6, abs_=1e-6)
+
+
+def test_so3_maps_match_scipy_at_small_medium_and_near_pi_angles():
+    rng = np.random.default_rng(1)
+    axes = rng.normal(size=(60, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-12, 1e-9, 1e-7, 1e-4, 1e-3], rng.uniform(0, np.pi, 44),
+                             np.pi - np.array([1e-3, 1e-6, 1e-9, 0.0]), rng.uniform(3.1, np.pi, 6)])
+    out = np.empty((3, 3))
+    for axis, th in zip(axes, angles, strict=True):
+        d = axis * th
+        FK.exp_so3_into(d[0], d[1], d[2], out)
+        R = Rotation.from_rotvec(d).as_matrix()
+        assert np.allclose(out, R, atol=1e-14)
+        back = np.array(FK.log_so3(R))
+        ref = Rotation.from_matrix(R).as_rotvec()
+        if th < np.pi - 1e-6:
+            assert np.allclose(back, ref, atol=1e-9), th
+        else:  # at pi, +axis and -axis are the same rotation
+            assert np.allclose(Rotation.from_rotvec(back).as_matrix(), R, atol=1e-9)
+
+
+def test_warm_started_query_is_exact_for_any_hint():
+    """A hint only bounds the search: with a random (even far-away) hint primitive the result equals the
+    unbounded search."""
+    model = get_model("demo")
+    geo = model._geometry_args()
+    box, child, count, tri, stack_size = geo[:5]
+    rng = np.random.default_rng(2)
+    pts = model.sample_surface(300, rng)[0] + rng.normal(0, 1.0, (300, 3))
+    st_node, st_d = np.empty(stack_size, np.int64), np.empty(stack_size)
+    hints = rng.integers(0, len(tri), len(pts))
+    q = model.query(pts)
+    for p, h, d, n in zip(pts, hints, q.distance, q.normal, strict=True):
+        d0, *n0, k0 = K.signed_distance_point(p[0], p[1], p[2], -1, box, child, count, tri, st_node, st_d,
+                                              *geo[5:])
+        d1, *n1, k1 = K.signed_distance_point(p[0], p[1], p[2], h, box, child, count, tri, st_node, st_d,
+                                              *geo[5:])
+        assert d0 == d and np.allclose(n0, n) and abs(d1 - d0) < 1e-12 and np.allclose(n1, n0)
