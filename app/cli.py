@@ -14,7 +14,7 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import demo, figures, meshes, replay, sensor_cli, simulate, table, webapp
+    from . import bench, demo, figures, meshes, replay, sensor_cli, simulate, table, webapp
 
     webapp.add_parser(sub)
     replay.add_parser(sub)
@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     figures.add_parser(sub)
     meshes.add_parser(sub)
     sensor_cli.add_parser(sub)
+    bench.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         # The main job with no arguments: the web app on the demo part with simulated hardware.
