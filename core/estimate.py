@@ -43,10 +43,13 @@ class Uncertainty:
     translation_95: float  # 95% bound on the reference-point position error (mesh units)
     rotation_95_deg: float  # 95% bound on the rotation error (deg)
     p_within: float  # posterior probability that both errors are within the tolerances
-    converged: bool  # p_within >= confidence
+    converged: bool  # p_within >= confidence and consistent
     tol_translation: float
     tol_rotation_deg: float
     angle_std_deg: float  # mean per-particle rotation std (deg), for display
+    n_outliers: int = 0  # contacts the posterior explains with the outlier term
+    outlier_p_value: float = 1.0  # P(Binomial(T, eps) >= n_outliers)
+    consistent: bool = True  # outlier_p_value >= the test level: the posterior is not a lost mode
 
 
 def reference_in_robot(rotation: np.ndarray, translation: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -109,10 +112,20 @@ def uncertainty(
     confidence: float = 0.95,
     n_samples: int = 4000,
     seed: int = 12345,
+    consistency_alpha: float | None = None,
 ) -> Uncertainty:
     """95% bounds and the stopping rule: converged when the posterior probability that the translation
     error is within ``tol_translation`` AND the rotation error within ``tol_rotation_deg`` is at least
-    ``confidence``. A fixed sampling seed (common random numbers) keeps the rule from flickering."""
+    ``confidence``, and the posterior is consistent with the measurement model. A fixed sampling seed
+    (common random numbers) keeps the rule from flickering.
+
+    Consistency: ``p_within`` is computed under the posterior, which is only as good as the particle
+    set. A set that lost the true mode can be confident about a wrong one by explaining the
+    contradicting contacts as outliers (seen: 8 of 24 contacts, 16 units / 6 deg off, p_within 0.97).
+    Under the model the number of outliers is ``~ Binomial(T, eps)``; the rule refuses to declare
+    while ``P(K >= n_outliers) < consistency_alpha`` (default ``FilterConfig.consistency_alpha`` = 0.05: one
+    outlier never blocks it from 3 contacts on, two block it up to 18 contacts, three up to 41;
+    :meth:`RBPF.consistency`)."""
     rng = np.random.default_rng(seed)
     R, b = posterior_samples(filt, n_samples, rng)
     refs = reference_in_robot(R, b, filt.model.reference_point)
@@ -121,14 +134,20 @@ def uncertainty(
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
     ps = filt.particles
     ang_std = float(np.degrees(np.sqrt(np.einsum("jaa->j", ps.cov) / 3.0)) @ ps.weights)
+    alpha = filt.config.consistency_alpha if consistency_alpha is None else consistency_alpha
+    n_out, p_value = filt.consistency()
+    consistent = p_value >= alpha
     return Uncertainty(
         float(np.quantile(et, 0.95)),
         float(np.quantile(er, 0.95)),
         p,
-        p >= confidence,
+        p >= confidence and consistent,
         tol_translation,
         tol_rotation_deg,
         ang_std,
+        n_out,
+        p_value,
+        consistent,
     )
 
 

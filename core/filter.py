@@ -115,6 +115,10 @@ class FilterConfig:
     refine_iterations: int = 3  # batch Gauss-Newton passes over the contact history per update
     reassociate: float = 1.0  # re-query a contact's plane when its point moved this many noise sigmas
     schedule: ParticleSchedule = field(default_factory=ParticleSchedule)
+    # Lost filter (RBPF docstring): level of the outlier-count test that triggers a restart and blocks
+    # the stopping rule, and at most this many restarts per registration (each re-runs every contact).
+    consistency_alpha: float = 0.05
+    max_restarts: int = 5
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -421,6 +425,7 @@ class UpdateReport:
     ess: float  # effective sample size before resampling
     resampled: bool
     n_particles: int
+    restarted: bool = False  # the filter was found lost and re-run from its prior (:meth:`RBPF.restart`)
 
 
 class RBPF:
@@ -428,6 +433,14 @@ class RBPF:
 
     Pure computation: no I/O. ``update`` absorbs one contact; ``particles`` and ``contacts`` are the
     state (``snapshot`` copies them). Initialization lives in :mod:`touchreg.core.prior`.
+
+    Lost filter. A particle set can lose the true mode (resampling onto a wrong one early) and then
+    explain every contradicting contact with the outlier term: the filter ends up confident and wrong.
+    Under the measurement model the number of contacts the outlier term explains is
+    ``~ Binomial(T, eps)``; :meth:`consistency` tests the posterior's count against it. When the test
+    fails on a new outlier, ``update`` re-runs the filter from its prior particles over all contacts and
+    merges the two particle sets by their marginal likelihoods (:meth:`restart`); the stopping rule
+    refuses to declare while the test fails (:func:`touchreg.core.estimate.uncertainty`).
     """
 
     def __init__(
@@ -454,6 +467,13 @@ class RBPF:
         )
         self.prior_info_anchor = np.zeros((3, 3)) if prior_info_anchor is None else prior_info_anchor
         self.anchor_region = anchor_region  # support of the anchor prior (points -> bool), or None
+        # The prior sample (shared by snapshots, never modified) and the running estimate of the
+        # marginal likelihood log p(z_1:t | z_0): what a restart starts from and is weighed by.
+        self.prior_particles = particles.take(np.arange(len(particles)))
+        self.log_likelihood = 0.0
+        self.recover = True  # restart when lost (off inside a restart's own run)
+        self.restarts = 0
+        self._outliers_at_restart = 1  # restart only when the outlier count exceeds this
 
     @property
     def c0(self) -> np.ndarray:
@@ -513,13 +533,24 @@ class RBPF:
                          cfg.measurement, self.model, cfg.refine_iterations, self.reassociate_distance,
                          self.approach_array)
 
+        self.log_likelihood += log_marg
+
         ess = ps.ess()
         target = cfg.schedule.count(self.n_contacts)
         resampled = False
         if ess < cfg.ess_threshold * len(ps) or target < len(ps):
             self._resample(target)
             resampled = True
-        report = UpdateReport(self.n_contacts, log_marg, inlier, ess, resampled, len(self.particles))
+        restarted = False
+        # Only a contact the predictive calls an outlier can make a consistent posterior inconsistent
+        # (and the count test costs a pass over every particle's contacts).
+        if self.recover and inlier < 0.5 and self.restarts < self.config.max_restarts:
+            n_out, p_value = self.consistency()
+            if n_out > self._outliers_at_restart and p_value < self.config.consistency_alpha:
+                self.restart()
+                restarted = True
+                self._outliers_at_restart = max(self.consistency()[0], 1)
+        report = UpdateReport(self.n_contacts, log_marg, inlier, ess, resampled, len(self.particles), restarted)
         self.history.append(report)
         return report
 
@@ -542,6 +573,62 @@ class RBPF:
                                            self.anchor_region, self.approach_array)
         self.particles = new
 
+    def outlier_probabilities(self) -> np.ndarray:
+        """(T,) posterior probability that each contact is an outlier, ``1 - sum_j w_j r_jt``, with ``r_jt``
+        the inlier responsibility of particle ``j``'s residual on contact ``t``'s stored plane
+        (``n . (p0 + R_bar u_t) - o``; the planes are re-queried once a point moves, so they are current)."""
+        ps = self.particles
+        # (J,3,T) points as one matrix product (a batched (T,3)x(3,3) matmul is twice as slow)
+        x = (ps.rotation.reshape(-1, 3) @ self.displacements.T).reshape(len(ps), 3, -1) + ps.anchor[:, :, None]
+        r = np.einsum("jta,jat->jt", ps.plane_n, x) - ps.plane_o
+        return 1.0 - ps.weights @ inlier_responsibility(r, self.config.measurement)
+
+    def consistency(self) -> tuple[int, float]:
+        """(number of contacts the posterior explains as outliers, P(K >= that number) for
+        ``K ~ Binomial(T, eps)``). A small p-value: the posterior needs more outliers than the model
+        allows, i.e. it is most likely a wrong mode (the true pose would explain those contacts)."""
+        k = int(np.sum(self.outlier_probabilities() > 0.5))
+        return k, outlier_count_pvalue(k, self.n_contacts, self.config.measurement.outlier_prob)
+
+    def restart(self) -> None:
+        """Re-run the filter from its prior particles over all contacts and merge the result with the
+        current particles, each set weighted by its own marginal-likelihood estimate.
+
+        Two independent particle approximations of the same posterior, ``(Z_a, pi_a)`` and
+        ``(Z_b, pi_b)``, combine into ``(Z_a pi_a + Z_b pi_b) / (Z_a + Z_b)`` (particle weights
+        ``w_j Z_a`` and ``w_i Z_b``; the marginal likelihood estimate becomes ``(Z_a + Z_b) / 2``). If
+        the current set lost the true mode, its ``Z`` carries one outlier density per contradicting
+        contact (~ -7.6 nats each) and the new run, if it found the true mode, takes over; if both
+        agree, nothing changes but the particle count. The new run absorbs the contacts the current
+        posterior calls outliers first (after the anchoring first contact), while its prior sample
+        still covers the poses that explain them; the order does not change what it estimates.
+        """
+        T = self.n_contacts
+        later = np.arange(1, T)
+        out = self.outlier_probabilities()[1:] > 0.5
+        order = np.concatenate([later[out], later[~out]])
+        fresh = RBPF(self.model, self.prior_particles.take(np.arange(len(self.prior_particles))), self.c0,
+                     self.config, np.random.default_rng(self.rng.integers(2**63)), self.prior_info_rotation,
+                     self.prior_info_anchor, self.anchor_region)
+        fresh.recover = False
+        fresh.approaches[0] = self.approaches[0]
+        for t in order:
+            a = self.approaches[t]
+            fresh.update(self.contacts[t], None if np.isnan(a).any() else a)
+        new = fresh.particles
+        inv = np.argsort(np.concatenate([[0], order]))  # fresh's column inv[t] holds contact t
+        for name in ("plane_n", "plane_o", "lin_point", "noise"):
+            setattr(new, name, getattr(new, name)[:, inv])
+        old = self.particles
+        log_w_old = _log_normalized(old.log_weight) + self.log_likelihood
+        log_w_new = _log_normalized(new.log_weight) + fresh.log_likelihood
+        merged = ParticleSet(*(np.concatenate([getattr(old, f.name), getattr(new, f.name)]) for f in fields(old)))
+        merged.log_weight = np.concatenate([log_w_old, log_w_new])
+        merged.log_weight -= merged.log_weight.max()
+        self.log_likelihood = float(np.logaddexp(self.log_likelihood, fresh.log_likelihood) - np.log(2.0))
+        self.particles = merged
+        self.restarts += 1
+
     def snapshot(self) -> RBPF:
         """A deep copy (for undo and for look-ahead)."""
         other = RBPF.__new__(RBPF)
@@ -552,3 +639,25 @@ class RBPF:
         other.approaches = [a.copy() for a in self.approaches]
         other.history = list(self.history)
         return other
+
+
+def _log_normalized(log_weight: np.ndarray) -> np.ndarray:
+    lw = log_weight - log_weight.max()
+    return lw - np.log(np.exp(lw).sum())
+
+
+def inlier_responsibility(residual: np.ndarray, measurement: MeasurementModel) -> np.ndarray:
+    """Posterior probability that a contact with this residual came from the inlier term of
+    ``L = (1 - eps) N(d; 0, R) + eps / V`` (0.5 at about 4 sigma with the default model)."""
+    R = measurement.variance
+    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(R) + residual * residual / R)
+    # in / (in + out) as a logistic: one exp instead of logaddexp's two (clipped: no overflow warning)
+    return 1.0 / (1.0 + np.exp(np.minimum(measurement.log_outlier_density - log_in, 700.0)))
+
+
+def outlier_count_pvalue(n_outliers: int, n_contacts: int, outlier_prob: float) -> float:
+    """``P(K >= n_outliers)`` for ``K ~ Binomial(n_contacts, outlier_prob)``: the chance that the model's
+    outlier term accounts for at least that many of the contacts."""
+    from scipy.special import bdtrc  # P(K > k); scipy.special rather than scipy.stats: much cheaper import
+
+    return 1.0 if n_outliers <= 0 else float(bdtrc(n_outliers - 1, n_contacts, outlier_prob))

@@ -100,12 +100,14 @@ def test_stopping_rule_probability_matches_chi_distribution(model):
     filt.particles.anchor[:] = model.reference_point
     filt.particles.rotation[:] = np.eye(3)
     est = estimate_pose(filt)
-    unc = uncertainty(filt, est, 1.0, 1.0, n_samples=40000)
+    # The anchors now sit inside the part, off the first contact's plane: the consistency test (one
+    # outlier in one contact) is not what this tests, so it is switched off.
+    unc = uncertainty(filt, est, 1.0, 1.0, n_samples=40000, consistency_alpha=0.0)
     assert abs(unc.p_within - chi.cdf(2.0, 3)) < 0.01
     assert abs(unc.rotation_95_deg - 0.5 * chi.ppf(0.95, 3)) < 0.02
     assert not unc.converged
     # Loosening the tolerance to 1.5 deg: chi(3) CDF at 3 = 0.97 >= 0.95, converged.
-    assert uncertainty(filt, est, 1.0, 1.5, n_samples=40000).converged
+    assert uncertainty(filt, est, 1.0, 1.5, n_samples=40000, consistency_alpha=0.0).converged
 
 
 def test_pose_estimate_transforms_are_consistent(model):
