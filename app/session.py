@@ -710,7 +710,9 @@ class Session:
         self._log("status", n_contacts=len(self.contacts), last_id=self.contacts[-1].id,
                   T_robot_object=d.estimate.T_robot_object.tolist(),
                   translation_95=u.translation_95, rotation_95_deg=u.rotation_95_deg, p_within=u.p_within,
-                  converged=u.converged, n_particles=len(self.filt.particles), ms=round(1000 * d.seconds, 2))
+                  converged=u.converged, n_outliers=u.n_outliers, consistent=u.consistent,
+                  restarts=int(getattr(self.filt, "restarts", 0)), n_particles=len(self.filt.particles),
+                  ms=round(1000 * d.seconds, 2))
         if d.suggestion is not None:
             self._log("suggestion", **d.suggestion.to_json())
 
@@ -764,7 +766,9 @@ class Session:
                 "uncertainty": {"translation_95": u.translation_95, "rotation_95_deg": u.rotation_95_deg,
                                 "p_within_tolerance": u.p_within, "converged": u.converged,
                                 "tol_translation": u.tol_translation, "tol_rotation_deg": u.tol_rotation_deg,
-                                "angle_std_deg": u.angle_std_deg, "confidence": s.confidence},
+                                "angle_std_deg": u.angle_std_deg, "confidence": s.confidence,
+                                "n_outliers": u.n_outliers, "outlier_p_value": u.outlier_p_value,
+                                "consistent": u.consistent},
                 "contacts": contacts,
                 "rejected_contacts": [c.to_json() for c in self.rejected],
                 "indicated_point": None if self.indicated_point is None else _floats(self.indicated_point),

@@ -602,6 +602,10 @@ class WebApp:
                 f"**P(error ≤ {u.tol_translation:g}, ≤ {u.tol_rotation_deg:g}°)** {u.p_within:.3f} — "
                 + ("**converged ✓**" if u.converged else "not converged"),
             ]
+            if not u.consistent:
+                lines.append(f"⚠ **{u.n_outliers} contacts are explained only as outliers** (p = "
+                             f"{u.outlier_p_value:.2g}): the filter may have locked onto a wrong pose and will "
+                             "not declare convergence. Reject contacts that were not on the part, or keep touching.")
             if v.rejected:
                 lines.append("Rejected: " + ", ".join(f"#{c.id}" for c in v.rejected))
             if v.converged:

@@ -173,6 +173,23 @@ def test_reject_an_outlier_reruns_without_it(tmp_path):
     np.testing.assert_array_equal(again.view.estimate.T_robot_object, T)
 
 
+def test_contacts_off_the_part_block_convergence_and_are_reported(tmp_path):
+    """Three false triggers far off the surface: the posterior can only explain them as outliers, more
+    than Binomial(T, 0.02) allows, so the session must not declare, and says why in its log and export."""
+    sess = _session(tmp_path)
+    world, ind, c0 = _world(sess)
+    _run(sess, world, ind, c0, 8)
+    for k in range(3):
+        q = sess.model.query(world.truth.to_object(sess.contacts[-1 - k].position)[None])
+        sess.add_contact(world.truth.to_robot(q.closest[0] + 6.0 * q.normal[0]))
+    u = sess.view.derived.uncertainty
+    assert u.n_outliers >= 3 and not u.consistent and not u.converged and sess.view.phase != "converged"
+    status = [e for e in read_log(tmp_path / "s.jsonl") if e["event"] == "status"][-1]
+    assert status["consistent"] is False and status["n_outliers"] >= 3
+    data = json.loads(sess.export(tmp_path / "reg.json").read_text())
+    assert data["uncertainty"]["consistent"] is False and data["uncertainty"]["n_outliers"] >= 3
+
+
 def test_bad_input_is_refused_and_nothing_is_lost(tmp_path):
     sess = _session(tmp_path)
     world, ind, c0 = _world(sess)
