@@ -4,8 +4,8 @@ one contact and the per-particle batch Gauss-Newton over all contacts, each fuse
 Why compiled: both are 3x3 algebra repeated over 10^3-10^5 rows. As numpy they were ~40 small array
 operations per pass, each allocating an (N, 3) or (N, 3, 3) temporary, so half the time went to numpy's
 per-call overhead and memory traffic rather than to arithmetic or to the geometry kernel. Here each row
-stays in registers, and the iterated passes warm-start their closest-point query from the previous
-pass's nearest primitive (exact, see :func:`touchreg.core._kernels.signed_distance_point`).
+stays in registers, and a pass whose point moved less than the previous pass's certified radius reuses
+its nearest primitive without a traversal (exact, see :func:`touchreg.core._kernels.signed_distance_point`).
 
 The equations are those of the numpy reference (``tests/core/reference_filter.py``, which the tests
 compare against to round-off) and of the docstrings of :func:`touchreg.core.filter.contact_update` and
@@ -176,7 +176,9 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
                 Ri[a_, c_] = rotation[j, a_, c_]
                 P[a_, c_] = cov[j, a_, c_]
         dlx = dly = dlz = 0.0
-        hint = -1
+        k = -1  # certified nearest primitive of the previous pass (signed_distance_point)
+        qx = qy = qz = 0.0
+        rad = 0.0
         d = nx = ny = nz = 0.0
         hx = hy = hz = kx = ky = kz = y = noise = log_lik = r = 0.0
         mx = my = mz = 0.0
@@ -187,9 +189,9 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
             mx = anchor[j, 0] + vx
             my = anchor[j, 1] + vy
             mz = anchor[j, 2] + vz
-            d, nx, ny, nz, hint = signed_distance_point(
-                mx, my, mz, hint, box, child, count, tri, st_node, st_d, prim_topo, edge_normal, vert_normal,
-                feature_tol, normal_eps, radius)
+            d, nx, ny, nz, k, qx, qy, qz, rad = signed_distance_point(
+                mx, my, mz, k, qx, qy, qz, rad, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
+                vert_normal, feature_tol, normal_eps, radius)
             if it == 0:
                 out_d0[row] = d
             # H = n^T (-[v]x) = (v x n)^T
@@ -326,9 +328,9 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
                 q1 = x1 - lin_point[j, t, 1]
                 q2 = x2 - lin_point[j, t, 2]
                 if q0 * q0 + q1 * q1 + q2 * q2 > tol2:  # moved: re-query this contact's plane
-                    d, nx, ny, nz, k = signed_distance_point(
-                        x0, x1, x2, -1, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
-                        vert_normal, feature_tol, normal_eps, radius)
+                    d, nx, ny, nz, k, _, _, _, _ = signed_distance_point(
+                        x0, x1, x2, -1, 0.0, 0.0, 0.0, 0.0, box, child, count, tri, st_node, st_d, prim_topo,
+                        edge_normal, vert_normal, feature_tol, normal_eps, radius)
                     plane_n[j, t, 0] = nx
                     plane_n[j, t, 1] = ny
                     plane_n[j, t, 2] = nz

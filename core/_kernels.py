@@ -592,15 +592,23 @@ def _push_sorted(st_node, st_key, sp, node, key):
 
 
 @njit(**_JIT)
-def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
+def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2, want_second=False):
     """Exact nearest primitive to p: BVH traversal, nearer child first, pruned by box distance, with a
     sorted stack (best-first order; see :func:`_push_sorted`).
 
-    Returns ``(k, d2, v, w, region)`` with ``k`` the primitive (leaf order), or ``k = -1`` if no primitive
-    is closer than ``sqrt(bound2)`` (pass inf for an unbounded search). Ties prefer a proper triangle over a
-    degenerate one (whose pseudonormals are not meaningful).
+    Returns ``(k, d2, v, w, region, second2)`` with ``k`` the primitive (leaf order), or ``k = -1`` if no
+    primitive is closer than ``sqrt(bound2)`` (pass inf for an unbounded search). Ties prefer a proper
+    triangle over a degenerate one (whose pseudonormals are not meaningful).
+
+    ``want_second`` (with ``bound2 = inf``): also find ``second2``, the squared distance of the
+    second-nearest primitive; pruning then uses it instead of the best, so a little more of the tree is
+    visited. It certifies the answer for nearby points: by the triangle inequality ``k`` stays the
+    unique nearest primitive of every point within ``(sqrt(second2) - sqrt(d2)) / 2`` of p
+    (:func:`nearest_radius`). Without it ``second2`` is inf.
     """
     best = bound2
+    second = np.inf
+    prune = bound2  # subtrees and triangles at least this far cannot change the answer
     bk = -1
     bv = 0.0
     bw = 0.0
@@ -617,18 +625,28 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
                 # the plane distance is a lower bound of the triangle distance: a cheap rejection
                 h = (px - tri[k, 0]) * tri[k, 9] + (py - tri[k, 1]) * tri[k, 10]
                 h += (pz - tri[k, 2]) * tri[k, 11]
-                if h * h >= best and not bdeg:
+                if h * h >= prune and not bdeg:
                     continue
                 d2, v, w, reg = point_triangle(px, py, pz, tri, k)
+                replaced = False
                 if d2 < best or (bdeg and d2 <= best * (1.0 + 1e-12)):
                     deg = tri[k, 9] == 0.0 and tri[k, 10] == 0.0 and tri[k, 11] == 0.0
                     if d2 < best or not deg:
+                        if want_second and bk >= 0:
+                            second = min(second, best)
                         best = d2
                         bk = k
                         bv = v
                         bw = w
                         breg = reg
                         bdeg = deg
+                        replaced = True
+                if want_second:
+                    if not replaced:
+                        second = min(second, d2)
+                    prune = second
+                else:
+                    prune = best
         else:
             lft = node + 1
             rgt = child[node]
@@ -637,7 +655,7 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
             if dr < dl:
                 lft, rgt = rgt, lft
                 dl, dr = dr, dl
-            if dl < best:
+            if dl < prune:
                 if best_first:
                     if sp + 2 > st_node.shape[0]:
                         # frontier too large for the stack: restart from the root as plain depth-first
@@ -646,7 +664,7 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
                         sp = 0
                         node = 0
                         continue
-                    if dr < best:
+                    if dr < prune:
                         sp = _push_sorted(st_node, st_d, sp, rgt, dr)
                     if sp > 0 and st_d[sp - 1] < dl:  # a pending subtree is nearer: visit that first
                         sp = _push_sorted(st_node, st_d, sp, lft, dl)
@@ -655,7 +673,7 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
                     else:
                         node = lft
                 else:
-                    if dr < best:
+                    if dr < prune:
                         st_node[sp] = rgt
                         st_d[sp] = dr
                         sp += 1
@@ -663,7 +681,7 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
                 continue
         if best_first:
             # the stack is sorted: if its nearest subtree is too far, so are all the others
-            if sp == 0 or st_d[sp - 1] >= best:
+            if sp == 0 or st_d[sp - 1] >= prune:
                 break
             sp -= 1
             node = st_node[sp]
@@ -671,13 +689,13 @@ def _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2):
             found = False
             while sp > 0:
                 sp -= 1
-                if st_d[sp] < best:
+                if st_d[sp] < prune:
                     node = st_node[sp]
                     found = True
                     break
             if not found:
                 break
-    return bk, best, bv, bw, breg
+    return bk, best, bv, bw, breg, second
 
 
 @njit(**_JIT)
@@ -755,29 +773,34 @@ def _resolve(px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal,
 
 @njit(**_JIT)
 def signed_distance_point(
-    px, py, pz, hint, box, child, count, tri, st_node, st_d, prim_topo, edge_normal, vert_normal,
-    feature_tol, normal_eps, radius,
+    px, py, pz, k_prev, qx, qy, qz, radius, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
+    vert_normal, feature_tol, normal_eps, probe_radius,
 ):
-    """``d = sd(p) - r`` and its gradient normal for one point, warm-started from primitive ``hint``.
+    """``d = sd(p) - r`` and its gradient normal for one point, reusing a certified nearest primitive.
 
-    The exact distance to any primitive is an upper bound of the nearest distance, so starting the
-    traversal with the hint's distance (e.g. the previous pass's nearest primitive of a point that
-    moved a little) prunes almost every node and the result is still the exact nearest primitive.
-    ``hint < 0``: an unbounded search. Returns ``(d, nx, ny, nz, k)`` with ``k`` the nearest primitive.
+    A full search (``_nearest`` with ``want_second``) returns the nearest primitive ``k`` of a point
+    ``q`` together with a radius within which ``k`` stays the unique nearest primitive (half the gap to
+    the second-nearest, triangle inequality). If ``k_prev >= 0`` and ``p`` lies within ``radius`` of
+    ``q``, the answer is ``k_prev`` with one point-triangle test and no traversal - exact, not an
+    approximation; otherwise a new full search certifies ``p`` itself. This is what makes the iterated
+    EKF's later passes and the re-linearization's re-queries cheap: those points move by a fraction of
+    a triangle. Returns ``(d, nx, ny, nz, k, qx, qy, qz, radius)`` (the certificate to pass next time).
     """
-    bound = np.inf
-    hv = 0.0
-    hw = 0.0
-    hreg = 0
-    if hint >= 0:
-        bound, hv, hw, hreg = point_triangle(px, py, pz, tri, hint)
-        bound = bound * (1.0 + 1e-12) + 1e-300  # the hint itself stays a candidate
-    k, d2, v, w, reg = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound)
-    if k < 0:
-        k, v, w, reg = hint, hv, hw, hreg
+    dx = px - qx
+    dy = py - qy
+    dz = pz - qz
+    if k_prev >= 0 and dx * dx + dy * dy + dz * dz < radius * radius:
+        k = k_prev
+        d2, v, w, reg = point_triangle(px, py, pz, tri, k)
+    else:
+        k, d2, v, w, reg, second2 = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, True)
+        radius = 0.5 * (np.sqrt(second2) - np.sqrt(d2)) if second2 < np.inf else np.inf
+        qx = px
+        qy = py
+        qz = pz
     sd, nx, ny, nz, cx, cy, cz, feat = _resolve(
         px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps)
-    return sd - radius, nx, ny, nz, k
+    return sd - probe_radius, nx, ny, nz, k, qx, qy, qz, radius
 
 
 @njit(**_JIT)
@@ -794,7 +817,7 @@ def _closest_points_chunk(
         px = pts[i, 0]
         py = pts[i, 1]
         pz = pts[i, 2]
-        k, d2, v, w, reg = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf)
+        k, d2, v, w, reg, _ = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf)
         sd, nx, ny, nz, cx, cy, cz, feat = _resolve(
             px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps)
         out_dist[i] = sd - radius
@@ -857,7 +880,7 @@ def _unsigned_distance_chunk(ci, pts, order, box, child, count, tri, stack_size,
         px = pts[i, 0]
         py = pts[i, 1]
         pz = pts[i, 2]
-        k, d2, v, w, reg = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2)
+        k, d2, v, w, reg, _ = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, bound2)
         out_dist[i] = np.sqrt(d2) if k >= 0 else np.inf
 
 

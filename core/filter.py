@@ -223,8 +223,8 @@ def contact_update(
     ``displacement_index`` (N,), its displacement is ``displacement[displacement_index[i]]``.
 
     Compiled (``_filter_kernels.iekf_rows``; the numpy reference is ``tests/core/reference_filter.py``);
-    passes after the first warm-start their closest-point query from the previous pass's nearest
-    primitive.
+    a pass whose point moved less than its previous query's certified radius reuses that nearest
+    primitive without a tree traversal (exact).
     """
     anchor = np.ascontiguousarray(anchor, dtype=float)
     rotation = np.ascontiguousarray(rotation, dtype=float)

@@ -108,20 +108,29 @@ def test_so3_maps_match_scipy_at_small_medium_and_near_pi_angles():
             assert np.allclose(Rotation.from_rotvec(back).as_matrix(), R, atol=1e-9)
 
 
-def test_warm_started_query_is_exact_for_any_hint():
-    """A hint only bounds the search: with a random (even far-away) hint primitive the result equals the
-    unbounded search."""
+def test_certified_nearest_primitive_reuse_is_exact():
+    """A full search certifies its nearest primitive within half the gap to the second-nearest; every
+    point within that radius gets the answer of an unbounded query from one triangle test, and points
+    beyond it fall back to a search. Checked against MeshModel.query on both sides of the radius."""
     model = get_model("demo")
     geo = model._geometry_args()
     box, child, count, tri, stack_size = geo[:5]
+    rest = geo[5:]
     rng = np.random.default_rng(2)
-    pts = model.sample_surface(300, rng)[0] + rng.normal(0, 1.0, (300, 3))
+    centres = model.sample_surface(300, rng)[0] + rng.normal(0, 0.5, (300, 3))
     st_node, st_d = np.empty(stack_size, np.int64), np.empty(stack_size)
-    hints = rng.integers(0, len(tri), len(pts))
-    q = model.query(pts)
-    for p, h, d, n in zip(pts, hints, q.distance, q.normal, strict=True):
-        d0, *n0, k0 = K.signed_distance_point(p[0], p[1], p[2], -1, box, child, count, tri, st_node, st_d,
-                                              *geo[5:])
-        d1, *n1, k1 = K.signed_distance_point(p[0], p[1], p[2], h, box, child, count, tri, st_node, st_d,
-                                              *geo[5:])
-        assert d0 == d and np.allclose(n0, n) and abs(d1 - d0) < 1e-12 and np.allclose(n1, n0)
+    reused = 0
+    for q in centres:
+        d, *_, k, qx, qy, qz, rad = K.signed_distance_point(q[0], q[1], q[2], -1, 0.0, 0.0, 0.0, 0.0, box, child,
+                                                            count, tri, st_node, st_d, *rest)
+        assert (qx, qy, qz) == tuple(q) and rad >= 0
+        assert d == model.query(q[None]).distance[0]
+        u = rng.normal(size=3)
+        for f in (0.5, 0.99, 1.5):  # inside, at the edge of, and outside the certified ball
+            p = q + f * min(rad, 5.0) * u / np.linalg.norm(u)
+            d1, nx, ny, nz, k1, *cert = K.signed_distance_point(p[0], p[1], p[2], k, qx, qy, qz, rad, box, child,
+                                                                count, tri, st_node, st_d, *rest)
+            ref = model.query(p[None])
+            assert abs(d1 - ref.distance[0]) < 1e-12 and np.allclose([nx, ny, nz], ref.normal[0], atol=1e-9)
+            reused += f < 1 and k1 == k and tuple(cert[:3]) == (qx, qy, qz)
+    assert reused > 300  # most certificates are usable (non-zero radius)
