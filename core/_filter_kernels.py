@@ -330,7 +330,7 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
                 if q0 * q0 + q1 * q1 + q2 * q2 > tol2:  # moved: re-query this contact's plane
                     d, nx, ny, nz, k, _, _, _, _ = signed_distance_point(
                         x0, x1, x2, -1, 0.0, 0.0, 0.0, 0.0, box, child, count, tri, st_node, st_d, prim_topo,
-                        edge_normal, vert_normal, feature_tol, normal_eps, radius)
+                        edge_normal, vert_normal, feature_tol, normal_eps, radius, False)
                     plane_n[j, t, 0] = nx
                     plane_n[j, t, 1] = ny
                     plane_n[j, t, 2] = nz

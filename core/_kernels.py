@@ -774,7 +774,7 @@ def _resolve(px, py, pz, k, v, w, reg, tri, prim_topo, edge_normal, vert_normal,
 @njit(**_JIT)
 def signed_distance_point(
     px, py, pz, k_prev, qx, qy, qz, radius, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
-    vert_normal, feature_tol, normal_eps, probe_radius,
+    vert_normal, feature_tol, normal_eps, probe_radius, certify=True,
 ):
     """``d = sd(p) - r`` and its gradient normal for one point, reusing a certified nearest primitive.
 
@@ -785,6 +785,7 @@ def signed_distance_point(
     approximation; otherwise a new full search certifies ``p`` itself. This is what makes the iterated
     EKF's later passes and the re-linearization's re-queries cheap: those points move by a fraction of
     a triangle. Returns ``(d, nx, ny, nz, k, qx, qy, qz, radius)`` (the certificate to pass next time).
+    ``certify=False``: a plain search (radius 0), for a caller that will not reuse the answer.
     """
     dx = px - qx
     dy = py - qy
@@ -793,8 +794,8 @@ def signed_distance_point(
         k = k_prev
         d2, v, w, reg = point_triangle(px, py, pz, tri, k)
     else:
-        k, d2, v, w, reg, second2 = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, True)
-        radius = 0.5 * (np.sqrt(second2) - np.sqrt(d2)) if second2 < np.inf else np.inf
+        k, d2, v, w, reg, second2 = _nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, certify)
+        radius = 0.5 * (np.sqrt(second2) - np.sqrt(d2)) if certify and second2 < np.inf else 0.0
         qx = px
         qy = py
         qz = pz
