@@ -20,14 +20,7 @@ def contact_update_reference(
     passes: int = 3,
     approach: np.ndarray | None = None,
 ) -> ContactUpdate:
-    """One contact's iterated-EKF rotation update and marginal weight, for N rows at once.
-
-    ``displacement`` (N,3) is ``c_t - c_0`` in robot coordinates (one per row, so the M*C hypothetical
-    updates of motion selection go through here in one batch). ``model`` is a
-    :class:`touchreg.core.geometry.MeshModel` (signed distance to the probe-offset surface).
-    ``approach`` ((3,) or (N,3), robot frame, unit; optional) is the direction the probe moved into the
-    contact; the weight then includes the facing term of :meth:`MeasurementModel.log_facing`.
-    """
+    """Numpy form of :func:`touchreg.core.filter.contact_update` (same arguments, no row indirection)."""
     R_noise = measurement.variance
     log_eps_in = float(np.log1p(-measurement.outlier_prob))
     log_out = measurement.log_outlier_density
@@ -81,20 +74,7 @@ def refine_rotations_reference(
     reassociate: float = np.inf,
     approaches: np.ndarray | None = None,
 ) -> int:
-    """Batch Gauss-Newton re-linearization of every particle's rotation over all its contacts.
-
-    A sequential EKF freezes each contact's information at the linearization point of its time; with
-    10-20 deg of initial uncertainty and long lever arms those early points are wrong, and the filter
-    ends up confident about a biased rotation. Here each particle's rotation Gaussian is recomputed as
-    the Laplace approximation of ``p(delta | p0, contacts)``: minimize
-    ``e^T S0^-1 e + sum_t (n_t . (p0 + R u_t) - o_t)^2 / R_t`` with ``e = Log(R R0^T)`` (prior) over
-    the stored contact planes (robust weights ``R_t`` by IRLS), then
-    ``Sigma = (S0^-1 + sum_t H_t^T H_t / R_t)^-1``. Contacts whose predicted point moved more than
-    ``reassociate`` from where their plane was taken are re-queried (another facet may now be
-    nearest). Also sets the joint information of (p0, delta) and the Laplace log-evidence
-    ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
-    (particle, contact) pairs.
-    """
+    """Numpy form of :func:`touchreg.core.filter.refine_rotations` (same arguments and effects)."""
     U = np.asarray(displacements, float)
     requeried = 0
     R_t = np.swapaxes(ps.rotation, 1, 2)
