@@ -145,8 +145,16 @@ def log_facing(c, floor, width):
 
 @njit(**_JIT)
 def _logaddexp(a, b):
-    m = max(a, b)
-    return m + math.log(math.exp(a - m) + math.exp(b - m))
+    """``log(e^a + e^b)`` with one exp and one log1p."""
+    if a > b:
+        return a + math.log1p(math.exp(b - a))
+    return b + math.log1p(math.exp(a - b))
+
+
+@njit(**_JIT)
+def _inlier_responsibility(log_in, log_out):
+    """``e^log_in / (e^log_in + e^log_out)`` as a logistic: one exp (an overflow gives exactly 0)."""
+    return 1.0 / (1.0 + math.exp(min(log_out - log_in, 700.0)))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -206,7 +214,7 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
             y = -d + hx * dlx + hy * dly + hz * dlz  # IEKF innovation at the current linearization point
             log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(S) + y * y / S)
             log_lik = _logaddexp(log_in, log_out)
-            r = math.exp(log_in - log_lik)
+            r = _inlier_responsibility(log_in, log_out)
             noise = R_noise / max(r, 1e-12)
             g = 1.0 / (HPHt + noise)
             kx = px_ * g
@@ -305,6 +313,7 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
     H = np.empty((T, 3))
     res = np.empty(T)
     W = np.empty(T)
+    log_in0 = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise))  # inlier log-density at zero residual
     for j in range(ci * CHUNK, min(J, (ci + 1) * CHUNK)):
         requeried = 0
         for a_ in range(3):
@@ -347,8 +356,8 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
                 H[t, 1] = vz * nx - vx * nz
                 H[t, 2] = vx * ny - vy * nx
                 # IRLS weight 1 / (R / inlier responsibility), as filter.robust_noise
-                log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise) + r * r / R_noise)
-                rr = math.exp(log_in - _logaddexp(log_in, log_out))
+                log_in = log_in0 - 0.5 * r * r / R_noise
+                rr = _inlier_responsibility(log_in, log_out)
                 W[t] = 1.0 / (R_noise / max(rr, 1e-12))
                 res[t] = r
                 for a_ in range(3):
@@ -409,7 +418,7 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
                     out_info[j, a_, c_] += W[t] * nv[a_] * nv[c_]
                     out_info[j, a_, 3 + c_] += W[t] * nv[a_] * H[t, c_]
             r = res[t] + H[t, 0] * dlx + H[t, 1] * dly + H[t, 2] * dlz
-            log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise) + r * r / R_noise)
+            log_in = log_in0 - 0.5 * r * r / R_noise
             log_lik += _logaddexp(log_in, log_out)
             if has_approach[t]:  # facing term under the final rotation: n . (R a)
                 ax = R[0, 0] * approaches[t, 0] + R[0, 1] * approaches[t, 1] + R[0, 2] * approaches[t, 2]
