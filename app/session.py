@@ -43,6 +43,7 @@ from ..core.estimate import PoseEstimate, Residuals, Uncertainty, contact_residu
 from ..core.filter import RBPF, FilterConfig, MeasurementModel, ParticleSchedule
 from ..core.geometry import FEATURE_NAMES
 from ..core.prior import Prior, PriorRegionError, auto_prior, human_prior, initialize
+from ..core.selection import DEFAULT_METHOD
 from ..core.simulation import Scenario, Touch
 
 LOG_FORMAT = 1
@@ -69,7 +70,7 @@ class SessionSettings:
 
     object: str = "demo"
     mode: str = "human"  # "human" (operator-guided) | "auto" (guarded descents, paper Sec. IV-B)
-    method: str = "kde"  # touch selection: random or a core.selection method
+    method: str = DEFAULT_METHOD  # touch selection: random or a core.selection method
     selector_options: dict = field(default_factory=dict)
     particles: int = 3200  # J0
     particle_floor: int | None = None  # None: J0 throughout (DESIGN.md 2.6: calibrated)

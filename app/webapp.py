@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.selection import DEFAULT_METHOD, METHODS
 from ..hardware.errors import HardwareError
 from ..hardware.wrench import SensorState
 from .meshes import MeshLoadError
@@ -1175,15 +1176,6 @@ def default_log_path() -> Path:
     return base / time.strftime("session-%Y%m%d-%H%M%S.jsonl")
 
 
-def default_method() -> str:
-    try:
-        from ..core.selection import METHODS
-
-        return "kde" if "kde" in METHODS else "random"
-    except ImportError:
-        return "random"
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``touchreg serve`` (sets ``func=main``). With no options: the demo part, simulated F/T
     sensor and arm, http://127.0.0.1 on a free port."""
@@ -1191,7 +1183,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
     p.add_argument("--mode", choices=("human", "auto"), default="human")
-    p.add_argument("--method", default=None, help="touch selection (default kde, else random)")
+    p.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"touch selection: random or one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
     p.add_argument("--ft", default="sim", help="F/T sensor: sim | robotiq:URL | ascii:URL (default sim)")
     p.add_argument("--arm", default="sim", help="arm: sim | manual (default sim)")
     p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1: this machine only)")
@@ -1219,7 +1212,7 @@ def build(args: argparse.Namespace, threads: bool = True):
 
     from .simulate import _all_methods
 
-    method = args.method or default_method()
+    method = args.method
     if method not in _all_methods():
         raise SystemExit(f"touchreg serve: unknown method {method!r}; choose from {', '.join(_all_methods())}")
     if args.resume is not None:

@@ -90,6 +90,9 @@ from .simulation import Scenario, Touch, random_candidates
 # simulation.RandomSelector.
 PAPER_METHODS = ("weight", "gauss", "kde", "kde-heavy")
 METHODS = (*PAPER_METHODS, "eig", "weight-targeted", "kde-targeted")
+# What the app and the operator use unless told otherwise: fewest contacts in every cell of the 100-trial
+# Table I run (docs/results/table1/), about 15 ms more per touch than kde at J = 3200.
+DEFAULT_METHOD = "weight-targeted"
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from touchreg.app.operator import ScriptedOperator, SessionTarget, register
 from touchreg.app.rig import simulated_rig
 from touchreg.app.session import Session, SessionSettings, parse_log
 from touchreg.core.estimate import true_errors
+from touchreg.core.selection import DEFAULT_METHOD
 
 J = 3200  # the paper's J0; with 1600 one false convergence (3.9 deg) was seen on the demo part
 
@@ -26,13 +27,11 @@ def truth(rig):
     return R, -R @ T[:3, 3]
 
 
-# (seed, selection method) per object. Seed 0 and kde (the app's default) except where that does not
-# *declare* convergence within 40 contacts although the true errors are small (the 95% bounds stall):
-# - B with kde stalled in 2 of 3 seeds (60+ contacts; random: 4 of 4 seeds), with kde-anchor (the
-#   selection variant that scores the anchors) seeds 0-3 declared after 24/15/42/34 contacts;
-# - C with kde seed 0 needed 40 contacts; seeds 1-3 12-17.
-# The core's own simulation (exact contacts, no hardware) shows the same on B (reported to the lead).
-CASES = {"demo": (0, "kde"), "A": (0, "kde"), "B": (0, "kde-anchor"), "C": (2, "kde")}
+# (seed, selection method) per object: seed 0 and the app's default method everywhere. (With kde, the
+# default until the 100-trial Table I run, B stalled in 2 of 3 seeds: the 95% bounds stopped shrinking
+# although the true errors were ~0.1; weight-targeted declared on every object and seed 0-2 within
+# 7-21 contacts, true errors <= 0.2 units / 0.2 deg.)
+CASES = {obj: (0, DEFAULT_METHOD) for obj in ("demo", "A", "B", "C")}
 
 
 @pytest.mark.parametrize("obj", list(CASES))
