@@ -295,7 +295,7 @@ def scenario_for_mesh(model, mesh, mode: str = "auto") -> Scenario:
 class BenchOptions:
     objects: tuple[str, ...] = DEFAULT_OBJECTS
     modes: tuple[str, ...] = ("auto",)
-    methods: tuple[str, ...] = ("weight", "gauss", "kde", "kde-heavy")
+    methods: tuple[str, ...] = ("weight", "gauss", "kde", "kde-heavy", "weight-targeted")
     touches: int = 12
     particles: int = 3200
     particle_scaling: tuple[int, ...] = DEFAULT_PARTICLE_SCALING
@@ -519,7 +519,8 @@ def add_parser(sub) -> None:
                        description=__doc__, epilog=_HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", default=",".join(DEFAULT_OBJECTS), help="comma-separated: A, B, C, demo, mesh files")
     p.add_argument("--modes", default="auto", help="comma-separated: auto, human (default %(default)s)")
-    p.add_argument("--methods", default="weight,gauss,kde,kde-heavy", help="comma-separated selection methods")
+    p.add_argument("--methods", default="weight,gauss,kde,kde-heavy,weight-targeted",
+                   help="comma-separated selection methods")
     p.add_argument("--touches", type=int, default=None, help=f"timed touches per case (default 12, --quick "
                                                              f"{QUICK_TOUCHES})")
     p.add_argument("--particles", type=int, default=3200, help="J, held constant (default %(default)s)")
