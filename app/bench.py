@@ -448,10 +448,10 @@ def print_report(doc: dict, stream=None) -> None:
       f"thread(s)" + (f", load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}" if load else "") + "\n")
     w(f"J = {s['particles']} particles (held), M = {s['M']}, C = {s['C']}, K = {s['K']}, "
       f"{s['touches']} timed touches per case after 1 warm-up; ms per touch, median / 90th percentile\n\n")
-    w(f"{'object':7s}{'mode':6s}{'method':11s}{'update':>8s}{'p90':>8s}{'select':>8s}{'p90':>8s}"
+    w(f"{'object':7s}{'mode':6s}{'method':16s}{'update':>8s}{'p90':>8s}{'select':>8s}{'p90':>8s}"
       f"{'total':>8s}{'p90':>8s}{'kernel':>8s}{'overhd':>8s}{'rows':>7s}{'miss':>5s}{'resmp':>6s}\n")
     for r in doc["rows"]:
-        w(f"{r['object']:7s}{r['mode']:6s}{r['method']:11s}{_f(r['update_ms_p50'], width=8)}"
+        w(f"{r['object']:7s}{r['mode']:6s}{r['method']:16s}{_f(r['update_ms_p50'], width=8)}"
           f"{_f(r['update_ms_p90'], width=8)}{_f(r['select_ms_p50'], width=8)}{_f(r['select_ms_p90'], width=8)}"
           f"{_f(r['total_ms_p50'], width=8)}{_f(r['total_ms_p90'], width=8)}{_f(r['kernel_ms_p50'], width=8)}"
           f"{_f(r['overhead_ratio'], width=8)}{_f(r['rows_p50'], '.0f', 7)}{r['misses']:5d}{r['resamples']:6d}\n")

@@ -150,13 +150,17 @@ def main(argv=None) -> int:
     p.add_argument("--object", default="demo")
     p.add_argument("--particles", type=int, default=3200)
     p.add_argument("--draw", type=int, default=1000)
-    p.add_argument("--method", default="kde")
+    p.add_argument("--method", default=None, help="touch selection (default: the app's, core.selection.DEFAULT_METHOD)")
     p.add_argument("--contacts", type=int, default=10)
     p.add_argument("--reaction", type=float, default=0.5, help="seconds from detection to Confirm")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cold", action=argparse.BooleanOptionalAction, default=True, help="also run without speculation")
     args = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="touchreg-bench-"))
+    if args.method is None:
+        from touchreg.core.selection import DEFAULT_METHOD
+
+        args.method = DEFAULT_METHOD
     print(f"bench_session: {args.object}, {args.particles} particles, method {args.method}, {args.draw} drawn, "
           f"{args.contacts} contacts, reaction {args.reaction:g} s, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}")
