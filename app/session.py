@@ -712,7 +712,7 @@ class Session:
                   T_robot_object=d.estimate.T_robot_object.tolist(),
                   translation_95=u.translation_95, rotation_95_deg=u.rotation_95_deg, p_within=u.p_within,
                   converged=u.converged, n_outliers=u.n_outliers, consistent=u.consistent,
-                  restarts=int(getattr(self.filt, "restarts", 0)), n_particles=len(self.filt.particles),
+                  restarts=self.filt.restarts, n_particles=len(self.filt.particles),
                   ms=round(1000 * d.seconds, 2))
         if d.suggestion is not None:
             self._log("suggestion", **d.suggestion.to_json())

@@ -355,7 +355,7 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
                 H[t, 0] = vy * nz - vz * ny  # d r / d delta = (R u x n)^T
                 H[t, 1] = vz * nx - vx * nz
                 H[t, 2] = vx * ny - vy * nx
-                # IRLS weight 1 / (R / inlier responsibility), as filter.robust_noise
+                # IRLS weight 1 / (R / inlier responsibility)
                 log_in = log_in0 - 0.5 * r * r / R_noise
                 rr = _inlier_responsibility(log_in, log_out)
                 W[t] = 1.0 / (R_noise / max(rr, 1e-12))

@@ -261,14 +261,6 @@ def contact_update(
     return ContactUpdate(rot_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
 
 
-def robust_noise(residual: np.ndarray, measurement: MeasurementModel) -> np.ndarray:
-    """IRLS variance ``R / r`` with ``r`` the inlier responsibility of each residual (given the pose)."""
-    R = measurement.variance
-    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(R) + residual * residual / R)
-    r = np.exp(log_in - np.logaddexp(log_in, measurement.log_outlier_density))
-    return R / np.maximum(r, 1e-12)
-
-
 def refine_rotations(
     ps: ParticleSet,
     displacements: np.ndarray,
@@ -307,7 +299,7 @@ def refine_rotations(
     for name in ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point"):
         a = getattr(ps, name)
         if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
-            setattr(ps, name, np.ascontiguousarray(a, dtype=np.float64).copy())
+            setattr(ps, name, np.array(a, dtype=np.float64, order="C"))  # the kernel writes into them
     cov = np.empty((J, 3, 3))
     noise = np.empty((J, T))
     info = np.empty((J, 6, 6))
@@ -322,15 +314,6 @@ def refine_rotations(
            cov, noise, info, log_ev, requeried)
     ps.cov, ps.noise, ps.info, ps.log_evidence = cov, noise, info, log_ev
     return int(requeried.sum())
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` for (..., 3) arrays without its reshaping overhead."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
 
 
 def move_anchors(

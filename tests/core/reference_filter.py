@@ -6,8 +6,25 @@ written with whole-array operations, so an indexing or algebra slip in the kerne
 from __future__ import annotations
 
 import numpy as np
-from touchreg.core.filter import LOG_2PI, ContactUpdate, MeasurementModel, ParticleSet, _cross, robust_noise
+from touchreg.core.filter import LOG_2PI, ContactUpdate, MeasurementModel, ParticleSet
 from touchreg.core.rotations import exp_so3, log_so3
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` for (..., 3) arrays."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def robust_noise(residual: np.ndarray, measurement: MeasurementModel) -> np.ndarray:
+    """IRLS variance ``R / r`` with ``r`` the inlier responsibility of each residual (given the pose)."""
+    R = measurement.variance
+    log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(R) + residual * residual / R)
+    r = np.exp(log_in - np.logaddexp(log_in, measurement.log_outlier_density))
+    return R / np.maximum(r, 1e-12)
 
 
 def contact_update_reference(
