@@ -1,8 +1,9 @@
-"""float32 vs float64 kernel matrix in ``kde_entropy``, and the timing of the motion-selection batch.
+"""The compiled kde sums in ``kde_entropy`` against a dense float64 numpy form, and the timing of the batch.
 
 Run: .venv/bin/python bench/entropy_precision.py
 Prints, for realistic particle sets (M*C = 50 sets of K = 320 particles in 3D, and the Fig. 2 test
-distributions), the largest |H_float32 - H_float64| and the time per batched call.
+distributions), the largest |H_kernel - H_dense| (nats; the dense form is eq. 9 with numpy's exp and a
+log-sum-exp inner sum, built independently of the kernel) and the time per batched call.
 """
 
 from __future__ import annotations
@@ -10,8 +11,26 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.special import logsumexp
 from touchreg.core.entropy import gauss_entropy, kde_entropy, rbpf_entropy
 from touchreg.core.entropy_testdist import sample_method_one, sample_method_two
+
+
+def dense_kde_entropy(s: np.ndarray, w: np.ndarray, n: float, sigma: float, rows: int = 256) -> np.ndarray:
+    """Eq. 9, float64, ``-sum_j w_j logsumexp_i(log w_i - 1/2 (|s_j - s_i| / sigma)^n)``, constant omitted."""
+    s = s.reshape(-1, *s.shape[-2:])
+    w = w.reshape(-1, s.shape[1])
+    w = w / w.sum(axis=1, keepdims=True)
+    H = np.zeros(len(s))
+    with np.errstate(divide="ignore"):
+        lw = np.log(w)
+    for b in range(len(s)):
+        for r0 in range(0, s.shape[1], rows):
+            r = np.linalg.norm(s[b, r0:r0 + rows, None] - s[b, None], axis=-1)
+            log_f = logsumexp(lw[b][None] - 0.5 * (r / sigma) ** n, axis=1)
+            wj = w[b, r0:r0 + rows]
+            H[b] -= np.sum(np.where(wj > 0, wj * log_f, 0.0))
+    return H
 
 
 def motion_selection_batches(rng: np.random.Generator, B: int = 50, K: int = 320) -> dict[str, tuple]:
@@ -42,32 +61,33 @@ def motion_selection_batches(rng: np.random.Generator, B: int = 50, K: int = 320
 
 def main() -> None:
     rng = np.random.default_rng(0)
-    print("max |H32 - H64| (nats) over a batch of 50 sets x 320 particles, 3D")
+    print("max |H_kernel - H_dense| (nats) over a batch of 50 sets x 320 particles, 3D")
     for name, (s, w) in motion_selection_batches(rng).items():
         for n, sigma in [(2.0, 0.25), (2.0, 0.3), (0.5, 0.25), (0.5, 0.3)]:
-            h64 = kde_entropy(s, w, n=n, sigma=sigma, dtype=np.float64)
-            h32 = kde_entropy(s, w, n=n, sigma=sigma, dtype=np.float32)
+            ref = dense_kde_entropy(s, w, n, sigma)
+            got = kde_entropy(s, w, n=n, sigma=sigma)
             print(
-                f"  {name:32s} n={n:3.1f} sigma={sigma:4.2f}: {np.max(np.abs(h32 - h64)):.1e}"
-                f"   (spread of H over the batch {np.ptp(h64):.2f})"
+                f"  {name:32s} n={n:3.1f} sigma={sigma:4.2f}: {np.max(np.abs(got - ref)):.1e}"
+                f"   (spread of H over the batch {np.ptp(ref):.2f})"
             )
     print("Fig. 2 test distributions, 2D, 4000 particles")
     worst = 0.0
     for method in (sample_method_one, sample_method_two):
         for l, eps in [(10, 0.2), (10, 1.0), (10, 2.5), (0, 1), (20, 1)]:
             s, w = method(np.random.default_rng(1), 4000, l, eps)
+            w = np.ones(len(s)) if w is None else w
             for n in (2.0, 0.5):
-                d = abs(kde_entropy(s, w, n=n) - kde_entropy(s, w, n=n, dtype=np.float64))
+                d = abs(kde_entropy(s, w, n=n) - dense_kde_entropy(s, w, n, 0.25)[0])
                 worst = max(worst, float(d))
-    print(f"  max |H32 - H64| = {worst:.1e}")
+    print(f"  max |H_kernel - H_dense| = {worst:.1e}")
 
     s, w = motion_selection_batches(rng)["mid (3 modes, std 0.5)"]
     Sigma = np.broadcast_to(np.eye(3) * 1e-3, s.shape[:-1] + (3, 3)).copy()
     for label, fn in [
-        ("kde n=2 float32", lambda: kde_entropy(s, w)),
-        ("kde n=2 float64", lambda: kde_entropy(s, w, dtype=np.float64)),
-        ("kde n=0.5 float32", lambda: kde_entropy(s, w, n=0.5)),
-        ("kde n=0.7 float32 (np.power)", lambda: kde_entropy(s, w, n=0.7)),
+        ("kde n=2", lambda: kde_entropy(s, w)),
+        ("kde n=0.5", lambda: kde_entropy(s, w, n=0.5)),
+        ("kde n=0.7 (pow)", lambda: kde_entropy(s, w, n=0.7)),
+        ("dense numpy n=2 (reference)", lambda: dense_kde_entropy(s, w, 2.0, 0.25)),
         ("gauss", lambda: gauss_entropy(s, w)),
         ("rbpf kde + angular", lambda: rbpf_entropy(s, w, Sigma, "kde")),
     ]:

@@ -26,8 +26,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numba
 import numpy as np
 from scipy.special import entr, gammaln
+
+from . import _entropy_kernels as EK
 
 __all__ = [
     "ESTIMATORS",
@@ -52,9 +55,6 @@ _LOG_2PIE = math.log(2.0 * math.pi * math.e)
 GAUSS_RIDGE_REL = 1e-12
 GAUSS_RIDGE_ABS = 1e-30
 
-# Upper bound on the number of K x K kernel-matrix elements held at once (float32: 32 MiB). Bigger
-# batches are processed in chunks of whole sets (or of rows of one set when K*K alone exceeds it).
-KDE_BLOCK_ELEMENTS = 1 << 23
 
 
 def normalize_weights(w: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
@@ -146,7 +146,6 @@ def kde_entropy(
     n: float = 2.0,
     sigma: float = 0.25,
     include_constant: bool = False,
-    dtype: type = np.float32,
 ) -> np.ndarray:
     """Resubstitution entropy of the weighted kernel density estimate (eq. 7, 9, 10).
 
@@ -162,16 +161,14 @@ def kde_entropy(
     ``sigma``) this self term biases the estimate low, by about ``log(1 + w_j k(0) / f_hat)``; it
     vanishes as the particle density grows (Fig. 2c, sampling I).
 
-    The O(K^2) part is done with matrix products: squared distances ``|a|^2 + |b|^2 - 2 a.b`` as one
-    GEMM of augmented coordinates (positions centred per set first, result clamped at 0, diagonal
-    set to exactly 0), the power ``n/2`` of that for ``n != 2``, the kernel matrix in ``dtype``, and
-    the inner sum as a matrix-vector product (einsum). float32 (the default) agrees with float64 to
-    < 2e-5 nats on realistic motion-selection batches and the Fig. 2 sets (bench/entropy_precision.py;
-    the tests hold it to 1e-4) at about half the time. Stability, log-sum-exp style: the inner sum is
-    ``w_max * sum_i (w_i / w_max) k_ij``, floored at its own diagonal term ``w_j`` (``k_jj = 1``), so
-    it never underflows for a particle of non-zero weight; kernel values and relative weights below
-    ``sqrt(tiny)`` (float32: 1e-19) are floored/dropped so nothing is subnormal (subnormals made exp
-    and the sum ~4x slower) - a change below ``K * 1e-19`` relative.
+    The O(K^2) inner sums are one compiled pass over the pairs of each set
+    (:func:`touchreg.core._entropy_kernels.kde_inner`: float64, ~1e-14 relative, no K x K matrix in
+    memory, sets shared out over the numba threads). Stability, log-sum-exp style: the inner sum is
+    ``w_max * sum_i (w_i / w_max) k_ij`` with the diagonal term ``w_j`` exact, so it never underflows
+    for a particle of non-zero weight; relative weights below ``W_FLOOR`` (1e-150) and kernel values
+    below ``exp(E_FLOOR)`` (5e-131) are dropped so nothing is subnormal - a change below ``K * 1e-130``
+    relative. Positions are centred per set first (the distances do not need it; it keeps the
+    coordinates small whatever the frame).
     """
     s = np.asarray(s, dtype=np.float64)
     if s.ndim < 2:
@@ -184,34 +181,14 @@ def kde_entropy(
     wf = w.reshape(-1, K)
     B = sf.shape[0]
 
-    # Centre each set (its mean) before the |a|^2 + |b|^2 - 2ab expansion: the cancellation error
-    # then scales with the set's spread, not with its distance from the origin.
-    sc = sf - sf.mean(axis=1, keepdims=True)
-    sq = np.einsum("bkd,bkd->bk", sc, sc)[..., None]
-    one = np.ones_like(sq)
-    # Augmented coordinates: [-2a, |a|^2, 1] . [b, 1, |b|^2] = |a - b|^2, one GEMM for the whole
-    # expansion (no separate K x K passes for the norms).
-    rows_aug = np.concatenate([-2.0 * sc, sq, one], axis=-1).astype(dtype)
-    cols_aug = np.concatenate([sc, one, sq], axis=-1).astype(dtype)
+    # (B, d, K): each coordinate contiguous over the particles, the kernel's vectorized axis
+    X = np.ascontiguousarray(np.swapaxes(sf - sf.mean(axis=1, keepdims=True), 1, 2))
     w_max = wf.max(axis=1, keepdims=True)
     w_rel = wf / w_max  # in [0, 1], max 1
-    w_rel_t = w_rel.astype(dtype)
-    # Relative weights below sqrt(tiny) are dropped from the inner sums (their total share is
-    # < K * 1e-19 in float32) so that no kernel*weight product is subnormal; see _kernel_block.
-    w_rel_t[w_rel_t < math.exp(_log_sqrt_tiny(w_rel_t.dtype))] = 0.0
-    inner = np.empty((B, K))  # sum_i (w_i / w_max) k_ij
-
-    sets_per_block = max(1, KDE_BLOCK_ELEMENTS // (K * K))
-    rows_per_block = K if sets_per_block > 1 else max(1, KDE_BLOCK_ELEMENTS // K)
-    for b0 in range(0, B, sets_per_block):
-        b1 = min(B, b0 + sets_per_block)
-        cols_t = np.swapaxes(cols_aug[b0:b1], -1, -2)  # a transposed view: BLAS takes it as is
-        for r0 in range(0, K, rows_per_block):
-            r1 = min(K, r0 + rows_per_block)
-            kmat = _kernel_block(rows_aug[b0:b1, r0:r1], cols_t, r0, n, sigma)
-            # einsum, not matmul: numpy's own loop is as fast here and never waits on BLAS threads,
-            # whose wake-up latency (~10-30 ms per call) dominated on a loaded 2-core machine.
-            inner[b0:b1, r0:r1] = np.einsum("bij,bj->bi", kmat, w_rel_t[b0:b1])
+    w_rel = np.where(w_rel < EK.W_FLOOR, 0.0, w_rel)
+    inner = np.zeros((B, K))  # sum_i (w_i / w_max) k_ij
+    kernel = EK.kde_inner if B > 1 and numba.get_num_threads() > 1 else EK.kde_inner_serial
+    kernel(X, w_rel, float(n), -0.5 / float(sigma) ** n, inner)
 
     inner = np.maximum(inner, w_rel)  # exact lower bound: the i = j term is w_j * 1
     pos = wf > 0
@@ -220,39 +197,6 @@ def kde_entropy(
     if include_constant:
         H = H + kde_log_normalizer(d, n, sigma)
     return H.reshape(batch)
-
-
-def _kernel_block(rows_aug: np.ndarray, cols_t: np.ndarray, r0: int, n: float, sigma: float) -> np.ndarray:
-    """Kernel values ``exp(-1/2 (||s_j - s_i|| / sigma)^n)`` for the block of rows ``j = r0 ...``.
-
-    ``rows_aug`` (b, R, d+2) and ``cols_t`` (b, d+2, K) are the augmented coordinates of kde_entropy.
-    """
-    x = np.matmul(rows_aug, cols_t)  # |s_j - s_i|^2 up to round-off
-    np.maximum(x, 0.0, out=x)  # round-off can make |a-b|^2 slightly negative
-    # The self-distance is exactly 0; the expansion leaves a float32 residue there (~eps * |a|^2) that
-    # a heavy-tailed kernel (n < 2, infinite slope at 0) would amplify into ~1e-2 nats.
-    diag = np.arange(x.shape[1])
-    x[:, diag, r0 + diag] = 0.0
-    # x now holds squared distances; raise to n/2 with the cheapest exact operation.
-    if n == 2.0:
-        pass
-    elif n == 1.0:
-        np.sqrt(x, out=x)
-    elif n == 0.5:
-        np.sqrt(x, out=x)
-        np.sqrt(x, out=x)
-    else:
-        np.power(x, 0.5 * n, out=x)
-    x *= x.dtype.type(-0.5 / sigma**n)
-    # Floor the kernel at sqrt(tiny) (float32: 1e-19): true values below it are negligible next to
-    # the diagonal term, and subnormal kernel values (or products) would slow exp and the GEMV ~4x.
-    np.maximum(x, _log_sqrt_tiny(x.dtype), out=x)
-    np.exp(x, out=x)
-    return x
-
-
-def _log_sqrt_tiny(dtype: np.dtype) -> float:
-    return 0.5 * math.log(float(np.finfo(dtype).tiny))
 
 
 def _logdet_spd(Sigma: np.ndarray) -> np.ndarray:
@@ -328,8 +272,8 @@ def rbpf_entropy(
     """Entropy of the RBPF posterior (eq. 2): position term by ``method`` + angular term (eq. 3-4).
 
     ``positions`` (..., J, 3), ``weights`` (..., J), ``Sigma`` (..., J, 3, 3) or None (position
-    term only). ``kw`` go to the position estimator (``sigma``, ``n``, ``include_constant``, ``dtype``
-    for the kde ones; ``weight`` and ``gauss`` take none and raise TypeError on any).
+    term only). ``kw`` go to the position estimator (``sigma``, ``n``, ``include_constant`` for the
+    kde ones; ``weight`` and ``gauss`` take none and raise TypeError on any).
     """
     try:
         estimator = ESTIMATORS[method]

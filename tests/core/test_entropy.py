@@ -126,28 +126,48 @@ def test_weight_entropy_uniform_is_log_J_and_zero_weights_are_ignored():
 # --- eq. 9-10 ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n", [2.0, 0.5, 1.3])
-def test_kde_matrix_path_equals_naive_double_loop(n):
+@pytest.mark.parametrize("n", [2.0, 0.5, 1.0, 1.3])
+def test_kde_compiled_sums_equal_naive_double_loop(n):
     rng = np.random.default_rng(5)
     s = rng.normal(size=(40, 3)) * 0.4 + 1000.0  # far from the origin: the centring must hold
     w = rng.uniform(size=40) ** 4
     w[[3, 17]] = 0.0  # zero weights
-    w[5] = 1e-30  # far below float32 tiny: must not break the float32 path
+    w[5] = 1e-200  # below the weight floor: dropped from the inner sums, its own term still counted
     ref = naive_kde_entropy(s, w, n, 0.25)
-    assert kde_entropy(s, w, n=n, sigma=0.25, dtype=np.float64) == pytest.approx(ref, abs=1e-10)
-    assert kde_entropy(s, w, n=n, sigma=0.25) == pytest.approx(ref, abs=1e-5)
+    assert kde_entropy(s, w, n=n, sigma=0.25) == pytest.approx(ref, abs=1e-12)
     lz = kde_log_normalizer(3, n, 0.25)
-    assert kde_entropy(s, w, n=n, sigma=0.25, include_constant=True) == pytest.approx(ref + lz, abs=1e-5)
+    assert kde_entropy(s, w, n=n, sigma=0.25, include_constant=True) == pytest.approx(ref + lz, abs=1e-12)
 
 
-def test_kde_row_chunking_matches_one_block(monkeypatch):
-    import touchreg.core.entropy as entropy_module
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_kde_batch_parallel_and_serial_kernels_agree_with_naive(d):
+    import numba
 
     rng = np.random.default_rng(6)
-    s, w = rng.normal(size=(3, 100, 2)), rng.uniform(size=(3, 100))
-    whole = kde_entropy(s, w, n=0.5, dtype=np.float64)
-    monkeypatch.setattr(entropy_module, "KDE_BLOCK_ELEMENTS", 1000)  # 10 rows of one set at a time
-    np.testing.assert_allclose(kde_entropy(s, w, n=0.5, dtype=np.float64), whole, atol=1e-12)
+    s, w = rng.normal(size=(5, 60, d)), rng.uniform(size=(5, 60))
+    ref = [naive_kde_entropy(s[b], w[b], 2.0, 0.3) for b in range(5)]
+    threads = numba.get_num_threads()
+    try:
+        for t in {1, threads}:  # 1: the serial twin
+            numba.set_num_threads(t)
+            np.testing.assert_allclose(kde_entropy(s, w, sigma=0.3), ref, atol=1e-12)
+    finally:
+        numba.set_num_threads(threads)
+
+
+def test_kde_kernel_exp_is_exact_to_round_off_over_its_range():
+    from touchreg.core import _entropy_kernels as EK
+
+    e = np.r_[-np.logspace(-12, np.log10(-EK.E_FLOOR), 20001), 0.0, -0.5 * np.log(2.0) * np.arange(40)]
+    e = np.maximum(e, EK.E_FLOOR)  # logspace's last point rounds to just below the floor
+    out = np.empty_like(e)
+    EK.exp_nonpositive(e, out)
+    # a few ulps (the polynomial's own rounding; measured 1.7e-14 at |e| ~ 300, 9e-15 below 10)
+    assert np.max(np.abs(out / np.exp(e) - 1)) < 5e-14
+    assert out[-40] == 1.0  # k(0) exactly 1: the diagonal term
+    below = np.array([-301.0, -1e4])
+    EK.exp_nonpositive(below, out[:2])
+    np.testing.assert_allclose(out[:2], np.exp(EK.E_FLOOR), rtol=5e-14)  # floored, never subnormal
 
 
 @pytest.mark.parametrize("d", [1, 2, 3])
@@ -159,15 +179,6 @@ def test_kernel_normalizer_against_radial_quadrature(d, n):
     assert kde_log_normalizer(d, n, sigma) == pytest.approx(math.log(Z), abs=1e-8)
     if n == 2.0:
         assert kde_log_normalizer(d, n, sigma) == pytest.approx(0.5 * d * math.log(2 * math.pi * sigma**2))
-
-
-def test_float32_kernel_agrees_with_float64_on_realistic_sets():
-    # Stated precision of the float32 kernel matrix: |H32 - H64| < 1e-4 nats (measured ~1e-5).
-    s, w = realistic_batch(np.random.default_rng(7))
-    for n in (2.0, 0.5):
-        for sigma in (0.25, 0.3):
-            d = kde_entropy(s, w, n=n, sigma=sigma) - kde_entropy(s, w, n=n, sigma=sigma, dtype=np.float64)
-            assert np.max(np.abs(d)) < 1e-4
 
 
 # --- eq. 3-4 and eq. 2 ------------------------------------------------------------------------------
@@ -208,8 +219,8 @@ def test_rbpf_entropy_is_position_plus_angular_term():
 ALL = [
     ("weight", lambda s, w, S: ESTIMATORS["weight"](s, w)),
     ("gauss", lambda s, w, S: gauss_entropy(s, w)),
-    ("kde", lambda s, w, S: kde_entropy(s, w, dtype=np.float64)),
-    ("kde-heavy", lambda s, w, S: kde_entropy(s, w, n=0.5, dtype=np.float64)),
+    ("kde", lambda s, w, S: kde_entropy(s, w)),
+    ("kde-heavy", lambda s, w, S: kde_entropy(s, w, n=0.5)),
     ("kde-proper", lambda s, w, S: kde_entropy(s, w, n=0.8, sigma=0.4, include_constant=True)),
     ("angular", lambda s, w, S: angular_entropy(S, w)),
     ("rbpf", lambda s, w, S: rbpf_entropy(s, w, S, "kde")),
