@@ -465,3 +465,68 @@ def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
                       vert_normal, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
                       out_requeried)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# resample-move proposal: roughen the anchors by the local marginal posterior (roughen)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def roughen_rows(rows, info, z, h, anchor, rotation):
+    """For each ``j`` in ``rows``: ``dp = h L^-T z_j`` with ``L L^T = L_pp - L_pr L_rr^-1 L_rp + 1e-9 I`` (the
+    marginal information of p0; ``info[j]`` is the joint one of (p0, delta)), ``anchor[j] += dp`` and
+    ``rotation[j] = Exp(-L_rr^-1 L_rp dp) rotation[j]`` (the conditional mean of delta). In place; ``z``
+    (len(rows), 3) standard normal. Returns the number of rows whose information was not positive
+    definite (left unchanged; the caller raises)."""
+    Lrr = np.empty((3, 3))
+    Crr = np.empty((3, 3))
+    X = np.empty((3, 3))  # L_rr^-1 L_rp
+    marg = np.empty((3, 3))
+    C = np.empty((3, 3))
+    E = np.empty((3, 3))
+    Rn = np.empty((3, 3))
+    bad = 0
+    for n in range(rows.shape[0]):
+        j = rows[n]
+        for a_ in range(3):
+            for c_ in range(3):
+                Lrr[a_, c_] = info[j, 3 + a_, 3 + c_]
+        if not _cholesky3(Lrr, Crr):
+            bad += 1
+            continue
+        for c_ in range(3):  # column c_ of L_rp is row c_ of L_pr
+            x0, x1, x2 = _chol_solve3(Crr, info[j, 3, c_], info[j, 4, c_], info[j, 5, c_])
+            X[0, c_] = x0
+            X[1, c_] = x1
+            X[2, c_] = x2
+        for a_ in range(3):
+            for c_ in range(3):
+                marg[a_, c_] = info[j, a_, c_] - (info[j, a_, 3] * X[0, c_] + info[j, a_, 4] * X[1, c_]
+                                                  + info[j, a_, 5] * X[2, c_])
+        for a_ in range(3):
+            for c_ in range(a_, 3):
+                s = 0.5 * (marg[a_, c_] + marg[c_, a_]) + (1e-9 if a_ == c_ else 0.0)
+                marg[a_, c_] = s
+                marg[c_, a_] = s
+        if not _cholesky3(marg, C):
+            bad += 1
+            continue
+        # dp = h C^-T z (back substitution on the upper-triangular C^T)
+        p2 = z[n, 2] / C[2, 2]
+        p1 = (z[n, 1] - C[2, 1] * p2) / C[1, 1]
+        p0 = (z[n, 0] - C[1, 0] * p1 - C[2, 0] * p2) / C[0, 0]
+        p0 *= h
+        p1 *= h
+        p2 *= h
+        anchor[j, 0] += p0
+        anchor[j, 1] += p1
+        anchor[j, 2] += p2
+        exp_so3_into(-(X[0, 0] * p0 + X[0, 1] * p1 + X[0, 2] * p2), -(X[1, 0] * p0 + X[1, 1] * p1 + X[1, 2] * p2),
+                     -(X[2, 0] * p0 + X[2, 1] * p1 + X[2, 2] * p2), E)
+        for a_ in range(3):
+            for c_ in range(3):
+                Rn[a_, c_] = (E[a_, 0] * rotation[j, 0, c_] + E[a_, 1] * rotation[j, 1, c_]
+                              + E[a_, 2] * rotation[j, 2, c_])
+        for a_ in range(3):
+            for c_ in range(3):
+                rotation[j, a_, c_] = Rn[a_, c_]
+    return bad

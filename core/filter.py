@@ -38,12 +38,11 @@ kernel of guessed width.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
 from . import _filter_kernels as FK
-from .rotations import exp_so3
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -316,6 +315,12 @@ def refine_rotations(
     return int(requeried.sum())
 
 
+# Fields a move proposal changes: written in place (copied first) ...
+_MOVED = ("anchor", "rotation", "plane_n", "plane_o", "lin_point")
+# ... and assigned anew by refine_rotations.
+_REFINED = ("cov", "noise", "info", "log_evidence")
+
+
 def move_anchors(
     ps: ParticleSet,
     displacements: np.ndarray,
@@ -340,17 +345,16 @@ def move_anchors(
     posterior instead of a kernel of guessed width. ``anchor_region`` (points -> bool), the support of
     the uniform anchor prior, rejects proposals that leave it. Returns the acceptance rate.
     """
-    prop = ps.take(np.arange(len(ps)))
+    # The proposal copies what roughen and refine_rotations write; weights and rotation priors are shared.
+    prop = replace(ps, **{name: np.array(getattr(ps, name), dtype=np.float64, order="C") for name in _MOVED})
     roughen(prop, np.ones(len(ps), bool), scale, rng)
     refine_rotations(prop, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
                      iterations, reassociate, approaches)
     accept = np.log(rng.random(len(ps))) < prop.log_evidence - ps.log_evidence
     if anchor_region is not None:
         accept &= anchor_region(prop.anchor)
-    for f in fields(ps):
-        if f.name == "log_weight":
-            continue
-        getattr(ps, f.name)[accept] = getattr(prop, f.name)[accept]
+    for name in (*_MOVED, *_REFINED):
+        getattr(ps, name)[accept] = getattr(prop, name)[accept]
     return float(accept.mean())
 
 
@@ -383,19 +387,16 @@ def roughen(particles: ParticleSet, jitter: np.ndarray, h: float, rng: np.random
     idx = np.flatnonzero(jitter)
     if len(idx) == 0 or h <= 0:
         return
-    L = particles.info[idx]
-    L_pp, L_pr, L_rr = L[:, :3, :3], L[:, :3, 3:], L[:, 3:, 3:]
-    L_rp = np.swapaxes(L_pr, 1, 2)
-    L_rr_inv_L_rp = np.linalg.solve(L_rr, L_rp)
-    marg = L_pp - L_pr @ L_rr_inv_L_rp
-    marg = 0.5 * (marg + np.swapaxes(marg, 1, 2)) + 1e-9 * np.eye(3)
-    # Sample N(0, marg^-1) as L^-T z with marg = L L^T (Cholesky of the information).
-    chol = np.linalg.cholesky(marg)
     z = rng.standard_normal((len(idx), 3))
-    dp = np.linalg.solve(np.swapaxes(chol, 1, 2), z[:, :, None])[:, :, 0] * h
-    d_delta = -np.einsum("nab,nb->na", L_rr_inv_L_rp, dp)
-    particles.anchor[idx] += dp
-    particles.rotation[idx] = exp_so3(d_delta) @ particles.rotation[idx]
+    for name in ("anchor", "rotation"):  # written in place by the kernel
+        a = getattr(particles, name)
+        if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
+            setattr(particles, name, np.array(a, dtype=np.float64, order="C"))
+    # Compiled (3x3 Cholesky solves per row; the numpy form is tests/core/reference_filter.py).
+    bad = FK.roughen_rows(idx, np.ascontiguousarray(particles.info, dtype=float), z, float(h), particles.anchor,
+                          particles.rotation)
+    if bad:
+        raise np.linalg.LinAlgError(f"{bad} particles have a joint information that is not positive definite")
 
 
 @dataclass(frozen=True)

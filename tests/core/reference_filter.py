@@ -152,3 +152,22 @@ def _reassociate(ps: ParticleSet, x: np.ndarray, model, tol: float) -> int:
     ps.plane_o[jj, tt] = np.einsum("na,na->n", q.normal, x[jj, tt]) - q.distance
     ps.lin_point[jj, tt] = x[jj, tt]
     return len(jj)
+
+
+def roughen_reference(particles: ParticleSet, jitter: np.ndarray, h: float, rng: np.random.Generator) -> None:
+    """numpy form of :func:`touchreg.core.filter.roughen` (batched LU solves, scipy's Exp)."""
+    idx = np.flatnonzero(jitter)
+    if len(idx) == 0 or h <= 0:
+        return
+    L = particles.info[idx]
+    L_pp, L_pr, L_rr = L[:, :3, :3], L[:, :3, 3:], L[:, 3:, 3:]
+    L_rp = np.swapaxes(L_pr, 1, 2)
+    L_rr_inv_L_rp = np.linalg.solve(L_rr, L_rp)
+    marg = L_pp - L_pr @ L_rr_inv_L_rp
+    marg = 0.5 * (marg + np.swapaxes(marg, 1, 2)) + 1e-9 * np.eye(3)
+    chol = np.linalg.cholesky(marg)  # marg = L L^T; N(0, marg^-1) is L^-T z
+    z = rng.standard_normal((len(idx), 3))
+    dp = np.linalg.solve(np.swapaxes(chol, 1, 2), z[:, :, None])[:, :, 0] * h
+    d_delta = -np.einsum("nab,nb->na", L_rr_inv_L_rp, dp)
+    particles.anchor[idx] += dp
+    particles.rotation[idx] = exp_so3(d_delta) @ particles.rotation[idx]

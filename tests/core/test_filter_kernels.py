@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_filter import contact_update_reference, refine_rotations_reference
+from reference_filter import contact_update_reference, refine_rotations_reference, roughen_reference
 from scipy.spatial.transform import Rotation
 from touchreg.app.simulate import get_model, get_scenario
 from touchreg.core import _filter_kernels as FK
 from touchreg.core import _kernels as K
-from touchreg.core.filter import FilterConfig, ParticleSchedule, contact_update, refine_rotations
+from touchreg.core.filter import FilterConfig, ParticleSchedule, contact_update, refine_rotations, roughen
 from touchreg.core.prior import initialize
 from touchreg.core.simulation import RandomSelector, draw_world
 
@@ -86,6 +86,24 @@ def test_refine_rotations_matches_numpy_reference(obj, mode):
     # noise and information carry 1/r for outlier-like residuals (up to 1e12 R): compare relatively
     assert _close(p_new.noise, p_ref.noise, rel=1e-6, abs_=0)
     assert _close(p_new.info, p_ref.info, rel=1e-6, abs_=1e-6)
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
+def test_roughen_matches_numpy_reference(obj, mode):
+    filt, _, _ = filter_after(obj, mode, 6)
+    ps = filt.particles
+    jitter = np.arange(len(ps)) % 3 != 1  # a subset of rows: the others must not move
+    p_ref, p_new = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
+    roughen_reference(p_ref, jitter, 0.7, np.random.default_rng(4))
+    roughen(p_new, jitter, 0.7, np.random.default_rng(4))  # the same normal draws
+    assert _close(p_new.anchor, p_ref.anchor, rel=1e-10, abs_=1e-10)
+    assert _close(p_new.rotation, p_ref.rotation, rel=1e-10, abs_=1e-10)
+    assert np.array_equal(p_new.anchor[~jitter], ps.anchor[~jitter])
+    assert not np.allclose(p_new.anchor[jitter], ps.anchor[jitter])
+    broken = ps.take(np.arange(len(ps)))
+    broken.info[5] = -np.eye(6)  # not positive definite: an error, not a nan anchor
+    with pytest.raises(np.linalg.LinAlgError):
+        roughen(broken, np.ones(len(ps), bool), 0.7, np.random.default_rng(4))
 
 
 def test_so3_maps_match_scipy_at_small_medium_and_near_pi_angles():
