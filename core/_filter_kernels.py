@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._kernels import signed_distance_point
+from ._kernels import morton_code, signed_distance_point
 
 _JIT = dict(cache=True, error_model="numpy", fastmath=False)
 LOG_2PI = math.log(2.0 * math.pi)
@@ -160,6 +160,26 @@ def _inlier_responsibility(log_in, log_out):
 # ----------------------------------------------------------------------------------------------------------
 # one contact, N rows: iterated EKF (contact_update)
 # ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def first_pass_codes(anchor, rotation, state_index, disp, disp_index, lo, inv_cell):
+    """Morton codes (:func:`touchreg.core._kernels.morton_codes`) of the rows' first-pass points
+    ``anchor[j] + rotation[j] disp[b]``, without gathering per-row copies of the states."""
+    n = state_index.shape[0]
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        j = state_index[i]
+        b = disp_index[i]
+        ux = disp[b, 0]
+        uy = disp[b, 1]
+        uz = disp[b, 2]
+        out[i] = morton_code(
+            anchor[j, 0] + rotation[j, 0, 0] * ux + rotation[j, 0, 1] * uy + rotation[j, 0, 2] * uz,
+            anchor[j, 1] + rotation[j, 1, 0] * ux + rotation[j, 1, 1] * uy + rotation[j, 1, 2] * uz,
+            anchor[j, 2] + rotation[j, 2, 0] * ux + rotation[j, 2, 1] * uy + rotation[j, 2, 2] * uz,
+            lo, inv_cell)
+    return out
+
+
 @njit(**_JIT)
 def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in,
                 log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,

@@ -464,11 +464,17 @@ def morton_codes(pts, lo, inv_cell):
     n = pts.shape[0]
     out = np.empty(n, np.int64)
     for i in range(n):
-        x = np.int64(min(max((pts[i, 0] - lo[0]) * inv_cell, 0.0), 1023.0))
-        y = np.int64(min(max((pts[i, 1] - lo[1]) * inv_cell, 0.0), 1023.0))
-        z = np.int64(min(max((pts[i, 2] - lo[2]) * inv_cell, 0.0), 1023.0))
-        out[i] = _spread_bits(x) | (_spread_bits(y) << 1) | (_spread_bits(z) << 2)
+        out[i] = morton_code(pts[i, 0], pts[i, 1], pts[i, 2], lo, inv_cell)
     return out
+
+
+@njit(**_JIT)
+def morton_code(px, py, pz, lo, inv_cell):
+    """:func:`morton_codes` of one point."""
+    x = np.int64(min(max((px - lo[0]) * inv_cell, 0.0), 1023.0))
+    y = np.int64(min(max((py - lo[1]) * inv_cell, 0.0), 1023.0))
+    z = np.int64(min(max((pz - lo[2]) * inv_cell, 0.0), 1023.0))
+    return _spread_bits(x) | (_spread_bits(y) << 1) | (_spread_bits(z) << 2)
 
 
 # ----------------------------------------------------------------------------------------------------------

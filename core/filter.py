@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import _filter_kernels as FK
+from .geometry import SORT_MIN_QUERIES
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -248,8 +249,12 @@ def contact_update(
     m = np.empty((n_rows, 3))
     if n_rows:
         kernel = model._pick(FK.iekf_rows, FK.iekf_rows_serial, n_rows)
-        first = anchor[si] + np.einsum("nab,nb->na", rotation[si], displacement[ui])  # first-pass points
-        kernel(model._query_order(first), anchor, rotation, cov, si, displacement, ui, int(passes),
+        if n_rows < SORT_MIN_QUERIES:
+            order = np.arange(n_rows)
+        else:  # by the Morton code of the first-pass points (as MeshModel._query_order)
+            order = model._order_by_code(FK.first_pass_codes(anchor, rotation, si, displacement, ui,
+                                                             model.bounds[0], model._morton_inv_cell))
+        kernel(order, anchor, rotation, cov, si, displacement, ui, int(passes),
                measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
                *model._geometry_args(), rot_new, cov_new, log_lik, r, d0, gradient, noise, offset, m)
     normal = gradient[:, :3]
