@@ -117,23 +117,60 @@ def _kde_set(X, w, n, scale, out, d2, bits, pw):
         out[j] += tot
 
 
+@njit(**_JIT)
+def _transpose_set(s, X):
+    """``X[c, i] = s[i, c]``: one set's coordinates, contiguous over the particles."""
+    K, d = s.shape
+    for i in range(K):
+        for c in range(d):
+            X[c, i] = s[i, c]
+
+
 @njit(**_JIT, parallel=True)
-def kde_inner(X, w, n, scale, out):
-    """``out[b, j] = sum_i w[b, i] k(X[b, :, j] - X[b, :, i])`` for ``X`` (B, d, K), ``w`` (B, K); ``out`` zeroed."""
-    B, d, K = X.shape
+def kde_inner(s, w, n, scale, out):
+    """``out[b, j] = sum_i w[b, i] k(s[b, j] - s[b, i])`` for positions ``s`` (B, K, d), ``w`` (B, K); ``out``
+    zeroed. Only differences of positions enter, so no centring is needed for precision."""
+    B, K, d = s.shape
     for b in prange(B):
+        X = np.empty((d, K))
+        _transpose_set(s[b], X)
         d2 = np.empty(K)
         pw = np.empty(K)
         bits = np.empty(K, np.int64)
-        _kde_set(X[b], w[b], n, scale, out[b], d2, bits, pw)
+        _kde_set(X, w[b], n, scale, out[b], d2, bits, pw)
 
 
 @njit(**_JIT)
-def kde_inner_serial(X, w, n, scale, out):
+def kde_inner_serial(s, w, n, scale, out):
     """Single-threaded twin of :func:`kde_inner`."""
-    B, d, K = X.shape
+    B, K, d = s.shape
+    X = np.empty((d, K))
     d2 = np.empty(K)
     pw = np.empty(K)
     bits = np.empty(K, np.int64)
     for b in range(B):
-        _kde_set(X[b], w[b], n, scale, out[b], d2, bits, pw)
+        _transpose_set(s[b], X)
+        _kde_set(X, w[b], n, scale, out[b], d2, bits, pw)
+
+
+# fastmath off: the determinant's sign test must see exact IEEE comparisons
+@njit(cache=True, error_model="numpy")
+def weighted_logdet3(Sigma, w, out):
+    """``out[b] = sum_j w[b, j] log|Sigma[b, j]|`` for 3x3 ``Sigma`` (B, J, 3, 3), skipping zero weights.
+    Returns the number of weighted matrices whose determinant is not positive (the caller raises)."""
+    B, J = w.shape
+    bad = 0
+    for b in range(B):
+        acc = 0.0
+        for j in range(J):
+            if w[b, j] > 0.0:
+                S = Sigma[b, j]
+                det = (S[0, 0] * (S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1])
+                       - S[0, 1] * (S[1, 0] * S[2, 2] - S[1, 2] * S[2, 0])
+                       + S[0, 2] * (S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]))
+                if not det > 0.0:
+                    bad += 1
+                    continue
+                acc += w[b, j] * math.log(det)
+        out[b] = acc
+    return bad

@@ -36,13 +36,15 @@ CHUNK = 64
 # ----------------------------------------------------------------------------------------------------------
 @njit(**_JIT)
 def exp_so3_into(dx, dy, dz, out):
-    """``out = Exp([delta]x)`` (Rodrigues; second-order series below 1e-8 rad)."""
+    """``out = Exp([delta]x)`` (Rodrigues). Below 0.1 rad -- every IEKF and Gauss-Newton step -- the
+    coefficients ``sin(t)/t`` and ``(1 - cos t)/t^2`` are their Taylor series to ``t^8`` (truncation
+    < 3e-18, below round-off; no sin/cos calls, and no cancellation in ``1 - cos t``)."""
     th2 = dx * dx + dy * dy + dz * dz
-    th = math.sqrt(th2)
-    if th < 1e-8:
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
+    if th2 < 0.01:
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
+        b = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
     else:
+        th = math.sqrt(th2)
         a = math.sin(th) / th
         b = (1.0 - math.cos(th)) / th2
     out[0, 0] = 1.0 - b * (dy * dy + dz * dz)
@@ -157,6 +159,16 @@ def _inlier_responsibility(log_in, log_out):
     return 1.0 / (1.0 + math.exp(min(log_out - log_in, 700.0)))
 
 
+@njit(**_JIT)
+def _mixture(log_in, log_out):
+    """``(_logaddexp(log_in, log_out), _inlier_responsibility(log_in, log_out))`` sharing one exp when the
+    inlier term dominates (the same values, bit for bit)."""
+    if log_in >= log_out:
+        e = math.exp(log_out - log_in)
+        return log_in + math.log1p(e), 1.0 / (1.0 + e)
+    return _logaddexp(log_in, log_out), _inlier_responsibility(log_in, log_out)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # one contact, N rows: iterated EKF (contact_update)
 # ----------------------------------------------------------------------------------------------------------
@@ -210,7 +222,8 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
         d = nx = ny = nz = 0.0
         hx = hy = hz = kx = ky = kz = y = noise = log_lik = r = 0.0
         mx = my = mz = 0.0
-        for it in range(max(1, passes)):
+        last = max(1, passes) - 1
+        for it in range(last + 1):
             vx = Ri[0, 0] * ux + Ri[0, 1] * uy + Ri[0, 2] * uz
             vy = Ri[1, 0] * ux + Ri[1, 1] * uy + Ri[1, 2] * uz
             vz = Ri[2, 0] * ux + Ri[2, 1] * uy + Ri[2, 2] * uz
@@ -233,8 +246,10 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
             S = HPHt + R_noise
             y = -d + hx * dlx + hy * dly + hz * dlz  # IEKF innovation at the current linearization point
             log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(S) + y * y / S)
-            log_lik = _logaddexp(log_in, log_out)
-            r = _inlier_responsibility(log_in, log_out)
+            if it == last:  # the weight is that of the final linearization; earlier passes need only r
+                log_lik, r = _mixture(log_in, log_out)
+            else:
+                r = _inlier_responsibility(log_in, log_out)
             noise = R_noise / max(r, 1e-12)
             g = 1.0 / (HPHt + noise)
             kx = px_ * g

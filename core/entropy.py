@@ -167,8 +167,7 @@ def kde_entropy(
     ``w_max * sum_i (w_i / w_max) k_ij`` with the diagonal term ``w_j`` exact, so it never underflows
     for a particle of non-zero weight; relative weights below ``W_FLOOR`` (1e-150) and kernel values
     below ``exp(E_FLOOR)`` (5e-131) are dropped so nothing is subnormal - a change below ``K * 1e-130``
-    relative. Positions are centred per set first (the distances do not need it; it keeps the
-    coordinates small whatever the frame).
+    relative. Only differences of positions enter the kernel, so no centring is needed.
     """
     s = np.asarray(s, dtype=np.float64)
     if s.ndim < 2:
@@ -181,14 +180,12 @@ def kde_entropy(
     wf = w.reshape(-1, K)
     B = sf.shape[0]
 
-    # (B, d, K): each coordinate contiguous over the particles, the kernel's vectorized axis
-    X = np.ascontiguousarray(np.swapaxes(sf - sf.mean(axis=1, keepdims=True), 1, 2))
     w_max = wf.max(axis=1, keepdims=True)
     w_rel = wf / w_max  # in [0, 1], max 1
     w_rel = np.where(w_rel < EK.W_FLOOR, 0.0, w_rel)
     inner = np.zeros((B, K))  # sum_i (w_i / w_max) k_ij
     kernel = EK.kde_inner if B > 1 and numba.get_num_threads() > 1 else EK.kde_inner_serial
-    kernel(X, w_rel, float(n), -0.5 / float(sigma) ** n, inner)
+    kernel(np.ascontiguousarray(sf), w_rel, float(n), -0.5 / float(sigma) ** n, inner)
 
     inner = np.maximum(inner, w_rel)  # exact lower bound: the i = j term is w_j * 1
     pos = wf > 0
@@ -237,9 +234,16 @@ def angular_entropy(Sigma: np.ndarray, w: np.ndarray | None = None) -> np.ndarra
         raise ValueError("Sigma must have shape (..., J, d, d)")
     w = normalize_weights(w, Sigma.shape[:-2])
     d = Sigma.shape[-1]
+    if d == 3:  # compiled: the motion-selection batch holds M*C*K ~ 16 000 of them
+        batch, J = w.shape[:-1], w.shape[-1]
+        wlogdet = np.empty(int(np.prod(batch, dtype=np.int64)))
+        bad = EK.weighted_logdet3(np.ascontiguousarray(Sigma.reshape(-1, J, 3, 3)),
+                                  np.ascontiguousarray(w.reshape(-1, J)), wlogdet)
+        if bad:
+            raise ValueError("covariance is not positive definite")
+        return 0.5 * d * _LOG_2PIE + 0.5 * wlogdet.reshape(batch)
     pos = w > 0
-    eye = np.eye(d)
-    logdet = _logdet_spd(np.where(pos[..., None, None], Sigma, eye))
+    logdet = _logdet_spd(np.where(pos[..., None, None], Sigma, np.eye(d)))
     return 0.5 * d * _LOG_2PIE + 0.5 * np.sum(np.where(pos, w * logdet, 0.0), axis=-1)
 
 
