@@ -193,10 +193,10 @@ def first_pass_codes(anchor, rotation, state_index, disp, disp_index, lo, inv_ce
 
 
 @njit(**_JIT)
-def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in,
-                log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,
-                normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off,
-                out_m):
+def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, approach, approach_index,
+                passes, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size,
+                prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r,
+                out_d0, out_grad, out_noise, out_off, out_m, out_pos):
     st_node = np.empty(stack_size, np.int64)
     st_d = np.empty(stack_size)
     Ri = np.empty((3, 3))
@@ -284,6 +284,20 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
             for c_ in range(3):
                 out_rot[row, a_, c_] = (E[a_, 0] * rotation[j, 0, c_] + E[a_, 1] * rotation[j, 1, c_]
                                         + E[a_, 2] * rotation[j, 2, c_])
+        for a_ in range(3):  # the probe position under the posterior rotation, p0 + R' u
+            out_pos[row, a_] = anchor[j, a_] + (out_rot[row, a_, 0] * ux + out_rot[row, a_, 1] * uy
+                                                + out_rot[row, a_, 2] * uz)
+        if approach_index.shape[0] > 0:  # facing term: n . (R' a), the approach in object coordinates
+            ai = approach_index[row]
+            ax = approach[ai, 0]
+            ay = approach[ai, 1]
+            az = approach[ai, 2]
+            if math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az):
+                cos = 0.0
+                nv = (nx, ny, nz)
+                for a_ in range(3):
+                    cos += nv[a_] * (out_rot[row, a_, 0] * ax + out_rot[row, a_, 1] * ay + out_rot[row, a_, 2] * az)
+                log_lik += log_facing(cos, facing_floor, facing_width)
         out_ll[row] = log_lik
         out_r[row] = r
         out_noise[row] = noise
@@ -300,37 +314,174 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
 
 
 @njit(**_JIT, parallel=True)
-def iekf_rows(order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in, log_out,
-              box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
-              radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m):
+def iekf_rows(order, anchor, rotation, cov, state_index, disp, disp_index, approach, approach_index, passes, R_noise,
+              log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
+              edge_normal, vert_normal, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0,
+              out_grad, out_noise, out_off, out_m, out_pos):
     """Iterated EKF of one contact for every row: state ``state_index[row]`` of (anchor, rotation, cov),
-    displacement ``disp[disp_index[row]]``; rows processed in the sequence ``order`` (Morton order of the
-    first-pass points, so consecutive traversals share cache lines)."""
+    displacement ``disp[disp_index[row]]``, approach direction ``approach[approach_index[row]]`` (no facing
+    term for a row whose approach is not finite, none at all when ``approach_index`` is empty); rows
+    processed in the sequence ``order`` (Morton order of the first-pass points, so consecutive traversals
+    share cache lines)."""
     n_rows = state_index.shape[0]
     for ci in prange((n_rows + CHUNK - 1) // CHUNK):
-        _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise,
-                    log_eps_in, log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
-                    feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise,
-                    out_off, out_m)
+        _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, approach,
+                    approach_index, passes, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child,
+                    count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+                    out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos)
 
 
 @njit(**_JIT)
-def iekf_rows_serial(order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise, log_eps_in, log_out,
-                     box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,
-                     normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off,
-                     out_m):
+def iekf_rows_serial(order, anchor, rotation, cov, state_index, disp, disp_index, approach, approach_index, passes,
+                     R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size,
+                     prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll,
+                     out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos):
     """Single-threaded twin of :func:`iekf_rows`."""
     n_rows = state_index.shape[0]
     for ci in range((n_rows + CHUNK - 1) // CHUNK):
-        _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, passes, R_noise,
-                    log_eps_in, log_out, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
-                    feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise,
-                    out_off, out_m)
+        _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, approach,
+                    approach_index, passes, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child,
+                    count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+                    out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # all contacts, J particles: batch Gauss-Newton re-linearization (refine_rotations)
 # ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
+                     P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width,
+                     box, child, count, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+                     out_cov, out_noise, out_info, st_node, st_d, R, E, tmp, A, L, H, res, W):
+    """Batch Gauss-Newton of one particle: ``anchor`` (3,), ``rotation`` (3, 3) and its contact planes
+    ``plane_n`` (T, 3), ``plane_o`` (T,), ``lin_point`` (T, 3) are updated in place; ``out_cov`` (3, 3),
+    ``out_noise`` (T,), ``out_info`` (6, 6) written. The rest are scratch. Returns
+    ``(Laplace log-evidence, number of re-queried planes)``."""
+    T = U.shape[0]
+    log_in0 = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise))  # inlier log-density at zero residual
+    requeried = 0
+    for a_ in range(3):
+        for c_ in range(3):
+            R[a_, c_] = rotation[a_, c_]
+    ex = ey = ez = 0.0
+    dlx = dly = dlz = 0.0
+    for _ in range(max(1, iterations)):
+        for a_ in range(3):
+            for c_ in range(3):
+                A[a_, c_] = P0[a_, c_]
+        g0 = g1 = g2 = 0.0
+        for t in range(T):
+            vx = R[0, 0] * U[t, 0] + R[0, 1] * U[t, 1] + R[0, 2] * U[t, 2]
+            vy = R[1, 0] * U[t, 0] + R[1, 1] * U[t, 1] + R[1, 2] * U[t, 2]
+            vz = R[2, 0] * U[t, 0] + R[2, 1] * U[t, 1] + R[2, 2] * U[t, 2]
+            x0 = anchor[0] + vx
+            x1 = anchor[1] + vy
+            x2 = anchor[2] + vz
+            q0 = x0 - lin_point[t, 0]
+            q1 = x1 - lin_point[t, 1]
+            q2 = x2 - lin_point[t, 2]
+            if q0 * q0 + q1 * q1 + q2 * q2 > tol2:  # moved: re-query this contact's plane
+                d, nx, ny, nz, k, _, _, _, _ = signed_distance_point(
+                    x0, x1, x2, -1, 0.0, 0.0, 0.0, 0.0, box, child, count, tri, st_node, st_d, prim_topo,
+                    edge_normal, vert_normal, feature_tol, normal_eps, radius, False)
+                plane_n[t, 0] = nx
+                plane_n[t, 1] = ny
+                plane_n[t, 2] = nz
+                plane_o[t] = nx * x0 + ny * x1 + nz * x2 - d
+                lin_point[t, 0] = x0
+                lin_point[t, 1] = x1
+                lin_point[t, 2] = x2
+                requeried += 1
+            nx = plane_n[t, 0]
+            ny = plane_n[t, 1]
+            nz = plane_n[t, 2]
+            r = nx * x0 + ny * x1 + nz * x2 - plane_o[t]
+            H[t, 0] = vy * nz - vz * ny  # d r / d delta = (R u x n)^T
+            H[t, 1] = vz * nx - vx * nz
+            H[t, 2] = vx * ny - vy * nx
+            # IRLS weight 1 / (R / inlier responsibility)
+            log_in = log_in0 - 0.5 * r * r / R_noise
+            rr = _inlier_responsibility(log_in, log_out)
+            W[t] = 1.0 / (R_noise / max(rr, 1e-12))
+            res[t] = r
+            for a_ in range(3):
+                for c_ in range(3):
+                    A[a_, c_] += W[t] * H[t, a_] * H[t, c_]
+            g0 += W[t] * H[t, 0] * r
+            g1 += W[t] * H[t, 1] * r
+            g2 += W[t] * H[t, 2] * r
+        # prior error e = Log(R R0^T)
+        for a_ in range(3):
+            for c_ in range(3):
+                tmp[a_, c_] = (R[a_, 0] * prior_rotation[c_, 0] + R[a_, 1] * prior_rotation[c_, 1]
+                               + R[a_, 2] * prior_rotation[c_, 2])
+        ex, ey, ez = log_so3(tmp)
+        g0 += P0[0, 0] * ex + P0[0, 1] * ey + P0[0, 2] * ez
+        g1 += P0[1, 0] * ex + P0[1, 1] * ey + P0[1, 2] * ez
+        g2 += P0[2, 0] * ex + P0[2, 1] * ey + P0[2, 2] * ez
+        _cholesky3(A, L)
+        s0, s1, s2 = _chol_solve3(L, g0, g1, g2)
+        dlx, dly, dlz = -s0, -s1, -s2
+        exp_so3_into(dlx, dly, dlz, E)
+        _matmul3(E, R, tmp)
+        for a_ in range(3):
+            for c_ in range(3):
+                R[a_, c_] = tmp[a_, c_]
+    for a_ in range(3):
+        for c_ in range(3):
+            rotation[a_, c_] = R[a_, c_]
+    # covariance = A^-1 (columns by Cholesky solves), symmetrized
+    for c_ in range(3):
+        e0 = 1.0 if c_ == 0 else 0.0
+        e1 = 1.0 if c_ == 1 else 0.0
+        e2 = 1.0 if c_ == 2 else 0.0
+        s0, s1, s2 = _chol_solve3(L, e0, e1, e2)
+        tmp[0, c_] = s0
+        tmp[1, c_] = s1
+        tmp[2, c_] = s2
+    for a_ in range(3):
+        for c_ in range(3):
+            out_cov[a_, c_] = 0.5 * (tmp[a_, c_] + tmp[c_, a_])
+    # joint information of (p0, delta); residuals and prior error predicted linearly at the solution
+    for a_ in range(6):
+        for c_ in range(6):
+            out_info[a_, c_] = 0.0
+    for a_ in range(3):
+        for c_ in range(3):
+            out_info[a_, c_] = P0_anchor[a_, c_]
+            out_info[3 + a_, 3 + c_] = A[a_, c_]
+    log_lik = 0.0
+    for t in range(T):
+        out_noise[t] = 1.0 / W[t]
+        n0 = plane_n[t, 0]
+        n1 = plane_n[t, 1]
+        n2 = plane_n[t, 2]
+        nv = (n0, n1, n2)
+        for a_ in range(3):
+            for c_ in range(3):
+                out_info[a_, c_] += W[t] * nv[a_] * nv[c_]
+                out_info[a_, 3 + c_] += W[t] * nv[a_] * H[t, c_]
+        r = res[t] + H[t, 0] * dlx + H[t, 1] * dly + H[t, 2] * dlz
+        log_in = log_in0 - 0.5 * r * r / R_noise
+        log_lik += _logaddexp(log_in, log_out)
+        if has_approach[t]:  # facing term under the final rotation: n . (R a)
+            ax = R[0, 0] * approaches[t, 0] + R[0, 1] * approaches[t, 1] + R[0, 2] * approaches[t, 2]
+            ay = R[1, 0] * approaches[t, 0] + R[1, 1] * approaches[t, 1] + R[1, 2] * approaches[t, 2]
+            az = R[2, 0] * approaches[t, 0] + R[2, 1] * approaches[t, 1] + R[2, 2] * approaches[t, 2]
+            log_lik += log_facing(n0 * ax + n1 * ay + n2 * az, facing_floor, facing_width)
+    for a_ in range(3):
+        for c_ in range(3):
+            out_info[3 + c_, a_] = out_info[a_, 3 + c_]
+    ex += dlx
+    ey += dly
+    ez += dlz
+    quad = (ex * (P0[0, 0] * ex + P0[0, 1] * ey + P0[0, 2] * ez)
+            + ey * (P0[1, 0] * ex + P0[1, 1] * ey + P0[1, 2] * ez)
+            + ez * (P0[2, 0] * ex + P0[2, 1] * ey + P0[2, 2] * ez))
+    logdet_A = 2.0 * (math.log(L[0, 0]) + math.log(L[1, 1]) + math.log(L[2, 2]))
+    return log_lik - 0.5 * quad - 0.5 * (logdet_A - logdet_P0), requeried
+
+
 @njit(**_JIT)
 def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point,
                   P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
@@ -348,130 +499,12 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
     H = np.empty((T, 3))
     res = np.empty(T)
     W = np.empty(T)
-    log_in0 = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise))  # inlier log-density at zero residual
     for j in range(ci * CHUNK, min(J, (ci + 1) * CHUNK)):
-        requeried = 0
-        for a_ in range(3):
-            for c_ in range(3):
-                R[a_, c_] = rotation[j, a_, c_]
-        ex = ey = ez = 0.0
-        dlx = dly = dlz = 0.0
-        for _ in range(max(1, iterations)):
-            for a_ in range(3):
-                for c_ in range(3):
-                    A[a_, c_] = P0[a_, c_]
-            g0 = g1 = g2 = 0.0
-            for t in range(T):
-                vx = R[0, 0] * U[t, 0] + R[0, 1] * U[t, 1] + R[0, 2] * U[t, 2]
-                vy = R[1, 0] * U[t, 0] + R[1, 1] * U[t, 1] + R[1, 2] * U[t, 2]
-                vz = R[2, 0] * U[t, 0] + R[2, 1] * U[t, 1] + R[2, 2] * U[t, 2]
-                x0 = anchor[j, 0] + vx
-                x1 = anchor[j, 1] + vy
-                x2 = anchor[j, 2] + vz
-                q0 = x0 - lin_point[j, t, 0]
-                q1 = x1 - lin_point[j, t, 1]
-                q2 = x2 - lin_point[j, t, 2]
-                if q0 * q0 + q1 * q1 + q2 * q2 > tol2:  # moved: re-query this contact's plane
-                    d, nx, ny, nz, k, _, _, _, _ = signed_distance_point(
-                        x0, x1, x2, -1, 0.0, 0.0, 0.0, 0.0, box, child, count, tri, st_node, st_d, prim_topo,
-                        edge_normal, vert_normal, feature_tol, normal_eps, radius, False)
-                    plane_n[j, t, 0] = nx
-                    plane_n[j, t, 1] = ny
-                    plane_n[j, t, 2] = nz
-                    plane_o[j, t] = nx * x0 + ny * x1 + nz * x2 - d
-                    lin_point[j, t, 0] = x0
-                    lin_point[j, t, 1] = x1
-                    lin_point[j, t, 2] = x2
-                    requeried += 1
-                nx = plane_n[j, t, 0]
-                ny = plane_n[j, t, 1]
-                nz = plane_n[j, t, 2]
-                r = nx * x0 + ny * x1 + nz * x2 - plane_o[j, t]
-                H[t, 0] = vy * nz - vz * ny  # d r / d delta = (R u x n)^T
-                H[t, 1] = vz * nx - vx * nz
-                H[t, 2] = vx * ny - vy * nx
-                # IRLS weight 1 / (R / inlier responsibility)
-                log_in = log_in0 - 0.5 * r * r / R_noise
-                rr = _inlier_responsibility(log_in, log_out)
-                W[t] = 1.0 / (R_noise / max(rr, 1e-12))
-                res[t] = r
-                for a_ in range(3):
-                    for c_ in range(3):
-                        A[a_, c_] += W[t] * H[t, a_] * H[t, c_]
-                g0 += W[t] * H[t, 0] * r
-                g1 += W[t] * H[t, 1] * r
-                g2 += W[t] * H[t, 2] * r
-            # prior error e = Log(R R0^T)
-            for a_ in range(3):
-                for c_ in range(3):
-                    tmp[a_, c_] = (R[a_, 0] * prior_rotation[j, c_, 0] + R[a_, 1] * prior_rotation[j, c_, 1]
-                                   + R[a_, 2] * prior_rotation[j, c_, 2])
-            ex, ey, ez = log_so3(tmp)
-            g0 += P0[0, 0] * ex + P0[0, 1] * ey + P0[0, 2] * ez
-            g1 += P0[1, 0] * ex + P0[1, 1] * ey + P0[1, 2] * ez
-            g2 += P0[2, 0] * ex + P0[2, 1] * ey + P0[2, 2] * ez
-            _cholesky3(A, L)
-            s0, s1, s2 = _chol_solve3(L, g0, g1, g2)
-            dlx, dly, dlz = -s0, -s1, -s2
-            exp_so3_into(dlx, dly, dlz, E)
-            _matmul3(E, R, tmp)
-            for a_ in range(3):
-                for c_ in range(3):
-                    R[a_, c_] = tmp[a_, c_]
-        for a_ in range(3):
-            for c_ in range(3):
-                rotation[j, a_, c_] = R[a_, c_]
-        # covariance = A^-1 (columns by Cholesky solves), symmetrized
-        for c_ in range(3):
-            e0 = 1.0 if c_ == 0 else 0.0
-            e1 = 1.0 if c_ == 1 else 0.0
-            e2 = 1.0 if c_ == 2 else 0.0
-            s0, s1, s2 = _chol_solve3(L, e0, e1, e2)
-            tmp[0, c_] = s0
-            tmp[1, c_] = s1
-            tmp[2, c_] = s2
-        for a_ in range(3):
-            for c_ in range(3):
-                out_cov[j, a_, c_] = 0.5 * (tmp[a_, c_] + tmp[c_, a_])
-        # joint information of (p0, delta); residuals and prior error predicted linearly at the solution
-        for a_ in range(6):
-            for c_ in range(6):
-                out_info[j, a_, c_] = 0.0
-        for a_ in range(3):
-            for c_ in range(3):
-                out_info[j, a_, c_] = P0_anchor[a_, c_]
-                out_info[j, 3 + a_, 3 + c_] = A[a_, c_]
-        log_lik = 0.0
-        for t in range(T):
-            out_noise[j, t] = 1.0 / W[t]
-            n0 = plane_n[j, t, 0]
-            n1 = plane_n[j, t, 1]
-            n2 = plane_n[j, t, 2]
-            nv = (n0, n1, n2)
-            for a_ in range(3):
-                for c_ in range(3):
-                    out_info[j, a_, c_] += W[t] * nv[a_] * nv[c_]
-                    out_info[j, a_, 3 + c_] += W[t] * nv[a_] * H[t, c_]
-            r = res[t] + H[t, 0] * dlx + H[t, 1] * dly + H[t, 2] * dlz
-            log_in = log_in0 - 0.5 * r * r / R_noise
-            log_lik += _logaddexp(log_in, log_out)
-            if has_approach[t]:  # facing term under the final rotation: n . (R a)
-                ax = R[0, 0] * approaches[t, 0] + R[0, 1] * approaches[t, 1] + R[0, 2] * approaches[t, 2]
-                ay = R[1, 0] * approaches[t, 0] + R[1, 1] * approaches[t, 1] + R[1, 2] * approaches[t, 2]
-                az = R[2, 0] * approaches[t, 0] + R[2, 1] * approaches[t, 1] + R[2, 2] * approaches[t, 2]
-                log_lik += log_facing(n0 * ax + n1 * ay + n2 * az, facing_floor, facing_width)
-        for a_ in range(3):
-            for c_ in range(3):
-                out_info[j, 3 + c_, a_] = out_info[j, a_, 3 + c_]
-        ex += dlx
-        ey += dly
-        ez += dlz
-        quad = (ex * (P0[0, 0] * ex + P0[0, 1] * ey + P0[0, 2] * ez)
-                + ey * (P0[1, 0] * ex + P0[1, 1] * ey + P0[1, 2] * ez)
-                + ez * (P0[2, 0] * ex + P0[2, 1] * ey + P0[2, 2] * ez))
-        logdet_A = 2.0 * (math.log(L[0, 0]) + math.log(L[1, 1]) + math.log(L[2, 2]))
-        out_log_ev[j] = log_lik - 0.5 * quad - 0.5 * (logdet_A - logdet_P0)
-        out_requeried[j] = requeried
+        out_log_ev[j], out_requeried[j] = _refine_particle(
+            anchor[j], rotation[j], prior_rotation[j], U, approaches, has_approach, plane_n[j], plane_o[j],
+            lin_point[j], P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
+            facing_width, box, child, count, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
+            radius, out_cov[j], out_noise[j], out_info[j], st_node, st_d, R, E, tmp, A, L, H, res, W)
 
 
 @njit(**_JIT, parallel=True)
@@ -500,6 +533,86 @@ def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
                       vert_normal, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
                       out_requeried)
+
+
+@njit(**_JIT)
+def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
+                has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
+                edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
+    J = anchor.shape[0]
+    T = U.shape[0]
+    st_node = np.empty(stack_size, np.int64)
+    st_d = np.empty(stack_size)
+    R = np.empty((3, 3))
+    E = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    A = np.empty((3, 3))
+    L = np.empty((3, 3))
+    H = np.empty((T, 3))
+    res = np.empty(T)
+    W = np.empty(T)
+    rot = np.empty((3, 3))
+    pn = np.empty((T, 3))
+    po = np.empty(T)
+    lp = np.empty((T, 3))
+    c3 = np.empty((3, 3))
+    nz = np.empty(T)
+    i6 = np.empty((6, 6))
+    for j in range(ci * CHUNK, min(J, (ci + 1) * CHUNK)):
+        accepted[j] = False
+        if not allowed[j]:  # outside the anchor prior's support: rejected whatever its evidence
+            continue
+        rot[:, :] = prop_rotation[j]
+        pn[:, :] = plane_n[j]
+        po[:] = plane_o[j]
+        lp[:, :] = lin_point[j]
+        ev, _ = _refine_particle(
+            prop_anchor[j], rot, prior_rotation[j], U, approaches, has_approach, pn, po, lp, P0, P0_anchor,
+            logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count,
+            tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, c3, nz, i6, st_node, st_d, R, E,
+            tmp, A, L, H, res, W)
+        if log_u[j] < ev - log_ev[j]:  # Metropolis-Hastings with the Laplace evidences
+            accepted[j] = True
+            anchor[j, :] = prop_anchor[j]
+            rotation[j, :, :] = rot
+            plane_n[j, :, :] = pn
+            plane_o[j, :] = po
+            lin_point[j, :, :] = lp
+            cov[j, :, :] = c3
+            noise[j, :] = nz
+            info[j, :, :] = i6
+            log_ev[j] = ev
+
+
+@njit(**_JIT, parallel=True)
+def move(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches, has_approach,
+         plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
+         facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
+         feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
+    """One resample-move step for every particle: the batch Gauss-Newton of the proposal ``(prop_anchor,
+    prop_rotation)`` on a copy of the particle's contact planes, then Metropolis-Hastings on the Laplace
+    evidences (``log_u`` = log of uniform draws; ``allowed``: the proposal is inside the anchor prior's
+    support). An accepted proposal overwrites the particle's state, planes, covariance, noise,
+    information and evidence in place; ``accepted`` says which."""
+    for ci in prange((anchor.shape[0] + CHUNK - 1) // CHUNK):
+        _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
+                    has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                    log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
+                    edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
+
+
+@njit(**_JIT)
+def move_serial(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
+                has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
+                edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
+    """Single-threaded twin of :func:`move`."""
+    for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
+        _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
+                    has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                    log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
+                    edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
 
 
 # ----------------------------------------------------------------------------------------------------------

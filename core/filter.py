@@ -192,6 +192,7 @@ class ContactUpdate:
     plane_normal: np.ndarray  # (N,3) local plane of the contact at the final linearization point ...
     plane_offset: np.ndarray  # (N,)  ... d(x) ~ n . x - o
     lin_point: np.ndarray  # (N,3)
+    position: np.ndarray | None = None  # (N,3) probe position under the posterior rotation, p0 + R' u
 
 
 def contact_update(
@@ -205,6 +206,7 @@ def contact_update(
     approach: np.ndarray | None = None,
     state_index: np.ndarray | None = None,
     displacement_index: np.ndarray | None = None,
+    approach_index: np.ndarray | None = None,
 ) -> ContactUpdate:
     """One contact's iterated-EKF rotation update and marginal weight, for N rows at once.
 
@@ -220,7 +222,8 @@ def contact_update(
 
     Row indirection (motion selection's ``M*C*K`` hypothetical updates, without copying the states):
     with ``state_index`` (N,), row ``i`` is state ``state_index[i]`` of ``anchor, rotation, cov``; with
-    ``displacement_index`` (N,), its displacement is ``displacement[displacement_index[i]]``.
+    ``displacement_index`` (N,), its displacement is ``displacement[displacement_index[i]]``; with
+    ``approach_index`` (N,), its approach is ``approach[approach_index[i]]`` (``approach`` then (A,3)).
 
     Compiled (``_filter_kernels.iekf_rows``; the numpy reference is ``tests/core/reference_filter.py``);
     a pass whose point moved less than its previous query's certified radius reuses that nearest
@@ -247,6 +250,19 @@ def contact_update(
     noise = np.empty(n_rows)
     offset = np.empty(n_rows)
     m = np.empty((n_rows, 3))
+    pos = np.empty((n_rows, 3))
+    if approach is None:
+        a, ai = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    else:
+        a = np.ascontiguousarray(np.asarray(approach, float).reshape(-1, 3))
+        if approach_index is not None:
+            ai = np.ascontiguousarray(approach_index, dtype=np.int64)
+        elif len(a) == 1:
+            ai = np.zeros(n_rows, dtype=np.int64)
+        elif len(a) == n_rows:
+            ai = np.arange(n_rows)
+        else:
+            raise ValueError(f"need one approach, or one per row ({n_rows}), got {len(a)}")
     if n_rows:
         kernel = model._pick(FK.iekf_rows, FK.iekf_rows_serial, n_rows)
         if n_rows < SORT_MIN_QUERIES:
@@ -254,15 +270,11 @@ def contact_update(
         else:  # by the Morton code of the first-pass points (as MeshModel._query_order)
             order = model._order_by_code(FK.first_pass_codes(anchor, rotation, si, displacement, ui,
                                                              model.bounds[0], model._morton_inv_cell))
-        kernel(order, anchor, rotation, cov, si, displacement, ui, int(passes),
+        kernel(order, anchor, rotation, cov, si, displacement, ui, a, ai, int(passes),
                measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
-               *model._geometry_args(), rot_new, cov_new, log_lik, r, d0, gradient, noise, offset, m)
-    normal = gradient[:, :3]
-    if approach is not None:
-        a = np.broadcast_to(np.asarray(approach, float), (n_rows, 3))
-        cos = np.einsum("na,nab,nb->n", normal, rot_new, a)  # n . (R a): the approach in object coordinates
-        log_lik = log_lik + measurement.log_facing(cos)
-    return ContactUpdate(rot_new, cov_new, log_lik, r, d0, gradient, noise, normal, offset, m)
+               measurement.facing_floor, measurement.facing_width, *model._geometry_args(), rot_new, cov_new,
+               log_lik, r, d0, gradient, noise, offset, m, pos)
+    return ContactUpdate(rot_new, cov_new, log_lik, r, d0, gradient, noise, gradient[:, :3], offset, m, pos)
 
 
 def refine_rotations(
@@ -290,8 +302,35 @@ def refine_rotations(
     ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
     (particle, contact) pairs.
     """
+    J, T = len(ps), len(displacements)
+    _writable(ps, ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point"))
+    cov = np.empty((J, 3, 3))
+    noise = np.empty((J, T))
+    info = np.empty((J, 6, 6))
+    log_ev = np.empty(J)
+    requeried = np.zeros(J, dtype=np.int64)
+    kernel = model._pick(FK.refine, FK.refine_serial, J * max(T, 1))
+    kernel(ps.anchor, ps.rotation, ps.prior_rotation,
+           *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
+                          reassociate, approaches),
+           cov, noise, info, log_ev, requeried)
+    ps.cov, ps.noise, ps.info, ps.log_evidence = cov, noise, info, log_ev
+    return int(requeried.sum())
+
+
+def _writable(ps: ParticleSet, names: tuple[str, ...]) -> None:
+    """Make the named fields C-contiguous writable float64 arrays (the kernels write into them)."""
+    for name in names:
+        a = getattr(ps, name)
+        if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
+            setattr(ps, name, np.array(a, dtype=np.float64, order="C"))
+
+
+def _history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
+                  reassociate, approaches) -> tuple:
+    """The arguments the batch Gauss-Newton kernels (refine, move) share, from ``U`` to the geometry."""
     U = np.ascontiguousarray(np.asarray(displacements, float).reshape(-1, 3))
-    J, T = len(ps), len(U)
+    T = len(U)
     if ps.plane_n.shape[1] != T:
         raise ValueError(f"particles hold {ps.plane_n.shape[1]} contact planes for {T} displacements")
     if approaches is None:
@@ -300,30 +339,11 @@ def refine_rotations(
     has_approach = np.isfinite(approaches).all(axis=1)
     P0 = np.ascontiguousarray(prior_info_rotation, dtype=float)
     P0_anchor = np.ascontiguousarray(prior_info_anchor, dtype=float)
-    for name in ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point"):
-        a = getattr(ps, name)
-        if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
-            setattr(ps, name, np.array(a, dtype=np.float64, order="C"))  # the kernel writes into them
-    cov = np.empty((J, 3, 3))
-    noise = np.empty((J, T))
-    info = np.empty((J, 6, 6))
-    log_ev = np.empty(J)
-    requeried = np.zeros(J, dtype=np.int64)
     tol2 = float(reassociate) ** 2 if np.isfinite(reassociate) else np.inf
-    kernel = model._pick(FK.refine, FK.refine_serial, J * max(T, 1))
-    kernel(ps.anchor, ps.rotation, ps.prior_rotation, U, approaches, has_approach, ps.plane_n, ps.plane_o,
-           ps.lin_point, P0, P0_anchor, float(np.linalg.slogdet(P0)[1]), int(iterations), tol2,
-           measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
-           measurement.facing_floor, measurement.facing_width, *model._geometry_args(),
-           cov, noise, info, log_ev, requeried)
-    ps.cov, ps.noise, ps.info, ps.log_evidence = cov, noise, info, log_ev
-    return int(requeried.sum())
-
-
-# Fields a move proposal changes: written in place (copied first) ...
-_MOVED = ("anchor", "rotation", "plane_n", "plane_o", "lin_point")
-# ... and assigned anew by refine_rotations.
-_REFINED = ("cov", "noise", "info", "log_evidence")
+    return (U, approaches, has_approach, ps.plane_n, ps.plane_o, ps.lin_point, P0, P0_anchor,
+            float(np.linalg.slogdet(P0)[1]), int(iterations), tol2, measurement.variance,
+            float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density, measurement.facing_floor,
+            measurement.facing_width, *model._geometry_args())
 
 
 def move_anchors(
@@ -344,23 +364,28 @@ def move_anchors(
 
     Proposal ``p0' = p0 + N(0, scale^2 C)`` with ``C`` the local marginal posterior covariance of p0
     (from the joint information), the rotation mean carried along by ``E[delta | p0]`` and then
-    re-solved (:func:`refine_rotations`); accepted with probability
-    ``min(1, p(z | p0') / p(z | p0))`` using the Laplace evidence. The move leaves the posterior
-    invariant, so after a collapse onto a few ancestors the particles spread over the true local
-    posterior instead of a kernel of guessed width. ``anchor_region`` (points -> bool), the support of
-    the uniform anchor prior, rejects proposals that leave it. Returns the acceptance rate.
+    re-solved (the batch Gauss-Newton of :func:`refine_rotations`, on a copy of the particle's contact
+    planes); accepted with probability ``min(1, p(z | p0') / p(z | p0))`` using the Laplace evidence.
+    The move leaves the posterior invariant, so after a collapse onto a few ancestors the particles
+    spread over the true local posterior instead of a kernel of guessed width. ``anchor_region``
+    (points -> bool), the support of the uniform anchor prior, rejects proposals that leave it.
+    Compiled as one step per particle (``_filter_kernels.move``: re-solve, accept, write back in place).
+    Returns the acceptance rate.
     """
-    # The proposal copies what roughen and refine_rotations write; weights and rotation priors are shared.
-    prop = replace(ps, **{name: np.array(getattr(ps, name), dtype=np.float64, order="C") for name in _MOVED})
-    roughen(prop, np.ones(len(ps), bool), scale, rng)
-    refine_rotations(prop, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
-                     iterations, reassociate, approaches)
-    accept = np.log(rng.random(len(ps))) < prop.log_evidence - ps.log_evidence
-    if anchor_region is not None:
-        accept &= anchor_region(prop.anchor)
-    for name in (*_MOVED, *_REFINED):
-        getattr(ps, name)[accept] = getattr(prop, name)[accept]
-    return float(accept.mean())
+    J = len(ps)
+    _writable(ps, ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point", "cov", "noise",
+                   "info", "log_evidence"))
+    prop = replace(ps, anchor=ps.anchor.copy(), rotation=ps.rotation.copy())  # roughen writes only these
+    roughen(prop, np.ones(J, bool), scale, rng)
+    log_u = np.log(rng.random(J))
+    allowed = np.ones(J, bool) if anchor_region is None else np.asarray(anchor_region(prop.anchor), bool)
+    accepted = np.zeros(J, bool)
+    kernel = model._pick(FK.move, FK.move_serial, J * max(len(displacements), 1))
+    kernel(prop.anchor, prop.rotation, allowed, log_u, ps.anchor, ps.rotation, ps.prior_rotation,
+           *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
+                          reassociate, approaches),
+           ps.cov, ps.noise, ps.info, ps.log_evidence, accepted)
+    return float(accepted.mean())
 
 
 def systematic_resample(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -412,16 +412,17 @@ def hypothetical_entropies(
     # rows (b, k) by index into the K states and the B displacements: no (B*K, 3, 3) copies
     state_index = np.tile(np.arange(K), B)
     displacement_index = np.repeat(np.arange(B), K)
-    rows_a = None
     if approach is not None:
-        rows_a = np.asarray(approach, float).reshape(-1, 3)[displacement_index]
-    up = contact_update(anchor, rotation, cov, u, model, measurement, passes, rows_a, state_index,
-                        displacement_index)
+        approach = np.asarray(approach, float).reshape(-1, 3)
+    up = contact_update(anchor, rotation, cov, u, model, measurement, passes, approach, state_index,
+                        displacement_index, None if approach is None else displacement_index)
     ll = up.log_likelihood.reshape(B, K)
     lw = np.log(np.maximum(weights, 1e-300))[None] + ll
     w_new = np.exp(lw - lw.max(axis=1, keepdims=True))
-    R_new = up.rotation.reshape(B, K, 3, 3)
-    pos = _frame_positions(frame, anchor, R_new, u, model)
+    if frame == "contact":  # p0 + R' u, computed by the update kernel
+        pos = up.position.reshape(B, K, 3)
+    else:
+        pos = _frame_positions(frame, anchor, up.rotation.reshape(B, K, 3, 3), u, model)
     Sigma = _angular_cov(up.cov.reshape(B, K, 3, 3), angle_floor) if angular else None
     return _entropy(pos, w_new, Sigma, estimator, entropy_kw)
 

@@ -171,3 +171,20 @@ def roughen_reference(particles: ParticleSet, jitter: np.ndarray, h: float, rng:
     d_delta = -np.einsum("nab,nb->na", L_rr_inv_L_rp, dp)
     particles.anchor[idx] += dp
     particles.rotation[idx] = exp_so3(d_delta) @ particles.rotation[idx]
+
+
+def move_anchors_reference(ps: ParticleSet, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
+                           rng, scale=1.0, iterations=2, reassociate=np.inf, anchor_region=None,
+                           approaches=None) -> float:
+    """numpy form of :func:`touchreg.core.filter.move_anchors`: roughen a copy, re-solve it over all contacts,
+    Metropolis-Hastings on the evidences, merge the accepted rows."""
+    prop = ps.take(np.arange(len(ps)))
+    roughen_reference(prop, np.ones(len(ps), bool), scale, rng)
+    refine_rotations_reference(prop, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
+                               iterations, reassociate, approaches)
+    accept = np.log(rng.random(len(ps))) < prop.log_evidence - ps.log_evidence
+    if anchor_region is not None:
+        accept &= anchor_region(prop.anchor)
+    for name in ("anchor", "rotation", "plane_n", "plane_o", "lin_point", "cov", "noise", "info", "log_evidence"):
+        getattr(ps, name)[accept] = getattr(prop, name)[accept]
+    return float(accept.mean())

@@ -5,12 +5,24 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_filter import contact_update_reference, refine_rotations_reference, roughen_reference
+from reference_filter import (
+    contact_update_reference,
+    move_anchors_reference,
+    refine_rotations_reference,
+    roughen_reference,
+)
 from scipy.spatial.transform import Rotation
 from touchreg.app.simulate import get_model, get_scenario
 from touchreg.core import _filter_kernels as FK
 from touchreg.core import _kernels as K
-from touchreg.core.filter import FilterConfig, ParticleSchedule, contact_update, refine_rotations, roughen
+from touchreg.core.filter import (
+    FilterConfig,
+    ParticleSchedule,
+    contact_update,
+    move_anchors,
+    refine_rotations,
+    roughen,
+)
 from touchreg.core.prior import initialize
 from touchreg.core.simulation import RandomSelector, draw_world
 
@@ -49,6 +61,8 @@ def test_contact_update_matches_numpy_reference(obj, mode):
         for f in ("rotation", "cov", "log_likelihood", "inlier_prob", "distance", "gradient", "noise",
                   "plane_normal", "plane_offset", "lin_point"):
             assert _close(getattr(new, f), getattr(ref, f)), (f, passes)
+        expected = ps.anchor + np.einsum("jab,jb->ja", ref.rotation, disp)  # p0 + R' u
+        assert _close(new.position, expected)
 
 
 def test_contact_update_row_indirection_equals_broadcast_rows():
@@ -62,8 +76,20 @@ def test_contact_update_row_indirection_equals_broadcast_rows():
     a /= np.linalg.norm(a, axis=1, keepdims=True)
     by_index = contact_update(ps.anchor, ps.rotation, ps.cov, u, filt.model, meas, 3, a, si, ui)
     copied = contact_update(ps.anchor[si], ps.rotation[si], ps.cov[si], u[ui], filt.model, meas, 3, a)
-    for f in ("rotation", "cov", "log_likelihood", "gradient", "lin_point"):
+    a_per_u = a[:: len(Y)]  # one approach per displacement, indexed like the displacements
+    a_index = contact_update(ps.anchor, ps.rotation, ps.cov, u, filt.model, meas, 3, a_per_u, si, ui, ui)
+    for f in ("rotation", "cov", "log_likelihood", "gradient", "lin_point", "position"):
         assert np.array_equal(getattr(by_index, f), getattr(copied, f)), f
+        assert np.array_equal(getattr(a_index, f), getattr(copied, f)), f
+    # a row whose approach is unknown (NaN) gets no facing term
+    a_nan = a.copy()
+    a_nan[::2] = np.nan
+    part = contact_update(ps.anchor[si], ps.rotation[si], ps.cov[si], u[ui], filt.model, meas, 3, a_nan)
+    none = contact_update(ps.anchor[si], ps.rotation[si], ps.cov[si], u[ui], filt.model, meas, 3)
+    assert np.array_equal(part.log_likelihood[::2], none.log_likelihood[::2])
+    assert np.array_equal(part.log_likelihood[1::2], copied.log_likelihood[1::2])
+    with pytest.raises(ValueError):
+        contact_update(ps.anchor[si], ps.rotation[si], ps.cov[si], u[ui], filt.model, meas, 3, a[:5])
 
 
 @pytest.mark.parametrize("obj,mode", [("A", "auto"), ("B", "human"), ("C", "human")])
@@ -104,6 +130,34 @@ def test_roughen_matches_numpy_reference(obj, mode):
     broken.info[5] = -np.eye(6)  # not positive definite: an error, not a nan anchor
     with pytest.raises(np.linalg.LinAlgError):
         roughen(broken, np.ones(len(ps), bool), 0.7, np.random.default_rng(4))
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("B", "human"), ("C", "auto")])
+def test_move_step_matches_numpy_reference(obj, mode):
+    """The fused resample-move step (roughen, re-solve on a copy of the planes, accept, write back) against
+    roughen + refine + merge in numpy, from the same random draws; with an anchor region that rejects some."""
+    filt, _, _ = filter_after(obj, mode, 6)
+    ps = filt.particles
+    p_ref, p_new = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
+    cut = float(np.median(ps.anchor[:, 0]))
+
+    def region(x):
+        return x[:, 0] < cut + 0.2  # rejects about half of the proposals
+
+    args = (filt.displacements, filt.prior_info_rotation, filt.prior_info_anchor, filt.config.measurement,
+            filt.model)
+    kw = dict(scale=1.0, iterations=3, reassociate=filt.reassociate_distance, anchor_region=region,
+              approaches=filt.approach_array)
+    acc_ref = move_anchors_reference(p_ref, *args, np.random.default_rng(8), **kw)
+    acc_new = move_anchors(p_new, *args, np.random.default_rng(8), **kw)
+    assert acc_new == acc_ref and 0.05 < acc_new < 0.95
+    moved = np.any(p_new.anchor != ps.anchor, axis=1)
+    assert np.all(region(p_new.anchor[moved]))
+    for f in ("anchor", "rotation", "cov", "log_evidence", "plane_n", "plane_o", "lin_point"):
+        assert _close(getattr(p_new, f), getattr(p_ref, f), rel=1e-7, abs_=1e-7), f
+    assert _close(p_new.noise, p_ref.noise, rel=1e-6, abs_=0)
+    assert _close(p_new.info, p_ref.info, rel=1e-6, abs_=1e-6)
+    assert np.array_equal(p_new.log_weight, ps.log_weight) and np.array_equal(p_new.prior_rotation, ps.prior_rotation)
 
 
 def test_so3_maps_match_scipy_at_small_medium_and_near_pi_angles():
