@@ -375,7 +375,7 @@ def move_anchors(
     J = len(ps)
     _writable(ps, ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point", "cov", "noise",
                    "info", "log_evidence"))
-    prop = replace(ps, anchor=ps.anchor.copy(), rotation=ps.rotation.copy())  # roughen writes only these
+    prop = replace(ps)  # roughen replaces prop's anchor and rotation, ps keeps its own
     roughen(prop, np.ones(J, bool), scale, rng)
     log_u = np.log(rng.random(J))
     allowed = np.ones(J, bool) if anchor_region is None else np.asarray(anchor_region(prop.anchor), bool)
@@ -418,15 +418,14 @@ def roughen(particles: ParticleSet, jitter: np.ndarray, h: float, rng: np.random
     if len(idx) == 0 or h <= 0:
         return
     z = rng.standard_normal((len(idx), 3))
-    for name in ("anchor", "rotation"):  # written in place by the kernel
-        a = getattr(particles, name)
-        if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
-            setattr(particles, name, np.array(a, dtype=np.float64, order="C"))
-    # Compiled (3x3 Cholesky solves per row; the numpy form is tests/core/reference_filter.py).
-    bad = FK.roughen_rows(idx, np.ascontiguousarray(particles.info, dtype=float), z, float(h), particles.anchor,
-                          particles.rotation)
+    # Compiled (3x3 Cholesky solves per row; the numpy form is tests/core/reference_filter.py), on copies so
+    # that a failure leaves the particles as they were.
+    anchor = np.array(particles.anchor, dtype=np.float64, order="C")
+    rotation = np.array(particles.rotation, dtype=np.float64, order="C")
+    bad = FK.roughen_rows(idx, np.ascontiguousarray(particles.info, dtype=float), z, float(h), anchor, rotation)
     if bad:
         raise np.linalg.LinAlgError(f"{bad} particles have a joint information that is not positive definite")
+    particles.anchor, particles.rotation = anchor, rotation
 
 
 @dataclass(frozen=True)

@@ -128,8 +128,10 @@ def test_roughen_matches_numpy_reference(obj, mode):
     assert not np.allclose(p_new.anchor[jitter], ps.anchor[jitter])
     broken = ps.take(np.arange(len(ps)))
     broken.info[5] = -np.eye(6)  # not positive definite: an error, not a nan anchor
+    before = broken.anchor.copy()
     with pytest.raises(np.linalg.LinAlgError):
         roughen(broken, np.ones(len(ps), bool), 0.7, np.random.default_rng(4))
+    assert np.array_equal(broken.anchor, before)  # nothing half-moved
 
 
 @pytest.mark.parametrize("obj,mode", [("A", "auto"), ("B", "human"), ("C", "auto")])
