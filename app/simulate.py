@@ -6,7 +6,9 @@ import argparse
 import json
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -94,7 +96,7 @@ def run_one(exp: Experiment, seed: int) -> dict:
     return record
 
 
-def _init_worker() -> None:
+def _init_worker(parent_pid: int | None = None) -> None:
     # One numba thread per worker process: parallelism comes from the processes.
     try:
         import numba
@@ -102,6 +104,31 @@ def _init_worker() -> None:
         numba.set_num_threads(1)
     except Exception:  # pragma: no cover - numba always present in practice
         pass
+    if parent_pid is not None:
+        threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _exit_with_parent(parent_pid: int, period: float = 0.5) -> None:
+    """Worker watchdog: end this process once the parent is gone (a killed ``touchreg table`` must not leave
+    workers behind; a spawned worker would otherwise wait forever for its next job)."""
+    while True:
+        time.sleep(period)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the pending jobs and end the workers now (an interrupt should not wait for running trials)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=5)
+
+
+def _raise_exit(signum, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def run_trials(
@@ -118,12 +145,24 @@ def run_trials(
             # spawn, not fork: numba's OpenMP threading layer is not fork-safe once the parent has
             # run a parallel kernel.
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, mp_context=ctx) as pool:
+            pool = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(os.getpid(),),
+                                       mp_context=ctx)
+            # SIGTERM (kill, a CI timeout) unwinds like Ctrl-C, so the workers are stopped, not orphaned.
+            main_thread = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGTERM, _raise_exit) if main_thread else None
+            try:
                 futs = {pool.submit(run_one, exp, seed): i for i, (exp, seed) in enumerate(jobs)}
                 for fut in as_completed(futs):
                     i = futs[fut]
                     results[i] = fut.result()
                     bar.advance(suffix=_suffix(results[i]))
+            except BaseException:  # interrupt, kill or a failed trial: stop now rather than finish the queue
+                _stop_pool(pool)
+                raise
+            finally:
+                if main_thread:
+                    signal.signal(signal.SIGTERM, previous)
+            pool.shutdown()
     return results  # type: ignore[return-value]
 
 

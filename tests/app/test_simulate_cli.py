@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from touchreg.app.cli import main
@@ -62,3 +68,57 @@ def test_demo_registers_and_prints_the_holes(capsys):
     assert rc == 0, out
     assert "converged after" in out and "T_robot_object" in out
     assert out.count("off by") == 8  # the eight validation holes
+
+
+def _spawned_workers(pid: int) -> list[int]:
+    """Child processes of ``pid`` that are multiprocessing spawn workers (Linux /proc)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            try:
+                cmd = Path(f"/proc/{child}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"spawn_main" in cmd:
+                out.append(int(child))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has exited (its new parent reaps it)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc to find the workers")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_a_killed_run_leaves_no_workers_behind(tmp_path, sig):
+    """Ctrl-C or kill stops the trial workers at once (pending trials cancelled, running ones ended); even when
+    the parent dies without cleanup (SIGKILL) the workers notice and exit."""
+    out = tmp_path / "run.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from touchreg.app.cli import main; sys.exit(main(sys.argv[1:]))",
+         "simulate", "--object", "A", "--trials", "400", "--workers", "2", "--quiet", "--json", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 90
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2 and proc.poll() is None:
+            workers = _spawned_workers(proc.pid)
+            time.sleep(0.2)
+        assert len(workers) == 2, proc.stderr.read().decode() if proc.poll() is not None else "no workers"
+        time.sleep(2.0)  # both are inside trials now
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=30)
+        assert rc != 0 and not out.exists()  # interrupted: no (partial) results written as if complete
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_alive(p) for p in workers):
+            time.sleep(0.2)
+        assert not any(_alive(p) for p in workers)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in _spawned_workers(proc.pid) if proc.poll() is None else []:
+            os.kill(p, signal.SIGKILL)
