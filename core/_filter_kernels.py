@@ -483,28 +483,26 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
 
 
 @njit(**_JIT)
+def _gn_scratch(T, stack_size):
+    """Per-chunk scratch of :func:`_refine_particle`: traversal stack, 3x3 work matrices, per-contact rows."""
+    return (np.empty(stack_size, np.int64), np.empty(stack_size), np.empty((3, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((T, 3)), np.empty(T), np.empty(T))
+
+
+@njit(**_JIT)
 def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point,
                   P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
                   facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
                   feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
     J = anchor.shape[0]
     T = U.shape[0]
-    st_node = np.empty(stack_size, np.int64)
-    st_d = np.empty(stack_size)
-    R = np.empty((3, 3))
-    E = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    A = np.empty((3, 3))
-    L = np.empty((3, 3))
-    H = np.empty((T, 3))
-    res = np.empty(T)
-    W = np.empty(T)
+    scratch = _gn_scratch(T, stack_size)
     for j in range(ci * CHUNK, min(J, (ci + 1) * CHUNK)):
         out_log_ev[j], out_requeried[j] = _refine_particle(
             anchor[j], rotation[j], prior_rotation[j], U, approaches, has_approach, plane_n[j], plane_o[j],
             lin_point[j], P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
             facing_width, box, child, count, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
-            radius, out_cov[j], out_noise[j], out_info[j], st_node, st_d, R, E, tmp, A, L, H, res, W)
+            radius, out_cov[j], out_noise[j], out_info[j], *scratch)
 
 
 @njit(**_JIT, parallel=True)
@@ -542,16 +540,7 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
                 edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     J = anchor.shape[0]
     T = U.shape[0]
-    st_node = np.empty(stack_size, np.int64)
-    st_d = np.empty(stack_size)
-    R = np.empty((3, 3))
-    E = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    A = np.empty((3, 3))
-    L = np.empty((3, 3))
-    H = np.empty((T, 3))
-    res = np.empty(T)
-    W = np.empty(T)
+    scratch = _gn_scratch(T, stack_size)
     rot = np.empty((3, 3))
     pn = np.empty((T, 3))
     po = np.empty(T)
@@ -570,8 +559,7 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
         ev, _ = _refine_particle(
             prop_anchor[j], rot, prior_rotation[j], U, approaches, has_approach, pn, po, lp, P0, P0_anchor,
             logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count,
-            tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, c3, nz, i6, st_node, st_d, R, E,
-            tmp, A, L, H, res, W)
+            tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, c3, nz, i6, *scratch)
         if log_u[j] < ev - log_ev[j]:  # Metropolis-Hastings with the Laplace evidences
             accepted[j] = True
             anchor[j, :] = prop_anchor[j]
