@@ -1,5 +1,7 @@
 """Compiled kernels behind :mod:`touchreg.core.filter` (numba, ``cache=True``): the per-row iterated EKF of
-one contact and the per-particle batch Gauss-Newton over all contacts, each fused with its mesh queries.
+one contact (with its facing term), the per-particle batch Gauss-Newton over all contacts, each fused with
+its mesh queries, and the resample-move step built on the latter (roughening of the anchors, then
+re-solve, Metropolis-Hastings and write-back per particle).
 
 Why compiled: both are 3x3 algebra repeated over 10^3-10^5 rows. As numpy they were ~40 small array
 operations per pass, each allocating an (N, 3) or (N, 3, 3) temporary, so half the time went to numpy's
@@ -8,8 +10,9 @@ stays in registers, and a pass whose point moved less than the previous pass's c
 its nearest primitive without a traversal (exact, see :func:`touchreg.core._kernels.signed_distance_point`).
 
 The equations are those of the numpy reference (``tests/core/reference_filter.py``, which the tests
-compare against to round-off) and of the docstrings of :func:`touchreg.core.filter.contact_update` and
-:func:`touchreg.core.filter.refine_rotations`. Geometry arguments ``geo`` are
+compare against to round-off) and of the docstrings of :func:`touchreg.core.filter.contact_update`,
+:func:`touchreg.core.filter.refine_rotations`, :func:`~touchreg.core.filter.roughen` and
+:func:`~touchreg.core.filter.move_anchors`. Geometry arguments ``geo`` are
 ``MeshModel._geometry_args()``: ``(box, child, count, tri, stack_size, prim_topo, edge_normal,
 vert_normal, feature_tol, normal_eps, radius)``.
 
