@@ -174,6 +174,8 @@ def kde_entropy(
         raise ValueError("positions must have shape (..., K, d)")
     if n <= 0 or sigma <= 0:
         raise ValueError("kernel exponent n and width sigma must be positive")
+    if not np.all(np.isfinite(s)):  # the compiled sums assume finite input (fastmath)
+        raise ValueError("particle positions must be finite")
     w = normalize_weights(w, s.shape[:-1])
     batch, (K, d) = s.shape[:-2], s.shape[-2:]
     sf = s.reshape(-1, K, d)

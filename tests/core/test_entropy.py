@@ -155,6 +155,16 @@ def test_kde_batch_parallel_and_serial_kernels_agree_with_naive(d):
         numba.set_num_threads(threads)
 
 
+def test_kde_rejects_non_finite_positions():
+    s = np.random.default_rng(0).normal(size=(2, 30, 3))
+    s[1, 4, 2] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        kde_entropy(s)
+    s[1, 4, 2] = np.inf
+    with pytest.raises(ValueError, match="finite"):
+        kde_entropy(s, n=0.5)
+
+
 def test_kde_kernel_exp_is_exact_to_round_off_over_its_range():
     from touchreg.core import _entropy_kernels as EK
 
