@@ -246,7 +246,80 @@ def figure_fig6(out_dir: Path | str, table_dir: Path | str | None = None) -> lis
     return paths
 
 
-FIGURES: dict[str, Callable[..., list[Path]]] = {"fig2": figure_fig2, "fig6": figure_fig6}
+def figure_bench(out_dir: Path | str, bench_json: list[Path] | None = None) -> list[Path]:
+    """Per-touch cost from ``touchreg bench --json`` files: update + selection per object and method, and scaling.
+
+    ``bench_json``: one or more JSON files of ``touchreg bench`` (default: ``docs/results/bench.json`` and
+    ``bench_2threads.json`` relative to the working directory), drawn side by side and labelled by their
+    numba thread count. Writes ``bench.png``: top row, median update (dark) + selection (light) per touch for
+    every object and method of each file, the 40 ms line; bottom row, total per touch against J and against
+    the face count (log-log, with a slope-1 guide for J).
+    """
+    import json
+
+    out = Path(out_dir)
+    default = [Path("docs/results/bench.json"), Path("docs/results/bench_2threads.json")]
+    paths = [Path(p) for p in (bench_json or default)]
+    docs = []
+    for p in paths:
+        if not p.exists():
+            raise FileNotFoundError(f"no benchmark at {p}: run `touchreg bench --json {p}` first")
+        docs.append(json.loads(p.read_text()))
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(docs)
+    fig = Figure(figsize=(max(6.0 * n, 9.0), 8.4), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = np.asarray(fig.subplots(2, max(n, 2), squeeze=False))
+    for i, doc in enumerate(docs):
+        ax = axes[0, i]
+        threads = doc.get("settings", {}).get("threads", "?")
+        rows = [(obj, mode, meth, r) for obj, o in doc["objects"].items() for mode, ms in o["modes"].items()
+                for meth, r in ms.items()]
+        x = np.arange(len(rows))
+        upd = np.array([r["update_ms_p50"] for *_, r in rows])
+        sel = np.array([r["select_ms_p50"] for *_, r in rows])
+        colors = [_METHOD_STYLE.get(m, {}).get("color", "0.4") for _, _, m, _ in rows]
+        ax.bar(x, upd, color=colors, edgecolor="k", lw=0.4)
+        ax.bar(x, sel, bottom=upd, color=colors, alpha=0.45, edgecolor="k", lw=0.4)
+        ax.scatter(x, [r["total_ms_p50"] for *_, r in rows], marker="_", s=160, color="k", zorder=3,
+                   label="median of the per-touch total (bars: median update, dark, + median selection, light)")
+        ax.axhline(40.0, color="tab:red", ls="--", lw=1)
+        ax.legend(fontsize=7, loc="upper left")
+        ax.set_xticks(x, [f"{o} {m}" for o, _, m, _ in rows], rotation=70, fontsize=7)
+        ax.set_ylabel("ms per touch (median): update + selection")
+        ax.set_title(f"{threads} numba thread(s), J = {doc['settings']['particles']}, {doc.get('date', '')[:10]}",
+                     fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    for i in range(n, axes.shape[1]):
+        axes[0, i].axis("off")
+    axJ, axF = axes[1, 0], axes[1, 1]
+    for doc in docs:
+        threads = doc.get("settings", {}).get("threads", "?")
+        sc = doc.get("scaling", {})
+        if sc.get("particles"):
+            J = np.array([r["J"] for r in sc["particles"]], float)
+            t = np.array([r["total_ms_p50"] for r in sc["particles"]])
+            axJ.loglog(J, t, "o-", label=f"total, {threads} thread(s)")
+            axJ.loglog(J, [r["update_ms_p50"] for r in sc["particles"]], "s:", label=f"update, {threads} thread(s)")
+            axJ.loglog(J, t[0] * J / J[0], color="0.6", lw=0.8)  # linear in J, through the first point
+        if sc.get("faces"):
+            F = [r["faces"] for r in sc["faces"]]
+            axF.loglog(F, [r["total_ms_p50"] for r in sc["faces"]], "o-", label=f"total, {threads} thread(s)")
+    axJ.set_xlabel("particles J (K = J/10)")
+    axJ.set_ylabel("ms per touch (median), kde, object A")
+    axJ.set_title("scaling in J (grey: linear through the first point)", fontsize=9)
+    axF.set_xlabel("faces (object A's surface resampled)")
+    axF.set_title("scaling in mesh size, J = 3200", fontsize=9)
+    for ax in (axJ, axF):
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle("touchreg bench: the real select → touch → update loop, ms per touch", fontsize=11)
+    p = out / "bench.png"
+    fig.savefig(p, dpi=110)
+    return [p]
+
+
+FIGURES: dict[str, Callable[..., list[Path]]] = {"fig2": figure_fig2, "fig6": figure_fig6, "bench": figure_bench}
 
 
 @dataclass(frozen=True)
@@ -278,6 +351,14 @@ FIGURE_OPTIONS: dict[str, list[FigureOption]] = {
             "table_dir",
             dict(type=Path, default=argparse.SUPPRESS,
                  help="directory of a `touchreg table` run (its table1_trials.json); default: --out"),
+        ),
+    ],
+    "bench": [
+        FigureOption(
+            "--from",
+            "bench_json",
+            dict(type=Path, nargs="+", default=argparse.SUPPRESS,
+                 help="`touchreg bench --json` file(s) (default docs/results/bench.json bench_2threads.json)"),
         ),
     ],
 }
