@@ -91,7 +91,8 @@ from .simulation import Scenario, Touch, random_candidates
 PAPER_METHODS = ("weight", "gauss", "kde", "kde-heavy")
 METHODS = (*PAPER_METHODS, "eig", "weight-targeted", "kde-targeted")
 # What the app and the operator use unless told otherwise: fewest contacts in every cell of the 100-trial
-# Table I run (docs/results/table1/), about 15 ms more per touch than kde at J = 3200.
+# Table I run (docs/results/table1/); its selection costs 8-10 ms more per touch than the weight estimator's at
+# J = 3200 with two threads (12-16 ms with one; docs/results/bench*.json).
 DEFAULT_METHOD = "weight-targeted"
 
 
