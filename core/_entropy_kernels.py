@@ -50,23 +50,30 @@ def _exp_parts(e):
     return m, p
 
 
-@njit(**_JIT)
-def exp_nonpositive(e, out):
-    """``out = exp(max(e, E_FLOOR))`` elementwise, for ``e <= 0`` (1-D float64): the kernel's own exp, for tests."""
-    n = e.shape[0]
-    bits = np.empty(n, np.int64)
-    scale = bits.view(np.float64)
-    for i in range(n):
+@njit(**_JIT, inline="always")
+def _exp_split(e, poly, bits):
+    """``exp(max(e, E_FLOOR)) = poly * bits.view(float64)`` elementwise for ``e <= 0`` (1-D float64): the
+    polynomial part into ``poly``, ``2^m`` as IEEE-754 bits into the int64 ``bits``. One plain loop, so it
+    vectorizes; the caller multiplies the two where it uses the value (in the kde sums, inside the row sum)."""
+    for i in range(e.shape[0]):
         m, p = _exp_parts(max(e[i], E_FLOOR))
         bits[i] = (np.int64(m) + 1023) << 52
-        out[i] = p
-    for i in range(n):
+        poly[i] = p
+
+
+@njit(**_JIT)
+def exp_nonpositive(e, out):
+    """``out = exp(max(e, E_FLOOR))`` by :func:`_exp_split`: the kernel's exp, for tests."""
+    bits = np.empty(e.shape[0], np.int64)
+    _exp_split(e, out, bits)
+    scale = bits.view(np.float64)
+    for i in range(e.shape[0]):
         out[i] *= scale[i]
 
 
 @njit(**_JIT)
 def _kde_set(X, w, n, scale, out, d2, bits, pw):
-    """Inner sums of one set: ``X`` (d, K) centred coordinates, ``w`` (K,) relative weights; ``out`` (K,)
+    """Inner sums of one set: ``X`` (d, K) coordinates, ``w`` (K,) relative weights; ``out`` (K,)
     zeroed on entry; ``d2``, ``pw`` (K,) float64 and ``bits`` (K,) int64 scratch. ``scale = -1/(2 sigma^n)``.
 
     Row ``j`` visits the pairs ``i > j`` only and adds each kernel value to both sums. Every row loop runs
@@ -80,7 +87,7 @@ def _kde_set(X, w, n, scale, out, d2, bits, pw):
         L = K - lo
         if L == 0:
             break
-        r2, pv, bv, kv = d2[:L], pw[:L], bits[:L], kval[:L]
+        r2, pv, kv = d2[:L], pw[:L], kval[:L]
         for i in range(L):
             r2[i] = 0.0
         for c in range(d):
@@ -103,10 +110,7 @@ def _kde_set(X, w, n, scale, out, d2, bits, pw):
             half = 0.5 * n
             for i in range(L):
                 r2[i] = r2[i] ** half * scale
-        for i in range(L):
-            m, p = _exp_parts(max(r2[i], E_FLOOR))
-            bv[i] = (np.int64(m) + 1023) << 52
-            pv[i] = p
+        _exp_split(r2, pv, bits[:L])  # the kernel values of the pairs (j, i > j) are pv * kv
         wv, ov = w[lo:], out[lo:]
         wj = w[j]
         tot = 0.0
