@@ -43,7 +43,6 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import _filter_kernels as FK
-from .geometry import SORT_MIN_QUERIES
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -265,11 +264,9 @@ def contact_update(
             raise ValueError(f"need one approach, or one per row ({n_rows}), got {len(a)}")
     if n_rows:
         kernel = model._pick(FK.iekf_rows, FK.iekf_rows_serial, n_rows)
-        if n_rows < SORT_MIN_QUERIES:
-            order = np.arange(n_rows)
-        else:  # by the Morton code of the first-pass points (as MeshModel._query_order)
-            order = model._order_by_code(FK.first_pass_codes(anchor, rotation, si, displacement, ui,
-                                                             model.bounds[0], model._morton_inv_cell))
+        # by the Morton code of the first-pass points, as MeshModel._query_order
+        order = model._order_by_code(FK.first_pass_codes(anchor, rotation, si, displacement, ui, model.bounds[0],
+                                                         model._morton_inv_cell))
         kernel(order, anchor, rotation, cov, si, displacement, ui, a, ai, int(passes),
                measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
                measurement.facing_floor, measurement.facing_width, *model._geometry_args(), rot_new, cov_new,

@@ -277,12 +277,13 @@ class MeshModel:
     def _query_order(self, p: np.ndarray) -> np.ndarray:
         """Processing order of the query rows: by Morton code over the mesh bounds (consecutive queries then
         touch the same tree nodes; ~1.5x faster for random-order particles), identity for small batches."""
-        if len(p) < SORT_MIN_QUERIES:
-            return np.arange(len(p))
         return self._order_by_code(K.morton_codes(p, self.bounds[0], self._morton_inv_cell))
 
     @staticmethod
     def _order_by_code(codes: np.ndarray) -> np.ndarray:
+        """Rows sorted by their Morton codes (identity below ``SORT_MIN_QUERIES`` rows, where it does not pay)."""
+        if len(codes) < SORT_MIN_QUERIES:
+            return np.arange(len(codes))
         # Not a stable sort: every query row is independent, so the order of ties changes nothing but time
         # (introsort is ~5x faster than numpy's stable timsort on 16 000 codes).
         return np.argsort(codes)
