@@ -40,6 +40,7 @@ import numpy as np
 from ..core.filter import FilterConfig, ParticleSchedule
 from ..core.prior import initialize
 from ..core.simulation import Scenario, draw_world
+from .catalogue import METHODS, get_model, get_scenario
 
 DEFAULT_OBJECTS = ("A", "B", "C", "demo")
 DEFAULT_PARTICLE_SCALING = (800, 3200, 12800)
@@ -54,12 +55,6 @@ def _paper_methods() -> tuple[str, ...]:
     from ..core.selection import PAPER_METHODS
 
     return tuple(PAPER_METHODS)
-
-
-def _all_methods() -> tuple[str, ...]:
-    from ..core.selection import METHODS
-
-    return tuple(METHODS)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -251,7 +246,6 @@ def resampled_a(faces: int):
     import trimesh
 
     from ..core import objects
-    from .simulate import get_model
 
     a = get_model("A")
     cells = A_CELLS * max(1, int(round((-12 + np.sqrt(144 + 8 * faces)) / 4 / A_CELLS)))
@@ -339,7 +333,6 @@ def _selector_shape(J: int) -> dict:
 def run_bench(opts: BenchOptions, log=None) -> dict:
     """All figures of the bench (the JSON document ``--json`` writes); progress to ``log`` (stderr)."""
     from .progress import Progress
-    from .simulate import get_model, get_scenario
 
     log = log if log is not None else sys.stderr
     kde_for_obj = "kde" if "kde" in opts.methods else opts.methods[0]
@@ -546,7 +539,6 @@ def options_from_args(args) -> BenchOptions | str:
     """Validated options, or a one-line error message."""
     from ..core import objects as known
     from .meshes import MeshLoadError, resolve_mesh_path
-    from .simulate import get_model
 
     objs = _csv(args.objects)
     if not objs:
@@ -563,9 +555,10 @@ def options_from_args(args) -> BenchOptions | str:
     if bad or not modes:
         return f"unknown mode {bad[0] if bad else ''!r}; choose from auto, human"
     methods = _csv(args.methods)
-    bad = [m for m in methods if m not in _all_methods()]
+    timed = [m for m in METHODS if m != "random"]  # the timed loop needs Algorithm 1's scores
+    bad = [m for m in methods if m not in timed]
     if bad or not methods:
-        return f"unknown method {bad[0] if bad else ''!r}; choose from {', '.join(_all_methods())}"
+        return f"unknown method {bad[0] if bad else ''!r}; choose from {', '.join(timed)}"
     touches = args.touches if args.touches is not None else (QUICK_TOUCHES if args.quick else 12)
     try:
         js = _ints(args.scale_particles) if args.scale_particles is not None else (

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..core.estimate import contact_residuals, estimate_pose, true_errors, uncertainty
 from ..core.prior import initialize
-from ..core.simulation import RandomSelector, draw_world
+from ..core.simulation import draw_world
 
 
 def add_parser(sub) -> None:
@@ -33,8 +33,8 @@ def add_parser(sub) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from .catalogue import get_model, get_scenario, make_selector
     from .meshes import MeshLoadError, load_features
-    from .simulate import get_model, get_scenario, make_selector
 
     try:
         model = get_model(args.object)
@@ -42,7 +42,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"touchreg demo: {e}", file=sys.stderr)
         return 2
     scenario = get_scenario(args.object, model, args.mode)
-    selector = RandomSelector() if args.method == "random" else make_selector(args.method, {})
+    selector = make_selector(args.method)
     rng = np.random.default_rng(args.seed)
     world, prior, c0 = draw_world(model, scenario, rng)
     filt = initialize(model, prior, c0, rng=rng, first_approach=world.first_approach)

@@ -400,12 +400,13 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
         return simulated_rig(model, scenario, seed, realtime)
     if arm != "manual":
         raise HardwareError(f"unknown arm {arm!r}: use --arm sim or --arm manual")
-    from .sensor_cli import _start_fake, parse_spec
+    from ..hardware.fake_ft300 import start_fake
+    from .sensor_cli import parse_spec
 
     kind, url = parse_spec(ft)
     fake = None
     if url == "fake":  # a built-in fake device on a pty (touchreg sensor robotiq:fake does the same)
-        fake = _start_fake(kind)
+        fake = start_fake(kind)
         url = fake.url
     if kind == "robotiq":
         from ..hardware.robotiq import FT300_BAUD, RobotiqFT300

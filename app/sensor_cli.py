@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from typing import TextIO
 
@@ -29,7 +27,7 @@ import numpy as np
 from touchreg.hardware.ascii_sensor import AsciiLineSensor
 from touchreg.hardware.contact import ContactConfig, ContactDetector, ContactEventKind, DetectorState
 from touchreg.hardware.errors import HardwareError
-from touchreg.hardware.fake_ft300 import FakeAsciiDevice, FakeFT300, PtyTransport
+from touchreg.hardware.fake_ft300 import start_fake
 from touchreg.hardware.robotiq import FT300_BAUD, RobotiqFT300
 from touchreg.hardware.serial_stream import SerialStreamSensor
 
@@ -92,12 +90,6 @@ def _make_sensor(kind: str, url: str, args: argparse.Namespace) -> SerialStreamS
     if kind == "robotiq":
         return RobotiqFT300(url, baudrate=args.baud or FT300_BAUD)
     return AsciiLineSensor(url, baudrate=args.baud or 115200, axis=args.axis, force_scale=args.scale)
-
-
-def _start_fake(kind: str) -> FakeFT300 | FakeAsciiDevice:
-    link = os.path.join(tempfile.gettempdir(), f"touchreg-fake-{kind}-{os.getpid()}")
-    dev = FakeFT300(PtyTransport(link)) if kind == "robotiq" else FakeAsciiDevice(PtyTransport(link))
-    return dev.start()  # type: ignore[return-value]
 
 
 def _json_samples(sensor: SerialStreamSensor, n: int, timeout: float, out: TextIO, err: TextIO) -> int:
@@ -179,7 +171,7 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         return 2
     fake = None
     if url == "fake":
-        fake = _start_fake(kind)
+        fake = start_fake(kind)
         url = fake.url
         err.write(f"started a fake {kind} device at {url}\n")
     sensor = _make_sensor(kind, url, args)

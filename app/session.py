@@ -401,7 +401,7 @@ class Session:
 
     def _selector_obj(self):
         if self._selector is None:
-            from .simulate import make_selector
+            from .catalogue import make_selector
 
             self._selector = make_selector(self.settings.method, dict(self.settings.selector_options))
         return self._selector
@@ -410,8 +410,8 @@ class Session:
     def load_mesh(self, spec: str) -> None:
         """Load the object model (a shipped name or a mesh file). Raises ``MeshLoadError`` with a one-line
         message on bad input, leaving the session as it was."""
+        from .catalogue import get_model, get_scenario
         from .meshes import MeshLoadError, load_features
-        from .simulate import get_model, get_scenario
 
         spec = str(spec).strip()
         try:
@@ -454,7 +454,7 @@ class Session:
                 self._selector = None
             if "mode" in changes or "probe_radius" in changes:
                 if self.mesh_spec is not None:
-                    from .simulate import get_model, get_scenario
+                    from .catalogue import get_model, get_scenario
 
                     self.model = get_model(self.mesh_spec, new.probe_radius)
                     self.scenario = get_scenario(self.mesh_spec, self.model, new.mode)

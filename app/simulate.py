@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from ..core.filter import FilterConfig, ParticleSchedule
-from ..core.simulation import RandomSelector, Scenario, TrialSettings, run_trial, summarize
+from ..core.simulation import TrialSettings, run_trial, summarize
+from .catalogue import METHODS, get_model, get_scenario, make_selector
 from .progress import Progress
-
-METHODS = ("random",)
 
 
 @dataclass(frozen=True)
@@ -33,59 +32,6 @@ class Experiment:
     settings: TrialSettings = field(default_factory=TrialSettings)
     probe_radius: float = 0.0
     selector_options: dict = field(default_factory=dict)
-
-
-_MODELS: dict = {}
-
-
-def get_model(spec: str, probe_radius: float = 0.0):
-    """Load and build a mesh model once per process (workers reuse it across trials)."""
-    from ..core.geometry import MeshModel
-    from .meshes import load_mesh
-
-    key = (spec, probe_radius)
-    if key not in _MODELS:
-        _MODELS[key] = MeshModel(load_mesh(spec), probe_radius=probe_radius)
-    return _MODELS[key]
-
-
-def get_scenario(spec: str, model, mode: str) -> Scenario:
-    """Scenario for a shipped object (its prior centre) or any mesh (bounding-box centre); the faces a
-    descending probe or an operator can touch come from the mesh (occlusion-aware)."""
-    import trimesh
-
-    from ..core import objects
-
-    key = (spec, id(model), mode)
-    if key not in _SCENARIOS:
-        mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
-        known = objects.OBJECTS.get(_object_name(spec))
-        centre = known.prior_centre if known is not None else None
-        human = known.accessible(mesh, "human") if known is not None else objects.accessible_faces(mesh, "human")
-        _SCENARIOS[key] = Scenario.for_model(
-            model, mode, center_xy=centre, auto_faces=objects.accessible_faces(mesh, "automatic"), human_faces=human
-        )
-    return _SCENARIOS[key]
-
-
-_SCENARIOS: dict = {}
-
-
-def _object_name(spec: str) -> str | None:
-    from ..core import objects
-
-    for name in objects.OBJECTS:
-        if str(spec).lower() == name.lower():
-            return name
-    return None
-
-
-def make_selector(method: str, options: dict):
-    if method == "random":
-        return RandomSelector()
-    from ..core.selection import make_selector as _make
-
-    return _make(method, **options)
 
 
 def run_one(exp: Experiment, seed: int) -> dict:
@@ -185,7 +131,7 @@ def add_parser(sub) -> None:
                        description=__doc__)
     p.add_argument("--object", default="A", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB)")
     p.add_argument("--mode", choices=("auto", "human"), default="auto")
-    p.add_argument("--method", default="random", help="touch selection: " + ", ".join(_all_methods()))
+    p.add_argument("--method", default="random", help="touch selection: " + ", ".join(METHODS))
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-contacts", type=int, default=100)
@@ -200,15 +146,6 @@ def add_parser(sub) -> None:
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=main)
-
-
-def _all_methods() -> list[str]:
-    try:
-        from ..core.selection import METHODS as sel
-
-        return ["random", *sel]
-    except ImportError:
-        return list(METHODS)
 
 
 def settings_from_args(args) -> TrialSettings:
@@ -249,8 +186,8 @@ def main(args: argparse.Namespace) -> int:
     except MeshLoadError as e:
         print(f"touchreg simulate: {e}", file=sys.stderr)
         return 2
-    if args.method not in _all_methods():
-        print(f"touchreg simulate: unknown method {args.method!r}; choose from {', '.join(_all_methods())}",
+    if args.method not in METHODS:
+        print(f"touchreg simulate: unknown method {args.method!r}; choose from {', '.join(METHODS)}",
               file=sys.stderr)
         return 2
     exp = Experiment(args.object, args.mode, args.method, settings_from_args(args), args.probe_radius)

@@ -29,15 +29,8 @@ from pathlib import Path
 
 from ..core.filter import ParticleSchedule
 from ..core.simulation import summarize
-from .simulate import (
-    Experiment,
-    _all_methods,
-    default_workers,
-    get_model,
-    run_trials,
-    settings_from_args,
-    trial_seeds,
-)
+from .catalogue import METHODS, get_model
+from .simulate import Experiment, default_workers, run_trials, settings_from_args, trial_seeds
 
 # Paper Table I a (automatic) and b (human-guided), simulations, N = 100: (mean, s.e.).
 PAPER_TABLE1: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
@@ -203,7 +196,7 @@ def write_outputs(out: Path, rows: list[dict], records: list[dict], meta: dict) 
 def main(args: argparse.Namespace) -> int:
     from .meshes import MeshLoadError
 
-    known = _all_methods()
+    known = METHODS
     bad = [m for m in args.methods if m not in known]
     if bad:
         print(f"touchreg table: unknown method(s) {', '.join(bad)}; choose from {', '.join(known)}", file=sys.stderr)

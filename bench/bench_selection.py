@@ -16,7 +16,7 @@ import time
 
 import numba
 import numpy as np
-from touchreg.app.simulate import get_model, get_scenario
+from touchreg.app.catalogue import get_model, get_scenario
 from touchreg.core.filter import FilterConfig, ParticleSchedule
 from touchreg.core.prior import initialize
 from touchreg.core.selection import METHODS, make_selector

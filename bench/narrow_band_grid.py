@@ -26,7 +26,7 @@ import time
 import numba
 import numpy as np
 from numba import njit, prange
-from touchreg.app.simulate import get_model
+from touchreg.app.catalogue import get_model
 from touchreg.core import _kernels as K
 
 _J = dict(cache=False, error_model="numpy")

@@ -48,6 +48,7 @@ __all__ = [
     "counter_wrench",
     "counter_index",
     "demo_wrench",
+    "start_fake",
 ]
 
 
@@ -578,6 +579,14 @@ class FakeAsciiDevice(_FakeDevice):
             self.sent.append((i, np.round(parsed, 4)))
         out += line + "\r\n"
         self._write(out.encode(), False)
+
+
+def start_fake(kind: str) -> FakeFT300 | FakeAsciiDevice:
+    """Start a fake ``robotiq`` (FT 300) or ``ascii`` device on a pseudo-terminal; its ``url`` is the port to
+    open (``touchreg sensor robotiq:fake`` and ``touchreg serve --ft robotiq:fake`` use this)."""
+    link = os.path.join(tempfile.gettempdir(), f"touchreg-fake-{kind}-{os.getpid()}")
+    dev = FakeFT300(PtyTransport(link)) if kind == "robotiq" else FakeAsciiDevice(PtyTransport(link))
+    return dev.start()  # type: ignore[return-value]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 from touchreg.app import bench
+from touchreg.app.catalogue import get_model, get_scenario
 from touchreg.app.cli import main
-from touchreg.app.simulate import get_model, get_scenario
 from touchreg.core.filter import FilterConfig, ParticleSchedule
 from touchreg.core.geometry import MeshModel
 from touchreg.core.prior import initialize

@@ -12,7 +12,7 @@ from reference_filter import (
     roughen_reference,
 )
 from scipy.spatial.transform import Rotation
-from touchreg.app.simulate import get_model, get_scenario
+from touchreg.app.catalogue import get_model, get_scenario
 from touchreg.core import _filter_kernels as FK
 from touchreg.core import _kernels as K
 from touchreg.core.filter import (

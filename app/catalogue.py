@@ -1,0 +1,63 @@
+"""What a registration is made of, by name: mesh models, scenarios and touch selectors.
+
+Every command (``serve``, ``simulate``, ``table``, ``bench``, ``demo``, ``replay``) and the session look
+objects and methods up here, so a name means the same thing everywhere.
+"""
+
+from __future__ import annotations
+
+from ..core import objects
+from ..core.selection import METHODS as _ENTROPY_METHODS
+from ..core.simulation import RandomSelector, Scenario
+
+# Every selection method: the random baseline and the entropy-based ones of core.selection.
+METHODS: tuple[str, ...] = ("random", *_ENTROPY_METHODS)
+
+_MODELS: dict = {}
+_SCENARIOS: dict = {}
+
+
+def get_model(spec: str, probe_radius: float = 0.0):
+    """The mesh model of a shipped object (A, B, C, demo) or a mesh file, built once per process and
+    probe radius (trial workers reuse it). Raises ``MeshLoadError`` on bad input."""
+    from ..core.geometry import MeshModel
+    from .meshes import load_mesh
+
+    key = (spec, probe_radius)
+    if key not in _MODELS:
+        _MODELS[key] = MeshModel(load_mesh(spec), probe_radius=probe_radius)
+    return _MODELS[key]
+
+
+def object_name(spec: str) -> str | None:
+    """The shipped object ``spec`` names (case-insensitive), or None for a mesh file."""
+    for name in objects.OBJECTS:
+        if str(spec).lower() == name.lower():
+            return name
+    return None
+
+
+def get_scenario(spec: str, model, mode: str) -> Scenario:
+    """Scenario for a shipped object (its prior centre) or any mesh (bounding-box centre); the faces a
+    descending probe or an operator can touch come from the mesh (occlusion-aware)."""
+    import trimesh
+
+    key = (spec, id(model), mode)
+    if key not in _SCENARIOS:
+        mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
+        known = objects.OBJECTS.get(object_name(spec))
+        centre = known.prior_centre if known is not None else None
+        human = known.accessible(mesh, "human") if known is not None else objects.accessible_faces(mesh, "human")
+        _SCENARIOS[key] = Scenario.for_model(
+            model, mode, center_xy=centre, auto_faces=objects.accessible_faces(mesh, "automatic"), human_faces=human
+        )
+    return _SCENARIOS[key]
+
+
+def make_selector(method: str, options: dict | None = None):
+    """The selector of a method in ``METHODS``; ``options`` override the ``EntropySelector`` fields."""
+    if method == "random":
+        return RandomSelector()
+    from ..core.selection import make_selector as _make
+
+    return _make(method, **(options or {}))
