@@ -14,7 +14,8 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import bench, demo, figures, meshes, replay, sensor_cli, simulate, table, webapp
+    from . import meshes, replay, sensor_cli, webapp
+    from .experiments import bench, demo, figures, simulate, table
 
     webapp.add_parser(sub)
     replay.add_parser(sub)

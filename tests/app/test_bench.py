@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 import pytest
-from touchreg.app import bench
 from touchreg.app.catalogue import get_model, get_scenario
 from touchreg.app.cli import main
+from touchreg.app.experiments import bench
 from touchreg.core.filter import FilterConfig, ParticleSchedule
 from touchreg.core.geometry import MeshModel
 from touchreg.core.prior import initialize

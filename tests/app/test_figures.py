@@ -7,7 +7,7 @@ import argparse
 import numpy as np
 import pytest
 from matplotlib.image import imread
-from touchreg.app import figures
+from touchreg.app.experiments import figures
 
 
 def make_parser() -> argparse.ArgumentParser:

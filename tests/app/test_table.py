@@ -8,7 +8,7 @@ import json
 
 import numpy as np
 from matplotlib.image import imread
-from touchreg.app import figures, table
+from touchreg.app.experiments import figures, table
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -37,10 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.filter import FilterConfig, ParticleSchedule
-from ..core.prior import initialize
-from ..core.simulation import Scenario, draw_world
-from .catalogue import METHODS, get_model, get_scenario
+from ...core.filter import FilterConfig, ParticleSchedule
+from ...core.prior import initialize
+from ...core.simulation import Scenario, draw_world
+from ..catalogue import METHODS, get_model, get_scenario
 
 DEFAULT_OBJECTS = ("A", "B", "C", "demo")
 DEFAULT_PARTICLE_SCALING = (800, 3200, 12800)
@@ -52,7 +52,7 @@ A_CELLS = 10  # object A: a 10 x 10 grid of cells (core.objects.make_object_a)
 
 
 def _paper_methods() -> tuple[str, ...]:
-    from ..core.selection import PAPER_METHODS
+    from ...core.selection import PAPER_METHODS
 
     return tuple(PAPER_METHODS)
 
@@ -110,7 +110,7 @@ def hypothetical_rows(filt, scenario: Scenario, res) -> np.ndarray:
     """The points the first IEKF pass of a selection's hypothetical updates queries: for every hit draw
     ``(m, c)`` and every particle ``k`` of ``Y``, ``p0_k + R_k u_mc`` (``core.selection.hypothetical_entropies``
     with the displacements of ``core.selection.expected_displacements``), (B*K, 3)."""
-    from ..core.selection import expected_displacements
+    from ...core.selection import expected_displacements
 
     u, hit, _ = expected_displacements(filt, scenario, res.candidates, res.draws)
     ps = filt.particles
@@ -153,7 +153,7 @@ def _contained_kernel(filt, scenario: Scenario, res, out: CaseResult) -> None:
 def run_case(model, scenario: Scenario, method: str, J: int, touches: int, seed: int, name: str = "",
              kernel: bool = True, tick=None) -> CaseResult:
     """The timed loop of one case (module docstring). ``tick()`` is called after every touch."""
-    from ..core.selection import PAPER_METHODS, make_selector
+    from ...core.selection import PAPER_METHODS, make_selector
 
     rng = np.random.default_rng(seed)
     world, prior, c0 = draw_world(model, scenario, rng)
@@ -245,7 +245,7 @@ def resampled_a(faces: int):
     exactly A's and only the face count changes."""
     import trimesh
 
-    from ..core import objects
+    from ...core import objects
 
     a = get_model("A")
     cells = A_CELLS * max(1, int(round((-12 + np.sqrt(144 + 8 * faces)) / 4 / A_CELLS)))
@@ -272,7 +272,7 @@ def resampled_a(faces: int):
 
 def scenario_for_mesh(model, mesh, mode: str = "auto") -> Scenario:
     """Object A's scenario (prior centre, accessible faces from the mesh) for a resampled A."""
-    from ..core import objects
+    from ...core import objects
 
     spec = objects.OBJECTS["A"]
     return Scenario.for_model(model, mode, center_xy=spec.prior_centre,
@@ -324,7 +324,7 @@ def machine_info() -> dict:
 
 
 def _selector_shape(J: int) -> dict:
-    from ..core.selection import make_selector
+    from ...core.selection import make_selector
 
     s = make_selector("kde")
     return {"M": s.M, "C": s.C, "K": int(min(J, max(s.K_min, round(s.K_fraction * J))))}
@@ -332,7 +332,7 @@ def _selector_shape(J: int) -> dict:
 
 def run_bench(opts: BenchOptions, log=None) -> dict:
     """All figures of the bench (the JSON document ``--json`` writes); progress to ``log`` (stderr)."""
-    from .progress import Progress
+    from ..progress import Progress
 
     log = log if log is not None else sys.stderr
     kde_for_obj = "kde" if "kde" in opts.methods else opts.methods[0]
@@ -389,7 +389,7 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
 
         # --- scaling in faces (object A resampled, auto, kde) ----------------------------------------------
         f_rows = []
-        from ..core.geometry import MeshModel
+        from ...core.geometry import MeshModel
 
         for F in opts.face_scaling:
             mesh = resampled_a(F)
@@ -537,8 +537,8 @@ def _error(msg: str) -> int:
 
 def options_from_args(args) -> BenchOptions | str:
     """Validated options, or a one-line error message."""
-    from ..core import objects as known
-    from .meshes import MeshLoadError, resolve_mesh_path
+    from ...core import objects as known
+    from ..meshes import MeshLoadError, resolve_mesh_path
 
     objs = _csv(args.objects)
     if not objs:

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.filter import FilterConfig, ParticleSchedule
-from ..core.simulation import TrialSettings, run_trial, summarize
-from .catalogue import METHODS, get_model, get_scenario, make_selector
-from .progress import Progress
+from ...core.filter import FilterConfig, ParticleSchedule
+from ...core.simulation import TrialSettings, run_trial, summarize
+from ..catalogue import METHODS, get_model, get_scenario, make_selector
+from ..progress import Progress
 
 
 @dataclass(frozen=True)
@@ -179,7 +179,7 @@ def print_summary(summary: dict, title: str, stream=None) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .meshes import MeshLoadError
+    from ..meshes import MeshLoadError
 
     try:
         get_model(args.object, args.probe_radius)

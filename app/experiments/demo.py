@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from ..core.estimate import contact_residuals, estimate_pose, true_errors, uncertainty
-from ..core.prior import initialize
-from ..core.simulation import draw_world
+from ...core.estimate import contact_residuals, estimate_pose, true_errors, uncertainty
+from ...core.prior import initialize
+from ...core.simulation import draw_world
 
 
 def add_parser(sub) -> None:
@@ -33,8 +33,8 @@ def add_parser(sub) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .catalogue import get_model, get_scenario, make_selector
-    from .meshes import MeshLoadError, load_features
+    from ..catalogue import get_model, get_scenario, make_selector
+    from ..meshes import MeshLoadError, load_features
 
     try:
         model = get_model(args.object)

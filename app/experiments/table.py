@@ -27,9 +27,9 @@ import sys
 import time
 from pathlib import Path
 
-from ..core.filter import ParticleSchedule
-from ..core.simulation import summarize
-from .catalogue import METHODS, get_model
+from ...core.filter import ParticleSchedule
+from ...core.simulation import summarize
+from ..catalogue import METHODS, get_model
 from .simulate import Experiment, default_workers, run_trials, settings_from_args, trial_seeds
 
 # Paper Table I a (automatic) and b (human-guided), simulations, N = 100: (mean, s.e.).
@@ -194,7 +194,7 @@ def write_outputs(out: Path, rows: list[dict], records: list[dict], meta: dict) 
 
 
 def main(args: argparse.Namespace) -> int:
-    from .meshes import MeshLoadError
+    from ..meshes import MeshLoadError
 
     known = METHODS
     bad = [m for m in args.methods if m not in known]
@@ -217,7 +217,7 @@ def main(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     options = dict(args.selector_option)
     if options:
-        from ..core.selection import EntropySelector
+        from ...core.selection import EntropySelector
 
         try:
             EntropySelector(**options)
