@@ -332,7 +332,7 @@ def _selector_shape(J: int) -> dict:
 
 def run_bench(opts: BenchOptions, log=None) -> dict:
     """All figures of the bench (the JSON document ``--json`` writes); progress to ``log`` (stderr)."""
-    from ..progress import Progress
+    from tqdm import tqdm
 
     log = log if log is not None else sys.stderr
     kde_for_obj = "kde" if "kde" in opts.methods else opts.methods[0]
@@ -346,9 +346,13 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
     objects: dict[str, dict] = {}
     kernels: dict[str, dict] = {}
     ref_rows: dict[tuple[str, str], np.ndarray] = {}
-    with Progress(total, "touchreg bench", stream=log) as bar:
+    with tqdm(total=total, desc="touchreg bench", file=log, unit="touch", mininterval=0.1) as bar:
         def ticker(label: str):
-            return lambda: bar.advance(suffix=label + "   ")
+            def tick() -> None:
+                bar.set_postfix_str(label, refresh=False)
+                bar.update()
+
+            return tick
 
         for obj in opts.objects:
             model = get_model(obj)
