@@ -1,0 +1,259 @@
+"""What a session holds: its settings (validated), the logged contact records, and the immutable pictures
+of the state that displays read (:class:`View`, :class:`Derived`, :class:`Suggestion`).
+
+Lengths are in mesh units, millimetres for the shipped parts; angles in degrees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from numbers import Integral, Real
+from typing import Any
+
+import numpy as np
+
+from ...core.estimate import PoseEstimate, Residuals, Uncertainty
+from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
+from ...core.selection import DEFAULT_METHOD
+from ...core.simulation import Touch
+
+
+class SessionError(RuntimeError):
+    """An operator action that cannot be done now. The message says why and what to do instead."""
+
+
+class SettingsError(SessionError, ValueError):
+    """A setting out of its range (a :class:`SessionError` for the operator, a ``ValueError`` for callers
+    that build settings from command-line flags)."""
+
+
+@dataclass(frozen=True)
+class Limit:
+    """The accepted values of a numeric setting: ``lo <= value <= hi`` (finite), in ``unit``."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    integer: bool = False
+
+    def describe(self) -> str:
+        kind = "an integer" if self.integer else "a finite number"
+        unit = f" {self.unit}" if self.unit else ""
+        lo, hi = (f"{int(v)}" if self.integer else f"{v:g}" for v in (self.lo, self.hi))
+        return f"{kind} in [{lo}, {hi}]{unit}"
+
+
+# Every numeric setting and its range (checked on the server, whatever the browser sends).
+LIMITS: dict[str, Limit] = {
+    "particles": Limit(10, 100_000, "particles", integer=True),
+    "particle_floor": Limit(10, 100_000, "particles", integer=True),  # or None: the initial count throughout
+    "seed": Limit(0, 2**32 - 1, integer=True),
+    "tol_translation": Limit(0.05, 50.0, "mm"),
+    "tol_rotation_deg": Limit(0.05, 45.0, "degrees"),
+    "confidence": Limit(0.5, 0.999),
+    "probe_radius": Limit(0.0, 50.0, "mm"),
+    "sigma_f": Limit(0.01, 10.0, "mm"),
+    "sigma_z": Limit(0.0, 10.0, "mm"),
+    "max_contacts": Limit(2, 1000, "contacts", integer=True),
+}
+MODES = ("human", "auto")
+
+
+def _checked(name: str, value: Any, limit: Limit) -> float | int:
+    """``value`` as a number within ``limit``, or a :class:`SettingsError` naming the field and the range."""
+    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(float(value))
+    if ok and limit.integer:
+        ok = isinstance(value, Integral) or float(value).is_integer()
+    if not ok or not limit.lo <= float(value) <= limit.hi:
+        raise SettingsError(f"{name} must be {limit.describe()}, got {value!r}")
+    return int(value) if limit.integer else float(value)
+
+
+def _finite_option(name: str, value: Any) -> None:
+    if isinstance(value, Real) and not isinstance(value, bool) and not math.isfinite(float(value)):
+        raise SettingsError(f"selector option {name} must be finite, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """Everything a registration depends on besides the contacts (logged; replay can override).
+
+    Frozen and validated on construction (ranges in ``LIMITS``): a session never holds a setting it
+    refused. Change one with :meth:`Session.update_settings` (or :func:`dataclasses.replace`)."""
+
+    object: str = "demo"
+    mode: str = "human"  # "human" (operator-guided) | "auto" (guarded descents, paper Sec. IV-B)
+    method: str = DEFAULT_METHOD  # touch selection: a name of touchreg.app.catalogue.METHODS
+    selector_options: dict = field(default_factory=dict)
+    particles: int = 3200  # J0
+    particle_floor: int | None = None  # None: J0 throughout (docs/design.md, "Stopping rule": calibrated)
+    seed: int = 0
+    tol_translation: float = 1.0  # mm (mesh units)
+    tol_rotation_deg: float = 1.0
+    confidence: float = 0.95
+    probe_radius: float = 0.0  # probe ball radius (mm); contacts are ball centres
+    sigma_f: float = 0.3
+    sigma_z: float = 0.1
+    max_contacts: int = 100
+
+    def __post_init__(self) -> None:
+        from ..catalogue import METHODS, make_selector
+
+        if not isinstance(self.object, str) or not self.object.strip():
+            raise SettingsError(f"object must be a shipped name (A, B, C, demo) or a mesh file, got {self.object!r}")
+        if self.mode not in MODES:
+            raise SettingsError(f"mode must be 'human' or 'auto', got {self.mode!r}")
+        if self.method not in METHODS:
+            raise SettingsError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        for name, limit in LIMITS.items():
+            value = getattr(self, name)
+            if name == "particle_floor" and value is None:
+                continue
+            object.__setattr__(self, name, _checked(name, value, limit))
+        if not isinstance(self.selector_options, dict):
+            raise SettingsError(f"selector_options must be a mapping of option names, got {self.selector_options!r}")
+        for k, v in self.selector_options.items():
+            _finite_option(k, v)
+        if self.method != "random":
+            try:
+                make_selector(self.method, dict(self.selector_options))
+            except (TypeError, ValueError) as exc:
+                raise SettingsError(f"selector_options for {self.method}: {exc}") from exc
+
+    def filter_config(self) -> FilterConfig:
+        floor = self.particles if self.particle_floor is None else min(self.particle_floor, self.particles)
+        return FilterConfig(measurement=MeasurementModel(sigma_f=self.sigma_f, sigma_z=self.sigma_z),
+                            schedule=ParticleSchedule(initial=self.particles, floor=floor))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SessionSettings:
+        """Settings from a dict (a log's): unknown keys are ignored (older or newer logs)."""
+        names = set(cls.names())
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def changed(self, **changes) -> SessionSettings:
+        """A validated copy with ``changes``; an unknown name is an error."""
+        unknown = sorted(set(changes) - set(self.names()))
+        if unknown:
+            raise SettingsError(f"unknown setting {unknown[0]!r}; settings are {', '.join(self.names())}")
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class ContactRecord:
+    """One contact as logged: ``id`` is unique within the log (never reused, also after undo)."""
+
+    id: int
+    position: np.ndarray  # (3,) probe ball centre, robot frame
+    source: str = "operator"  # operator | scripted | auto | guarded | resume
+    wrench: tuple[float, ...] | None = None  # (6,) bias-subtracted wrench at detection, if known
+    t: float = 0.0  # wall-clock time (s since the epoch)
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "position": [float(v) for v in self.position], "source": self.source,
+                "wrench": None if self.wrench is None else [float(v) for v in self.wrench]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> ContactRecord:
+        w = d.get("wrench")
+        return cls(int(d["id"]), np.asarray(d["position"], float), d.get("source", "operator"),
+                   None if w is None else tuple(float(v) for v in w), float(d.get("t", 0.0)))
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """The next touch to make, ready to draw.
+
+    ``point``/``normal``: the surface point to touch and its outward normal, object frame (human mode:
+    the selected candidate; auto mode: where the descent at ``robot_xy`` is expected to hit under the
+    current estimate). ``candidates``: the points Algorithm 1 scored (object frame), ``scores`` their
+    expected entropies (eq. 2), or None when the selector does not report them.
+    """
+
+    touch: Touch
+    point: np.ndarray
+    normal: np.ndarray
+    robot_xy: np.ndarray | None
+    candidates: np.ndarray | None
+    scores: np.ndarray | None
+    method: str
+    seconds: float
+    key: tuple[int, int]  # (last contact id, skips): identifies the suggestion
+
+    def to_json(self) -> dict:
+        return {"key": list(self.key), "point": floats(self.point), "normal": floats(self.normal),
+                "robot_xy": None if self.robot_xy is None else floats(self.robot_xy),
+                "surface_point": None if self.touch.surface_point is None else floats(self.touch.surface_point),
+                "xy_offset": None if self.touch.xy_offset is None else floats(self.touch.xy_offset),
+                "method": self.method, "ms": round(1000 * self.seconds, 2)}
+
+
+@dataclass(frozen=True)
+class Derived:
+    """What the filter state implies: estimate, uncertainty, per-contact residuals, next suggestion."""
+
+    estimate: PoseEstimate
+    uncertainty: Uncertainty
+    residuals: Residuals
+    suggestion: Suggestion | None  # None once converged
+    seconds: float  # time to compute the update and all of this
+
+
+def status_record(derived: Derived, contacts: list[ContactRecord], restarts: int, n_particles: int) -> dict:
+    """The ``status`` event of a state: what the operator saw after an action (``touchreg replay``
+    compares against it)."""
+    u = derived.uncertainty
+    return {"n_contacts": len(contacts), "last_id": contacts[-1].id,
+            "T_robot_object": derived.estimate.T_robot_object.tolist(),
+            "translation_95": u.translation_95, "rotation_95_deg": u.rotation_95_deg, "p_within": u.p_within,
+            "converged": u.converged, "n_outliers": u.n_outliers, "consistent": u.consistent,
+            "restarts": restarts, "n_particles": n_particles, "ms": round(1000 * derived.seconds, 2)}
+
+
+@dataclass(frozen=True)
+class View:
+    """An immutable picture of the session for displays (replaced after every change)."""
+
+    phase: str  # "empty" (no mesh) | "ready" (waiting for the first touch) | "running" | "converged"
+    settings: SessionSettings
+    contacts: tuple[ContactRecord, ...]
+    rejected: tuple[ContactRecord, ...]
+    indicated_point: np.ndarray | None
+    derived: Derived | None
+    n_particles: int
+    version: int
+
+    @property
+    def n_contacts(self) -> int:
+        return len(self.contacts)
+
+    @property
+    def estimate(self) -> PoseEstimate | None:
+        return None if self.derived is None else self.derived.estimate
+
+    @property
+    def suggestion(self) -> Suggestion | None:
+        return None if self.derived is None else self.derived.suggestion
+
+    @property
+    def converged(self) -> bool:
+        return self.phase == "converged"
+
+
+def floats(a) -> list[float]:
+    return [float(v) for v in np.asarray(a, float).ravel()]
+
+
+def wrench_tuple(w) -> tuple[float, ...] | None:
+    if w is None:
+        return None
+    return tuple(float(v) for v in np.asarray(w, float).ravel()[:6])
