@@ -29,6 +29,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ..core.pose import Pose
 from .rig import Rig
 from .session import Session, SessionError, View
 
@@ -91,16 +92,15 @@ class ScriptedOperator:
         self.speed = speed
         self.max_contacts = max_contacts
         self.stop_event = stop or threading.Event()
-        T = rig.world.T_robot_object
-        self._R_ro, self._t_ro = T[:3, :3], T[:3, 3]  # object -> robot (the operator's eyes)
+        self._robot_from_object = Pose.from_matrix(rig.world.T_robot_object)  # the operator's eyes
         self.stats = OperatorStats()
 
     # -- geometry through the operator's eyes --------------------------------------------------------------
     def to_robot(self, p_object) -> np.ndarray:
-        return np.asarray(p_object, float) @ self._R_ro.T + self._t_ro
+        return self._robot_from_object.apply(np.asarray(p_object, float))
 
     def to_object(self, p_robot) -> np.ndarray:
-        return (np.asarray(p_robot, float) - self._t_ro) @ self._R_ro
+        return self._robot_from_object.apply_inverse(np.asarray(p_robot, float))
 
     def safe_z(self) -> float:
         """Robot z above every point of the (true) part, plus a margin."""
@@ -158,7 +158,7 @@ class ScriptedOperator:
         phi = self.rng.uniform(0, 2 * np.pi)
         target_o = self.model.query((np.asarray(point_object, float) + r * (np.cos(phi) * a + np.sin(phi) * b))[None])
         p_o, n_o = target_o.closest[0], target_o.normal[0]
-        p_r, n_r = self.to_robot(p_o), self._R_ro @ n_o
+        p_r, n_r = self.to_robot(p_o), self._robot_from_object.rotation @ n_o
         start = self._approach_start(p_r, n_r)
         if start is None:
             return None
@@ -198,7 +198,7 @@ class ScriptedOperator:
         if z_safe is None:
             q = self.model.query(self.to_object(tip)[None])
             if q.distance[0] < self.standoff:
-                out = tip + (self.standoff - q.distance[0]) * (self._R_ro @ q.normal[0])
+                out = tip + (self.standoff - q.distance[0]) * (self._robot_from_object.rotation @ q.normal[0])
                 self.rig.move_to(out, self.speed)
                 tip = out
         z_safe = max(self.safe_z() if z_safe is None else z_safe, target[2])

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.estimate import reference_in_robot
+from ..core.pose import Pose
 from ..core.rotations import relative_angle
 from .session import Session, SessionSettings, parse_log
 
@@ -57,11 +58,10 @@ class ReplayResult:
 def _pose_difference(T_a: np.ndarray, T_b: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     """(distance between the reference point's robot positions, rotation angle in deg) of two
     object-in-robot transforms."""
-    Ra, Rb = T_a[:3, :3].T, T_b[:3, :3].T  # object-from-robot rotations
-    ba, bb = -Ra @ T_a[:3, 3], -Rb @ T_b[:3, 3]
-    da = reference_in_robot(Ra, ba, ref)
-    db = reference_in_robot(Rb, bb, ref)
-    return float(np.linalg.norm(da - db)), float(np.degrees(relative_angle(Ra, Rb)))
+    a, b = Pose.from_matrix(T_a).inverse(), Pose.from_matrix(T_b).inverse()  # object-from-robot
+    da = reference_in_robot(a.rotation, a.translation, ref)
+    db = reference_in_robot(b.rotation, b.translation, ref)
+    return float(np.linalg.norm(da - db)), float(np.degrees(relative_angle(a.rotation, b.rotation)))
 
 
 def replay(log: str | Path, suggest: bool | None = None, **overrides) -> ReplayResult:

@@ -367,17 +367,15 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
 
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 77])
     core_world, _, _ = draw_world(model, scenario, rng)
-    R, b = core_world.truth.R, core_world.truth.b  # x_O = R x_R + b
-    T = np.eye(4)
-    T[:3, :3] = R.T
-    T[:3, 3] = -R.T @ b
+    truth = core_world.truth  # object-from-robot, x_O = R x_R + b
+    T = truth.inverse().matrix  # the object in robot coordinates
     lift = clearance if clearance is not None else max(5.0, 0.05 * model.scale)
     if scenario.mode == "auto":
         start = core_world.c0_true + np.array([0.0, 0.0, lift])
     else:
         p, _ = model.sample_surface(1, rng, face_mask=scenario.auto_faces)  # a spot a descent can reach
-        top = float((model.vertices @ R).max(axis=0)[2] - (b @ R)[2])  # highest robot z of the true part
-        start = np.array([*core_world.truth.to_robot(p[0])[:2], top + model.probe_radius + lift])
+        top = float(truth.apply_inverse(model.vertices)[:, 2].max())  # highest robot z of the true part
+        start = np.array([*truth.apply_inverse(p[0])[:2], top + model.probe_radius + lift])
     # The protective stop acts in the simulation's own thread: on a loaded machine the guarded move's
     # thread can be late by ~0.1 s (2 units at the coarse speed, 40 N); a cobot stops itself at ~45 N.
     arm_cfg = SimArmConfig(position_noise=arm_noise, protective_stop_force=45.0)

@@ -14,28 +14,27 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .filter import RBPF, MeasurementModel
+from .pose import Pose
 from .rotations import exp_so3, relative_angle, weighted_chordal_mean
 
 
 @dataclass(frozen=True)
-class PoseEstimate:
-    rotation: np.ndarray  # (3,3) R of object-from-robot
-    translation: np.ndarray  # (3,) b of object-from-robot
+class PoseEstimate(Pose):
+    """The estimated object-from-robot pose (``rotation`` R, ``translation`` b) and what it was taken from."""
+
     reference_robot: np.ndarray  # (3,) reference point in robot coordinates
     mode_weight: float  # posterior mass of the mode the estimate was taken from
 
     @property
     def T_robot_object(self) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, :3] = self.rotation.T
-        T[:3, 3] = -self.rotation.T @ self.translation
-        return T
+        """The object in robot coordinates, ``x_R = T [x_O, 1]``: the inverse of object-from-robot."""
+        return self.inverse().matrix
 
     def to_robot(self, points_object: np.ndarray) -> np.ndarray:
-        return (np.asarray(points_object) - self.translation) @ self.rotation
+        return self.apply_inverse(points_object)
 
     def to_object(self, points_robot: np.ndarray) -> np.ndarray:
-        return np.asarray(points_robot) @ self.rotation.T + self.translation
+        return self.apply(points_robot)
 
 
 @dataclass(frozen=True)

@@ -18,22 +18,28 @@ import numpy as np
 
 from .estimate import estimate_pose, true_errors, uncertainty
 from .filter import RBPF, FilterConfig
+from .pose import Pose
 from .prior import Prior, auto_prior, human_prior, initialize
 from .rotations import euler_zyx_matrix
 
 
 @dataclass(frozen=True)
-class Truth:
+class Truth(Pose):
     """Hidden object-from-robot pose ``x_O = R x_R + b``."""
 
-    R: np.ndarray
-    b: np.ndarray
+    @property
+    def R(self) -> np.ndarray:
+        return self.rotation
+
+    @property
+    def b(self) -> np.ndarray:
+        return self.translation
 
     def to_robot(self, p_object: np.ndarray) -> np.ndarray:
-        return (np.asarray(p_object) - self.b) @ self.R
+        return self.apply_inverse(p_object)
 
     def to_object(self, c_robot: np.ndarray) -> np.ndarray:
-        return np.asarray(c_robot) @ self.R.T + self.b
+        return self.apply(c_robot)
 
 
 @dataclass(frozen=True)
