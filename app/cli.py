@@ -14,9 +14,10 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import bench, demo, figures, meshes, replay, sensor_cli, simulate, table, webapp
+    from . import bench, demo, figures, meshes, replay, sensor_cli, simulate, table
+    from .web import server
 
-    webapp.add_parser(sub)
+    server.add_parser(sub)
     replay.add_parser(sub)
     demo.add_parser(sub)
     simulate.add_parser(sub)

@@ -94,7 +94,7 @@ def run(args, speculate: bool, tmp: Path) -> dict:
     from touchreg.app.operator import ScriptedOperator, SessionTarget
     from touchreg.app.rig import simulated_rig
     from touchreg.app.session import Session, SessionSettings
-    from touchreg.app.webapp import WebApp
+    from touchreg.app.web import WebApp
 
     sess = Session(SessionSettings(object=args.object, particles=args.particles, seed=args.seed, method=args.method,
                                    probe_radius=1.0), log=tmp / f"bench-{speculate}.jsonl")

@@ -58,16 +58,16 @@ def wait_for(pred, timeout=20.0, what="condition", app=None):
 def env(tmp_path_factory):
     _require_browser()
     from playwright.sync_api import sync_playwright
-    from touchreg.app import webapp
+    from touchreg.app.web import server as webserver
 
     p = argparse.ArgumentParser()
-    webapp.add_parser(p.add_subparsers())
+    webserver.add_parser(p.add_subparsers())
     log = tmp_path_factory.mktemp("browser") / "session.jsonl"
     args = p.parse_args(["serve", "--particles", "1000", "--draw", "1000", "--seed", "3", "--log", str(log)])
-    server, app = webapp.build(args)
+    server, app = webserver.build(args)
     notes = []
-    real_notify = app.notify
-    app.notify = lambda *a, **k: (notes.append(a), real_notify(*a, **k))
+    real_notify = app.clients.notify
+    app.clients.notify = lambda *a, **k: (notes.append(a), real_notify(*a, **k))
     app.notes = notes  # shown when a wait times out
     pw = sync_playwright().start()
     browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
@@ -124,8 +124,8 @@ def test_page_renders_the_part(env):
     assert img[..., 3].mean() > 0.02 and img[..., :3].std() > 0.02, "the 3D view is blank"
 
     def mesh(visible):
-        app.h["mesh"].visible = visible
-        app.h["edges"].visible = visible
+        app.layers.object.mesh.visible = visible
+        app.layers.object.edges.visible = visible
 
     assert changed_after(page, mesh) > 0.02, "hiding the mesh changed nothing: it was not rendered"
     assert page.evaluate("window.__viserMutable.nodeRefFromName['/object'] !== undefined")
@@ -171,7 +171,7 @@ def test_mouse_click_on_the_mesh_starts_there(env):
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     wait_for(lambda: app.indicated is not None, 10, "the click to reach the server")
     # the click became the surface point on the ray through the view's centre
-    ray_hit = app._ray_model.raycast(np.asarray(client.camera.position)[None],
+    ray_hit = app.stage.ray_model.raycast(np.asarray(client.camera.position)[None],
                                      (p - np.asarray(client.camera.position))[None])
     assert ray_hit.hit[0] and np.linalg.norm(app.indicated - ray_hit.points[0]) < 3.0
     assert np.linalg.norm(app.indicated - p) < 4.0
@@ -179,7 +179,7 @@ def test_mouse_click_on_the_mesh_starts_there(env):
     wait_for(lambda: app.session.view.phase == "running", 20, "the registration to start")
     np.testing.assert_allclose(app.session.view.indicated_point, app.indicated)
     wait_for(lambda: page.get_by_text("Contacts 1").count() > 0, 10, "the status panel")
-    assert len(app.h["particles"].batched_positions) == 1000  # all within +-3 of the click: see below
+    assert len(app.layers.particles.segments.batched_positions) == 1000  # all within +-3 of the click: see below
 
 
 def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
@@ -213,7 +213,7 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
     time.sleep(1.0)
 
     def particles(visible):
-        app.h["particles"].visible = visible
+        app.layers.particles.segments.visible = visible
 
     count = page.evaluate("""() => { let n = 0; window.__viserMutable.nodeRefFromName['/particles']
         .traverse(o => { if (o.isInstancedMesh) n += o.count; }); return n; }""")

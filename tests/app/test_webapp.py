@@ -11,13 +11,14 @@ import time
 
 import numpy as np
 import pytest
-import viser
 from scipy.spatial.transform import Rotation
-from touchreg.app import webapp
 from touchreg.app.operator import ScriptedOperator, SessionTarget
 from touchreg.app.rig import simulated_rig
 from touchreg.app.session import Session, SessionSettings, read_log
-from touchreg.app.webapp import WebApp, quat_z_to, surface_patch
+from touchreg.app.web import WebApp
+from touchreg.app.web import server as webserver
+from touchreg.app.web.geometry import feature_edges, hidden_from, surface_patch, wxyz_from_matrix, wxyz_z_to
+from touchreg.app.web.layers import PointerLayer
 
 
 @pytest.fixture
@@ -28,11 +29,11 @@ def make_app(tmp_path):
         sess = Session(SessionSettings(object=obj, mode=mode, particles=particles, seed=seed, method=method,
                                        probe_radius=1.0), log=tmp_path / f"{obj}-{mode}.jsonl")
         rig = simulated_rig(sess.model, sess.scenario, seed=seed, realtime=False).start()
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        server = webserver.open_server("127.0.0.1", 0)
         app = WebApp(server, sess, rig, n_draw=n_draw, threads=False,
                      rig_factory=lambda m, sc, sd: simulated_rig(m, sc, sd, realtime=False))
         notes = []
-        app.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((cid, title, body))
+        app.clients.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((cid, title, body))
         app.notes = notes
         made.append((app, server))
         return app
@@ -63,7 +64,7 @@ def test_share_tunnel_is_disabled_and_defaults_are_safe(make_app):
     assert app.server.request_share_url() is None and app.server._share_tunnel is None
     assert app.server.get_host() == "127.0.0.1"
     p = argparse.ArgumentParser()
-    webapp.add_parser(p.add_subparsers())
+    webserver.add_parser(p.add_subparsers())
     a = p.parse_args(["serve"])
     assert (a.host, a.port, a.ft, a.arm, a.object, a.mode) == ("127.0.0.1", 0, "sim", "sim", "demo", "human")
 
@@ -88,11 +89,11 @@ def test_human_guided_flow_click_start_confirm(make_app):
         assert not np.allclose(sess.view.suggestion.point, before)  # the suggestion moved
     assert len(app.latencies) == 3
     # the scene: top-N particles, one sphere per contact, the yellow region where the suggestion is
-    h = app.h["particles"]
+    h = app.layers.particles.segments
     assert len(h.batched_positions) == 300
-    assert len(app.h["contacts"].batched_positions) == 4
-    np.testing.assert_allclose(app.h["suggestion"].position, sess.view.suggestion.point)
-    cands = np.asarray(app.h["candidates"].points)  # Algorithm 1's scored candidates, green
+    assert len(app.layers.contacts.spheres.batched_positions) == 4
+    np.testing.assert_allclose(app.layers.suggestion.patch.position, sess.view.suggestion.point)
+    cands = np.asarray(app.layers.candidates.dots.points)  # Algorithm 1's scored candidates, green
     assert len(cands) == len(sess.view.suggestion.candidates) == 10
     kinds = [e["event"] for e in read_log(sess.log.path)]
     assert kinds.count("contact") == 3
@@ -101,18 +102,18 @@ def test_human_guided_flow_click_start_confirm(make_app):
 def test_particles_are_drawn_along_the_probe_axis_with_weight_opacity(make_app):
     app = make_app()
     first_touch(app)
-    pos, axis, w = app.session.particles_for_display(app.n_draw)
-    h = app.h["particles"]
+    pos, axis, w = app.session.particles_for_display(app.layers.particles.n_draw)
+    h = app.layers.particles.segments
     q = np.asarray(h.batched_wxyzs, float)
     z = Rotation.from_quat(np.column_stack([q[:, 1:], q[:, :1]])).apply([0.0, 0.0, 1.0])
     np.testing.assert_allclose(z, axis, atol=1e-5)
     np.testing.assert_allclose(h.batched_opacities, 0.12 + 0.88 * np.sqrt(w), atol=1e-6)
-    L = 0.05 * app.unit
+    L = 0.05 * app.stage.unit
     np.testing.assert_allclose(h.batched_positions, pos + 0.5 * L * axis, atol=1e-3)  # float32
-    app.num_draw.value = 50
-    assert len(app.h["particles"].batched_positions) == 50
-    app.cb_particles.value = False
-    assert app.h["particles"] is None
+    app.panels.display.draw.value = 50
+    assert len(app.layers.particles.segments.batched_positions) == 50
+    app.panels.display.particles.value = False
+    assert app.layers.particles.segments is None
 
 
 def test_bad_input_gets_a_clear_notification_and_loses_nothing(make_app, tmp_path):
@@ -146,7 +147,7 @@ def test_bad_input_gets_a_clear_notification_and_loses_nothing(make_app, tmp_pat
 
 def test_only_the_operator_tab_commands(make_app):
     app = make_app()
-    app.operator_id = 1
+    app.clients.operator_id = 1
     assert app.may_command(1) and app.may_command(None)
     assert not app.may_command(2)
     assert app.notes[-1][:2] == (2, "This tab is watching")
@@ -168,7 +169,8 @@ def test_sensor_fault_is_shown_and_no_contact_is_lost(make_app):
     app.rig.sensor.inject_fault("disconnect")
     world.step(0.5)
     app.tick()
-    assert "disconnected" in app.md_contact.content and "Contacts so far are kept" in app.md_contact.content
+    badge = app.panels.force.contact.content
+    assert "disconnected" in badge and "Contacts so far are kept" in badge
     assert app.rig.state().contact == "sensor fault"
     assert len(app.session.contacts) == n
     assert any(e["event"] == "hardware" and e["state"] == "disconnected" for e in read_log(app.session.log.path))
@@ -193,19 +195,19 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
         suggested.append(sess.view.suggestion.robot_xy.copy())
         out = real(position, source, wrench)
         if len(sess.contacts) >= 4:
-            app._motion_stop.set()
+            app.commands.motion_stop.set()
         return out
 
     sess.add_contact = spy
     th = app.run_auto(None)  # switches to the automatic mode first (before the first touch)
     th.join(60)
     assert not th.is_alive()
-    assert sess.settings.mode == "auto" and app.dd_mode.value == "auto"
+    assert sess.settings.mode == "auto" and app.panels.mode.mode.value == "auto"
     assert not np.allclose(app.rig.world.T_robot_object, human_truth)  # a part placed per the auto prior
     assert len(sess.contacts) >= 4
     got = np.array([c.position[:2] for c in sess.contacts[1:4]])
     np.testing.assert_allclose(got, np.array(suggested[:3]), atol=0.1)  # descents along -z at those x-y
-    assert all(c.source == "scripted" for c in sess.contacts)
+    assert all(c.source == "auto" for c in sess.contacts)  # logged as the automatic mode's
 
 
 def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
@@ -222,9 +224,9 @@ def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
     ids = [c.id for c in app.session.contacts]
     app.session.close()
     p = argparse.ArgumentParser()
-    webapp.add_parser(p.add_subparsers())
+    webserver.add_parser(p.add_subparsers())
     args = p.parse_args(["serve", "--resume", str(log)])
-    server, again = webapp.build(args, threads=False)
+    server, again = webserver.build(args, threads=False)
     try:
         assert [c.id for c in again.session.contacts] == ids
         assert again.session.settings.seed == app.session.settings.seed  # same simulated part
@@ -235,7 +237,7 @@ def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
     for bad in (["--ft", "sim", "--arm", "manual"], ["--object", str(tmp_path / "nope.stl")],
                 ["--method", "nonsense"], ["--resume", str(tmp_path / "none.jsonl")]):
         with pytest.raises(SystemExit) as e:
-            webapp.build(p.parse_args(["serve", "--log", str(tmp_path / "x.jsonl"), *bad]), threads=False)
+            webserver.build(p.parse_args(["serve", "--log", str(tmp_path / "x.jsonl"), *bad]), threads=False)
         assert isinstance(e.value.code, str) and e.value.code.startswith("touchreg serve:")
 
 
@@ -244,7 +246,7 @@ def test_geometry_helpers():
     d = rng.normal(size=(50, 3))
     d = np.vstack([d, [[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]])
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    q = quat_z_to(d)
+    q = wxyz_z_to(d)
     np.testing.assert_allclose(Rotation.from_quat(np.column_stack([q[:, 1:], q[:, :1]])).apply([0, 0, 1.0]), d,
                                atol=1e-12)
     from touchreg.app.simulate import get_model
@@ -277,12 +279,12 @@ def test_manual_arm_needs_the_typed_tip_position_of_each_contact(tmp_path):
                    log=tmp_path / "manual.jsonl")
     sim = simulated_rig(sess.model, sess.scenario, seed=4, realtime=False)
     rig = Rig(sim.sensor, ManualArm(), sim.world, realtime=False).start()  # the pendant moves sim.world.arm
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server = webserver.open_server("127.0.0.1", 0)
     app = WebApp(server, sess, rig, threads=False)
     notes = []
-    app.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((title, body))
+    app.clients.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((title, body))
     try:
-        assert not hasattr(app, "jog") and hasattr(app, "txt_tip")
+        assert app.panels.probe.jog is None and app.panels.probe.tip is not None
         sim.world.step(1.0)
         app.tick()  # rest bias
         arm = sim.world.arm
@@ -315,7 +317,7 @@ def test_manual_arm_needs_the_typed_tip_position_of_each_contact(tmp_path):
 def test_auto_confirm_after_a_steady_contact(make_app):
     app = make_app()
     first_touch(app)
-    app.cb_auto_confirm.value = True
+    app.panels.registration.auto_confirm.value = True
     sess = app.session
     op = ScriptedOperator(SessionTarget(sess), app.rig, seed=5)
     assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
@@ -325,5 +327,91 @@ def test_auto_confirm_after_a_steady_contact(make_app):
         if len(sess.contacts) == 2:
             break
         time.sleep(0.025)  # the detection's wall-clock age is what auto-confirm waits for
-    app.worker.submit(lambda: None).result()
+    app.commands.worker.submit(lambda: None).result()
     assert len(sess.contacts) == 2 and sess.contacts[1].source == "operator"
+
+
+def test_rotations_and_feature_edges_against_independent_computations():
+    R = Rotation.random(20, random_state=1)
+    q = wxyz_from_matrix(R.as_matrix())
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", q, np.roll(R.as_quat(), 1, axis=1))), 1.0, atol=1e-9)
+    import trimesh
+    from touchreg.core.geometry import MeshModel
+
+    box = MeshModel(trimesh.creation.box((2.0, 3.0, 4.0)))
+    edges = feature_edges(box)  # a box: its 12 edges, none of the 6 face diagonals
+    assert len(edges) == 12
+    lengths = np.sort(np.linalg.norm(edges[:, 1] - edges[:, 0], axis=1))
+    np.testing.assert_allclose(lengths, [2.0] * 4 + [3.0] * 4 + [4.0] * 4)
+    lid = box.face_normals[:, 2] > 0.5
+    open_box = MeshModel(trimesh.Trimesh(box.vertices, box.faces[~lid], process=False))
+    assert lid.sum() == 2 and len(feature_edges(open_box)) == 12  # 8 bends and the open rim's 4 edges
+
+
+def test_hidden_from_facing_away_and_behind_another_part():
+    import trimesh
+    from touchreg.core.geometry import MeshModel
+
+    low = trimesh.creation.box((1.0, 1.0, 1.0))
+    high = trimesh.creation.box((1.0, 1.0, 1.0))
+    high.apply_translation([0.0, 0.0, 3.5])
+    model = MeshModel(trimesh.util.concatenate([low, high]))
+    p, n = np.array([0.0, 0.0, 0.5]), np.array([0.0, 0.0, 1.0])  # the low box's top
+    assert not hidden_from(model, [5.0, 0.0, 10.0], p, n, margin=1e-3)  # seen past the high box
+    assert hidden_from(model, [0.0, 0.0, 10.0], p, n, margin=1e-3)  # the high box is in the way
+    assert hidden_from(model, [5.0, 0.0, -10.0], p, n, margin=1e-3)  # from below: it faces away
+
+
+def test_a_suggestion_hidden_from_the_camera_gets_a_pointer(make_app):
+    app = make_app()
+    first_touch(app)
+    view = app.session.view
+    sug, stage = view.suggestion, app.stage
+    n = sug.normal / np.linalg.norm(sug.normal)
+    layer = PointerLayer(stage, app.server.scene)
+    layer.update(view, sug.point + n * stage.unit, sug.point)  # looking at it along its normal
+    assert layer.arrow is None and layer.label is None
+    centre = stage.model.reference_point
+    eye = sug.point - 2.0 * stage.unit * n  # from the other side of the part
+    layer.update(view, eye, centre)
+    assert layer.arrow is not None and "turn the view" in layer.label.text
+    start, end = layer.segment
+    view_dir = (centre - eye) / np.linalg.norm(centre - eye)
+    radius = 0.5 * stage.unit
+    off = start - centre
+    assert abs(np.dot(off, view_dir)) < 1e-9 and np.linalg.norm(off) == pytest.approx(1.5 * radius)  # beside it
+    aim = sug.point - start
+    assert np.dot(end - start, aim) / (np.linalg.norm(end - start) * np.linalg.norm(aim)) > 0.999  # toward it
+    across = (sug.point - centre) - np.dot(sug.point - centre, view_dir) * view_dir
+    assert np.dot(off, across) > 0  # on the side of the silhouette where the suggestion is
+    d = start - eye
+    assert not stage.ray_model.raycast(eye[None], (d / np.linalg.norm(d))[None],
+                                       max_distance=np.linalg.norm(d)).hit[0]  # and the camera sees it
+    layer.update(view, sug.point + n * stage.unit, sug.point)  # the view turned: the pointer goes
+    assert layer.arrow is None and layer.segment is None
+
+
+def test_a_taken_port_is_an_error_not_another_port(tmp_path, capsys):
+    import socket
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    log = tmp_path / "s.jsonl"
+    try:
+        p = argparse.ArgumentParser()
+        webserver.add_parser(p.add_subparsers())
+        with pytest.raises(SystemExit) as e:
+            webserver.build(p.parse_args(["serve", "--port", str(port), "--log", str(log)]), threads=False)
+        assert isinstance(e.value.code, str) and f"port {port} on 127.0.0.1 is already in use" in e.value.code
+        assert not log.exists()  # refused before anything was started
+        assert webserver.main(["--port", str(port), "--log", str(log)]) == 2
+        assert f"port {port}" in capsys.readouterr().err
+    finally:
+        taken.close()
+    server = webserver.open_server("127.0.0.1", port)  # free again: that very port
+    try:
+        assert server.get_port() == port
+    finally:
+        server.stop()

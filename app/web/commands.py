@@ -1,0 +1,433 @@
+"""The operator's actions over one :class:`Session` and one :class:`Rig`.
+
+Session calls run in one worker thread (an update takes 5-51 ms, README: Performance, and must not block
+viser's event loop; one thread keeps them in order); arm motions (descents, touches, the automatic and
+the scripted registration) run in one motion thread, stopped by Stop motion. After each change the
+display (:class:`Display`, the web app) redraws. Commands do not check who calls them: the web app's
+:class:`~touchreg.app.web.clients.Gate` does, before calling them. ``client_id`` says whom to answer.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from ...hardware.errors import HardwareError
+from ...hardware.wrench import SensorState
+from ..meshes import MeshLoadError
+from ..rig import Rig, RigState
+from ..session import Session, SessionError, View
+from .clients import Clients
+from .text import FAULT_STATES, fmt
+
+
+class Display(Protocol):
+    """What the commands ask of the screen."""
+
+    def refresh(self) -> None: ...  # everything that depends on the session
+
+    def refresh_suggestion(self) -> None: ...  # the suggestion first: what the operator waits for
+
+    def refresh_panels(self) -> None: ...  # the text (busy, instructions)
+
+    def rebuild(self) -> None: ...  # a new mesh or a new rig: new layers
+
+
+class AppTarget:
+    """Lets the scripted operator drive the web app through the same actions as the buttons; its contacts
+    are logged with ``source`` ("scripted": the --scripted-operator demo, "auto": the automatic mode)."""
+
+    def __init__(self, commands: Commands, source: str = "scripted") -> None:
+        self.commands, self.source = commands, source
+
+    def view(self) -> View:
+        return self.commands.session.view
+
+    def start(self, first_contact, indicated_point) -> None:
+        if indicated_point is not None:
+            self.commands.set_indicated(indicated_point)
+        fut = self.commands.start(None, contact=first_contact, source=self.source)
+        if fut is not None:
+            fut.result()
+
+    def confirm(self, contact) -> None:
+        fut = self.commands.confirm(None, position=contact, source=self.source)
+        if fut is not None:
+            fut.result()
+
+    def skip(self) -> None:
+        fut = self.commands.skip(None)
+        if fut is not None:
+            fut.result()
+
+
+class Commands:
+    """The operator actions, the worker and the motion thread (see the module docstring).
+
+    ``rig_factory(model, scenario, seed) -> Rig`` rebuilds the simulated rig when the mesh or the mode
+    changes (None with real hardware).
+    """
+
+    def __init__(self, session: Session, rig: Rig, clients: Clients, display: Display, *,
+                 rig_factory: Callable[..., Rig] | None = None, steady_seconds: float = 0.5,
+                 export_path: str | Path | None = None, speculate: bool = True) -> None:
+        self.session, self.rig, self.rig_factory = session, rig, rig_factory
+        self.clients, self.display = clients, display
+        self.steady_seconds = steady_seconds
+        self.export_path = Path(export_path) if export_path else None
+        self.speculate = speculate
+        self.worker = ThreadPoolExecutor(1, thread_name_prefix="touchreg-filter")
+        self.busy: str | None = None  # the running session call, shown in the panel
+        self.indicated: np.ndarray | None = None  # the clicked first-touch point, before the start
+        self.latencies: list[float] = []  # confirm -> suggestion sent, seconds
+        self.motion_stop = threading.Event()
+        self._motion: threading.Thread | None = None
+        self._prepared_serial = -1
+        self._sensor_state: SensorState | None = None
+
+    # -- running work ----------------------------------------------------------------------------------------
+    def _submit(self, client_id, label: str, fn, t0: float | None = None, after=None) -> Future:
+        """Run ``fn`` (a session call) in the worker; then redraw (suggestion first) and report errors."""
+
+        def job():
+            self.busy = label
+            self.display.refresh_panels()
+            try:
+                out = fn()
+                self.display.refresh_suggestion()
+                if t0 is not None:
+                    self.latencies.append(time.perf_counter() - t0)
+                self.busy = None
+                self.display.refresh()
+                if after is not None:
+                    after(out)
+                return out
+            except (SessionError, MeshLoadError, HardwareError, ValueError) as exc:
+                self.busy = None
+                self.clients.notify(client_id, label.capitalize() + " failed" if label else "Error", str(exc))
+                self.display.refresh()
+                return None
+            finally:
+                self.busy = None
+
+        return self.worker.submit(job)
+
+    def motion_busy(self) -> bool:
+        return self._motion is not None and self._motion.is_alive()
+
+    def _run_motion(self, client_id, name: str, fn) -> threading.Thread | None:
+        if self.motion_busy():
+            self.clients.notify(client_id, "Busy", f"a motion is running ({self.rig.state().busy or 'moving'}): "
+                                "wait or press Stop motion.", "orange")
+            return None
+        self.motion_stop.clear()
+
+        def run():
+            try:
+                fn()
+            except (HardwareError, SessionError, RuntimeError, ValueError) as exc:
+                self.clients.notify(client_id, name.capitalize() + " stopped", str(exc), "orange")
+
+        self._motion = threading.Thread(target=run, name=f"touchreg-{name}", daemon=True)
+        self._motion.start()
+        return self._motion
+
+    # -- the registration --------------------------------------------------------------------------------------
+    def clickable(self) -> bool:
+        """A click in the 3D view means something: human mode, before the start."""
+        v = self.session.view
+        return self.session.model is not None and v.phase == "ready" and v.settings.mode == "human"
+
+    def click(self, client_id, ray_origin, ray_direction) -> np.ndarray | None:
+        """A click in the 3D view: before the start, it indicates where the first touch was."""
+        if not self.clickable():
+            return None
+        o = np.asarray(ray_origin, float)[None]
+        d = np.asarray(ray_direction, float)[None]
+        hit = self.session.model.with_probe_radius(0.0).raycast(o, d)
+        if not hit.hit[0]:
+            self.clients.notify(client_id, "Missed the part", "That click was not on the part: click on the part's "
+                                "surface where the probe touched.", "orange")
+            return None
+        return self.set_indicated(hit.points[0])
+
+    def set_indicated(self, point) -> np.ndarray:
+        self.indicated = np.asarray(point, float).copy()
+        self.display.refresh()
+        return self.indicated
+
+    def start(self, client_id, contact=None, source: str = "operator") -> Future | None:
+        v = self.session.view
+        if v.phase != "ready":
+            self.clients.notify(client_id, "Already started", "The registration is running: reset to start again.",
+                                "orange")
+            return None
+        if v.settings.mode == "human" and self.indicated is None:
+            self.clients.notify(client_id, "Where did it touch?", "Click the spot on the part where the probe "
+                                "touched, then press Start.", "orange")
+            return None
+        wrench = None
+        if contact is None:
+            p = self.rig.state().pending
+            if p is None or p.position is None:
+                self.clients.notify(client_id, "No contact detected", "Touch the part first: the contact state must "
+                                    "show 'contact detected'.", "orange")
+                return None
+            contact, wrench = p.position, p.wrench
+        self.rig.clear_pending()
+        indicated = self.indicated
+        return self._submit(client_id, "starting", lambda: self.session.start(contact, indicated, source, wrench))
+
+    def confirm(self, client_id, position=None, source: str = "operator", t0: float | None = None) -> Future | None:
+        """Confirm the detected contact (or ``position``, from the scripted operator). ``t0``: when the
+        operator pressed Confirm (the latency is measured from there)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        v = self.session.view
+        if v.phase == "ready":
+            self.clients.notify(client_id, "Not started", "Press Start for the first touch (after clicking where it "
+                                "touched).", "orange")
+            return None
+        if v.phase == "empty":
+            self.clients.notify(client_id, "No mesh", "Load a mesh first.")
+            return None
+        wrench = None
+        if position is None:
+            p = self.rig.state().pending
+            if p is None:
+                self.clients.notify(client_id, "No contact detected", "Nothing to confirm: touch the part until the "
+                                    "contact state shows 'contact detected', then confirm.", "orange")
+                return None
+            if p.position is None:
+                self.clients.notify(client_id, "Tip position missing", "Type the tip position from the pendant, then "
+                                    "confirm.", "orange")
+                return None
+            position, wrench = p.position, p.wrench
+        self.rig.clear_pending()
+        return self._submit(client_id, "updating", lambda: self.session.add_contact(position, source, wrench), t0=t0)
+
+    def skip(self, client_id) -> Future:
+        return self._submit(client_id, "new suggestion", self.session.skip_suggestion)
+
+    def undo(self, client_id) -> Future:
+        def done(rec):
+            if rec is not None:
+                self.clients.notify(client_id, "Undone", f"contact #{rec.id} removed (it stays in the log).", "blue",
+                                    4.0)
+                if self.session.view.phase == "ready":
+                    self.indicated = None
+                    self.display.refresh()
+
+        return self._submit(client_id, "undo", self.session.undo, after=done)
+
+    def reject(self, client_id, contact_id: int | None = None) -> Future:
+        cid = None if contact_id is None or contact_id < 0 else int(contact_id)
+
+        def done(rec):
+            if rec is not None:
+                self.clients.notify(client_id, "Rejected", f"contact #{rec.id} rejected as an outlier; filter re-run "
+                                    "without it.", "blue", 5.0)
+
+        return self._submit(client_id, "rejecting", lambda: self.session.reject(cid), after=done)
+
+    def reset(self, client_id) -> Future:
+        self.indicated = None
+        self.rig.clear_pending()
+        return self._submit(client_id, "reset", self.session.reset)
+
+    # -- session -------------------------------------------------------------------------------------------------
+    def export_default(self) -> Path:
+        if self.export_path is not None:
+            return self.export_path
+        if self.session.log is not None:
+            p = self.session.log.path
+            return p.with_name(p.stem + "-registration.json")
+        return Path("registration.json").resolve()
+
+    def export(self, client_id, path: str | None = None) -> Future:
+        target = Path(path).expanduser() if path else self.export_default()
+
+        def done(p):
+            if p is not None:
+                self.clients.notify(client_id, "Exported", f"wrote {p}", "green", 6.0)
+
+        return self._submit(client_id, "export", lambda: self.session.export(target), after=done)
+
+    def load_mesh(self, client_id, spec: str) -> Future | None:
+        spec = (spec or "").strip()
+        if not spec:
+            self.clients.notify(client_id, "No mesh given", "Type A, B, C, demo or the path of a mesh file.", "orange")
+            return None
+        if self.motion_busy():
+            self.clients.notify(client_id, "Busy", "Stop the running motion first.", "orange")
+            return None
+
+        def load():
+            self.session.load_mesh(spec)
+            return spec
+
+        def done(out):
+            if out is None:
+                return
+            self.rebuild()
+            self.clients.notify(client_id, "Mesh loaded", f"{spec}: {self.session.model.n_faces} faces. A new "
+                                "registration starts; earlier contacts stay in the log.", "green", 6.0)
+
+        return self._submit(client_id, "loading mesh", load, after=done)
+
+    def set_setting(self, client_id, **changes) -> Future | None:
+        """Change session settings; None (and the operator is told) when the mode may not change now."""
+        if "mode" in changes and self.session.view.phase not in ("ready", "empty"):
+            self.clients.notify(client_id, "Mode locked", "The mode can only change before the first touch: reset "
+                                "first.", "orange")
+            return None
+
+        def done(_):
+            if "mode" in changes and self.rig_factory is not None:
+                self.rebuild()
+
+        return self._submit(client_id, "settings", lambda: self.session.update_settings(**changes), after=done)
+
+    def rebuild(self) -> None:
+        """A new mesh or mode: a new simulated world, new scene layers."""
+        if self.rig_factory is not None:
+            self.rig.stop()
+            self.rig = self.rig_factory(self.session.model, self.session.scenario, self.session.settings.seed).start()
+        self.indicated = None
+        self.display.rebuild()
+
+    # -- the sensor ------------------------------------------------------------------------------------------------
+    def tare(self, client_id) -> None:
+        self.rig.rebias()
+
+    def set_tip(self, client_id, text: str) -> None:
+        try:
+            p = self.rig.set_manual_position(text)
+        except HardwareError as exc:
+            self.clients.notify(client_id, "Tip position", str(exc), "orange")
+            return
+        self.clients.notify(client_id, "Tip position", f"set to {fmt(p, 2)}", "blue", 3.0)
+
+    def on_frame(self, st: RigState, *, auto_confirm: bool) -> None:
+        """Each UI frame: sensor faults told and logged; speculation (the update starts the moment a contact
+        is detected, see :meth:`Session.prepare`); auto-confirm of a steady contact."""
+        self._sensor_notice(st)
+        v = self.session.view
+        p = st.pending
+        if (self.speculate and p is not None and p.position is not None and p.serial != self._prepared_serial
+                and v.phase in ("running", "converged") and self.busy is None):
+            self._prepared_serial = p.serial
+            self.worker.submit(self._prepare, p.position.copy())
+        if (auto_confirm and p is not None and p.position is not None and v.phase == "running" and self.busy is None
+                and (st.steady >= self.steady_seconds
+                     or (p.source == "guarded" and time.monotonic() - p.t >= self.steady_seconds))):
+            self.confirm(None)
+
+    def _prepare(self, position: np.ndarray) -> None:
+        try:
+            self.session.prepare(position)
+        except SessionError:
+            pass
+
+    def _sensor_notice(self, st: RigState) -> None:
+        if st.sensor_state is self._sensor_state:
+            return
+        prev, self._sensor_state = self._sensor_state, st.sensor_state
+        if st.sensor_state in FAULT_STATES:
+            self.clients.notify_all("Sensor " + st.sensor_state.value, (st.sensor_error or "no data")
+                                    + " — contacts so far are kept; confirming waits until the sensor is back.",
+                                    "red")
+            self.log_note("hardware", state=st.sensor_state.value, message=st.sensor_error)
+        elif prev in FAULT_STATES and st.sensor_state is SensorState.STREAMING:
+            self.clients.notify_all("Sensor back", "streaming again; the contact detector re-tares when the probe is "
+                                    "still.", "green")
+            self.log_note("hardware", state=st.sensor_state.value, message=None)
+
+    def log_note(self, kind: str, **data) -> None:
+        if self.session.log is not None:
+            self.session.log.append(kind, **data)
+
+    # -- motion (simulated / motion-capable arms) ----------------------------------------------------------------
+    def jog_step(self, client_id, delta) -> None:
+        try:
+            self.rig.jog(delta)
+        except HardwareError as exc:
+            self.clients.notify(client_id, "Jog", str(exc), "orange")
+
+    def drag_to(self, client_id, target: np.ndarray) -> None:
+        """The gizmo was dragged: move the tip toward ``target`` (robot frame), unless a motion runs."""
+        st = self.rig.state()
+        if st.tip is None or st.busy is not None:
+            return
+        try:
+            self.rig.jog(target - st.tip, speed=2.0 * self.rig.jog_speed)
+        except HardwareError as exc:
+            self.clients.notify(client_id, "Jog", str(exc), "orange")
+
+    def halt(self, client_id) -> None:
+        self.motion_stop.set()
+        self.rig.halt()
+
+    def descend(self, client_id) -> threading.Thread | None:
+        def go():
+            res = self.rig.guarded([0.0, 0.0, -1.0], max_travel=self.session.model.scale)
+            if not res.ok:
+                self.clients.notify(client_id, "No contact", res.message, "orange")
+
+        return self._run_motion(client_id, "descent", go)
+
+    def _operator(self, source: str = "scripted", **kw):
+        from ..operator import ScriptedOperator
+
+        return ScriptedOperator(AppTarget(self, source), self.rig, seed=self.session.settings.seed + 1,
+                                stop=self.motion_stop, speed=kw.pop("speed", 80.0), **kw)
+
+    def touch_suggestion(self, client_id, miss_distance: float = 1.0) -> threading.Thread | None:
+        """Simulation: do what the operator would, touch the suggested spot (it is not confirmed)."""
+        sug = self.session.view.suggestion
+        if sug is None:
+            self.clients.notify(client_id, "No suggestion", "Start the registration first.", "orange")
+            return None
+
+        def go():
+            if self._operator(miss_distance=miss_distance).touch_surface(sug.point, sug.normal) is None:
+                self.clients.notify(client_id, "No contact", "The approach found no contact there: press New "
+                                    "suggestion.", "orange")
+
+        return self._run_motion(client_id, "touch", go)
+
+    def run_auto(self, client_id) -> threading.Thread | None:
+        """The paper's automatic registration with the simulated arm: guarded descents at the selected x-y."""
+        if not self.rig.can_move:
+            self.clients.notify(client_id, "Not available", "Automatic registration needs a motion-capable arm.")
+            return None
+        if self.session.settings.mode != "auto":
+            if self.session.view.phase != "ready":
+                self.clients.notify(client_id, "Automatic mode", "Reset first: the automatic mode starts with its own "
+                                    "first touch.", "orange")
+                return None
+            self.set_setting(client_id, mode="auto")  # in the worker: new mode, new simulated part pose
+
+        def go():
+            self.worker.submit(lambda: None).result()  # let the mode switch (queued first) finish
+            self._operator("auto", speed=120.0).run()
+
+        return self._run_motion(client_id, "automatic registration", go)
+
+    def run_scripted(self, miss_distance: float = 1.0) -> threading.Thread | None:
+        """``--scripted-operator``: the simulated operator registers live in the browser."""
+        return self._run_motion(None, "scripted operator", lambda: self._operator(miss_distance=miss_distance).run())
+
+    # -- shutdown ----------------------------------------------------------------------------------------------
+    def close(self) -> None:
+        self.motion_stop.set()
+        if self._motion is not None:
+            self._motion.join(5.0)
+        self.worker.shutdown(wait=True)
+        self.rig.stop()
+        self.session.close()

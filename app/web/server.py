@@ -1,0 +1,187 @@
+"""``touchreg serve``: build the session, the rig and the viser server from the command line, lock the
+server down, and run the web app until stopped."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ...core.selection import DEFAULT_METHOD, METHODS
+from ...hardware.errors import HardwareError
+from ..meshes import MeshLoadError
+from ..rig import hardware_rig, simulated_rig
+from ..session import Session, SessionError, SessionSettings
+from . import __doc__ as PACKAGE_DOC
+
+if TYPE_CHECKING:  # viser loads on ``serve`` only: the other subcommands start faster without it
+    import viser
+
+    from .app import WebApp
+
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def default_log_path() -> Path:
+    base = Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "touchreg" / "sessions"
+    return base / time.strftime("session-%Y%m%d-%H%M%S.jsonl")
+
+
+def lock_down(server: viser.ViserServer) -> None:
+    """No public share tunnel, whatever a client sends: the request handler is removed (not only the
+    button hidden) and the method that opens one does nothing."""
+    from viser import _messages
+
+    try:
+        server._websock_server.unregister_handler(_messages.ShareUrlRequest)
+    except (AssertionError, KeyError):
+        pass
+    server.request_share_url = lambda verbose=True: None
+    server.gui.configure_theme(show_share_button=False)  # the web app's theme keeps it hidden
+
+
+def open_server(host: str, port: int) -> viser.ViserServer:
+    """A locked-down viser server on ``host:port`` (port 0: a free one). viser moves on to the next port
+    when the one asked for is taken; a port given explicitly is a promise to whoever connects to it, so
+    that is refused with SystemExit (the message says which port and what to do)."""
+    import viser
+
+    server = viser.ViserServer(host=host, port=port, label="touchreg", verbose=False)
+    if port and server.get_port() != port:
+        bound = server.get_port()
+        server.stop()
+        raise SystemExit(f"touchreg serve: port {port} on {host} is already in use (another touchreg serve?); "
+                         f"stop that program, or pick another port with --port (a free one was {bound}; "
+                         "--port 0 picks one)")
+    lock_down(server)
+    return server
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``touchreg serve`` (sets ``func=main``). With no options: the demo part, simulated F/T
+    sensor and arm, http://127.0.0.1 on a free port."""
+    p = subparsers.add_parser("serve", help="the registration web app (default: demo part, simulated hardware)",
+                              description=PACKAGE_DOC, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
+    p.add_argument("--mode", choices=("human", "auto"), default="human")
+    p.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"touch selection: random or one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
+    p.add_argument("--ft", default="sim", help="F/T sensor: sim | robotiq:URL | ascii:URL (default sim)")
+    p.add_argument("--arm", default="sim", help="arm: sim | manual (default sim)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=0, help="port (default 0: a free one); a port in use is an error")
+    p.add_argument("--particles", type=int, default=3200)
+    p.add_argument("--draw", type=int, default=1000, help="particles drawn in the browser (top by weight)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: new each run; logged)")
+    p.add_argument("--probe-radius", type=float, default=1.0, help="probe ball radius, mesh units (default 1)")
+    p.add_argument("--tol-translation", type=float, default=1.0)
+    p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
+    p.add_argument("--log", type=Path, default=None, help="session log (JSON lines; default under ~/.local/state)")
+    p.add_argument("--resume", type=Path, default=None, metavar="LOG", help="continue the session of this log")
+    p.add_argument("--export", type=Path, default=None, help="where Export writes (default next to the log)")
+    p.add_argument("--auto-confirm", action="store_true", help="confirm a contact once the force is steady")
+    p.add_argument("--scripted-operator", action="store_true", help="a simulated operator registers live (demo)")
+    p.add_argument("--miss-distance", type=float, default=1.0, help="scripted operator: landing error radius")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (tests, CI)")
+    p.set_defaults(func=main)
+    return p
+
+
+def _session(args: argparse.Namespace, method: str) -> Session:
+    if args.resume is not None:
+        if not Path(args.resume).expanduser().is_file():
+            raise SystemExit(f"touchreg serve: no session log at {args.resume}")
+        try:
+            return Session.resume(args.resume)
+        except (MeshLoadError, SessionError, ValueError, KeyError) as exc:
+            raise SystemExit(f"touchreg serve: cannot resume {args.resume}: {exc}") from exc
+    seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
+    settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
+                               seed=seed, tol_translation=args.tol_translation, tol_rotation_deg=args.tol_rotation,
+                               probe_radius=args.probe_radius)
+    try:
+        return Session(settings, log=args.log or default_log_path())
+    except MeshLoadError as exc:
+        raise SystemExit(f"touchreg serve: {exc}") from exc
+
+
+def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserServer, WebApp]:
+    """(server, app) from parsed ``serve`` arguments; raises SystemExit with a message on bad input (and
+    then leaves nothing running)."""
+    from ..simulate import _all_methods
+    from .app import WebApp
+
+    method = args.method
+    if method not in _all_methods():
+        raise SystemExit(f"touchreg serve: unknown method {method!r}; choose from {', '.join(_all_methods())}")
+    server = open_server(args.host, args.port)  # first: a taken port leaves no session log behind
+    try:
+        session = _session(args, method)
+    except SystemExit:
+        server.stop()
+        raise
+    try:
+        rig = hardware_rig(args.ft, args.arm, realtime=True, model=session.model, scenario=session.scenario,
+                           seed=session.settings.seed)
+        rig.start()
+    except (HardwareError, ValueError) as exc:
+        session.close()
+        server.stop()
+        raise SystemExit(f"touchreg serve: {exc}") from exc
+    factory = None
+    if rig.simulated:
+        def factory(model, scenario, seed):
+            return simulated_rig(model, scenario, seed, realtime=True)
+    app = WebApp(server, session, rig, n_draw=args.draw, auto_confirm=args.auto_confirm, export_path=args.export,
+                 rig_factory=factory, threads=threads)
+    return server, app
+
+
+def main(args: argparse.Namespace | list[str] | None = None) -> int:
+    if not isinstance(args, argparse.Namespace):
+        parser = argparse.ArgumentParser(prog="touchreg")
+        add_parser(parser.add_subparsers(dest="command"))
+        argv = list(args) if args is not None else sys.argv[1:]
+        args = parser.parse_args(["serve", *argv] if not argv or argv[0] != "serve" else argv)
+    try:
+        server, app = build(args)
+    except SystemExit as exc:
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)
+            return 2
+        raise
+    s, rig = app.session.settings, app.rig
+    url = f"http://{server.get_host()}:{server.get_port()}"
+    print(f"touchreg serve: '{s.object}' ({app.session.model.n_faces} faces), {s.mode} mode, selection {s.method}, "
+          f"{s.particles} particles, seed {s.seed}")
+    print(f"  hardware: {rig.description}")
+    if app.session.view.n_contacts:
+        print(f"  resumed {app.session.view.n_contacts} contacts from {app.session.log.path}")
+    print(f"  session log: {app.session.log.path}")
+    if args.host not in LOCAL_HOSTS:
+        print(f"  WARNING: listening on {args.host}: anyone who can reach this port can drive the registration")
+    print(f"\n  open {url} in a browser\n", flush=True)
+    if args.scripted_operator:
+        if not rig.simulated:
+            print("touchreg serve: --scripted-operator needs the simulated hardware", file=sys.stderr)
+        else:
+            app.run_scripted(args.miss_distance)
+    try:
+        end = None if args.duration is None else time.monotonic() + args.duration
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        print("\ntouchreg serve: stopping")
+    finally:
+        app.close()
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
