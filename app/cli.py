@@ -14,10 +14,11 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import meshes, replay, sensor_cli, webapp
+    from . import meshes, replay, sensor_cli
     from .experiments import bench, demo, figures, simulate, table
+    from .web import server
 
-    webapp.add_parser(sub)
+    server.add_parser(sub)
     replay.add_parser(sub)
     demo.add_parser(sub)
     simulate.add_parser(sub)

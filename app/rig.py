@@ -388,7 +388,7 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
 
 def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
                  baud: int | None = None) -> Rig:
-    """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.webapp.add_parser`)."""
+    """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.web.server.add_parser`)."""
     ft = (ft or "sim").strip()
     arm = (arm or "sim").strip().lower()
     if ft == "sim" or arm == "sim":

@@ -1,6 +1,6 @@
 """``touchreg table``: the paper's Table I (contacts to convergence per object, mode and method).
 
-Every (object, mode, method, seed) trial is one job of :func:`touchreg.app.simulate.run_trials`, all in
+Every (object, mode, method, seed) trial is one job of :func:`touchreg.app.experiments.simulate.run_trials`, all in
 one process pool behind one progress bar. Every cell uses the same trial seeds (the same hidden poses
 and priors), so differences between methods are paired.
 
