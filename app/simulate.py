@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import multiprocessing
 import os
@@ -10,6 +11,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +20,6 @@ import numpy as np
 
 from ..core.filter import FilterConfig, ParticleSchedule
 from ..core.simulation import RandomSelector, Scenario, TrialSettings, run_trial, summarize
-from .progress import Progress
 
 METHODS = ("random",)
 
@@ -96,14 +97,16 @@ def run_one(exp: Experiment, seed: int) -> dict:
     return record
 
 
-def _init_worker(parent_pid: int | None = None) -> None:
-    # One numba thread per worker process: parallelism comes from the processes.
-    try:
-        import numba
+def _one_thread() -> None:
+    """One numba thread (and one BLAS thread) for the trial in this thread: parallelism comes from the worker
+    processes, and the same thread count as every other worker keeps the trial a pure function of its seed."""
+    import numba
 
-        numba.set_num_threads(1)
-    except Exception:  # pragma: no cover - numba always present in practice
-        pass
+    numba.set_num_threads(1)  # numba's setting is per calling thread
+
+
+def _init_worker(parent_pid: int | None = None) -> None:
+    _one_thread()  # BLAS: OPENBLAS_NUM_THREADS=1 is inherited from the parent (touchreg.app.cli)
     if parent_pid is not None:
         threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
 
@@ -131,38 +134,159 @@ def _raise_exit(signum, frame) -> None:
     raise SystemExit(128 + signum)
 
 
-def run_trials(
-    jobs: list[tuple[Experiment, int]], workers: int = 1, label: str = "trials", progress: bool = True
-) -> list[dict]:
-    """Run (experiment, seed) jobs, in parallel processes when ``workers > 1``; results in job order."""
-    results: list[dict | None] = [None] * len(jobs)
-    with Progress(len(jobs), label, enabled=progress) as bar:
-        if workers <= 1:
-            for i, (exp, seed) in enumerate(jobs):
-                results[i] = run_one(exp, seed)
-                bar.advance(suffix=_suffix(results[i]))
-        else:
-            # spawn, not fork: numba's OpenMP threading layer is not fork-safe once the parent has
-            # run a parallel kernel.
-            ctx = multiprocessing.get_context("spawn")
-            pool = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(os.getpid(),),
-                                       mp_context=ctx)
-            # SIGTERM (kill, a CI timeout) unwinds like Ctrl-C, so the workers are stopped, not orphaned.
-            main_thread = threading.current_thread() is threading.main_thread()
-            previous = signal.signal(signal.SIGTERM, _raise_exit) if main_thread else None
+class ClusterError(RuntimeError):
+    """The Dask cluster cannot run the trials (unreachable, missing package, workers with other code)."""
+
+
+_TRIAL_MODULES = ("touchreg.app.meshes", __name__)  # besides touchreg.core and the shipped meshes
+_FINGERPRINT: list[str] = []
+
+
+def trial_fingerprint() -> str:
+    """A hash of everything a trial's result depends on besides (experiment, seed): the estimator's code, the
+    shipped meshes, the modules that build models and scenarios, and the numeric libraries' versions. A
+    worker whose fingerprint differs from the client's would return different trials."""
+    if _FINGERPRINT:
+        return _FINGERPRINT[0]
+    import importlib
+    import importlib.metadata as md
+
+    from .. import core, static
+
+    h = hashlib.sha256()
+    files = [f for pkg in (core, static) for f in sorted(Path(pkg.__file__).parent.iterdir())
+             if f.suffix in (".py", ".stl", ".json")]
+    files += [Path(importlib.import_module(m).__file__) for m in _TRIAL_MODULES]
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    for dist in ("numpy", "scipy", "numba", "trimesh"):
+        h.update(f"{dist}=={md.version(dist)}".encode())
+    _FINGERPRINT.append(h.hexdigest()[:16])
+    return _FINGERPRINT[0]
+
+
+def cluster_trial(exp: Experiment, seed: int, fingerprint: str) -> dict:
+    """The Dask task: one trial, a pure function of (experiment, seed) — no side effects, so a task re-run after
+    its worker died (or run twice) returns the same record."""
+    mine = trial_fingerprint()
+    if mine != fingerprint:
+        raise ClusterError(f"a worker runs other touchreg code or numeric libraries (fingerprint {mine}, "
+                           f"the client's {fingerprint}): install the same touchreg checkout on every worker")
+    _one_thread()
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # BLAS as in the local workers (the nanny sets OPENBLAS_NUM_THREADS=1 too)
+        return run_one(exp, seed)
+
+
+def _connect(address: str):
+    try:
+        from distributed import Client
+    except ImportError as e:  # pragma: no cover - the test extra installs it
+        raise ClusterError("--scheduler needs dask's distributed package: pip install 'touchreg[cluster]'") from e
+    try:
+        return Client(address, timeout="30s", set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise ClusterError(f"cannot reach the Dask scheduler at {address}: {e}") from e
+
+
+def _task_key(exp: Experiment, seed: int, fingerprint: str) -> str:
+    from dask.base import tokenize
+
+    # Deterministic: the same trial submitted twice (two clients, a re-run) is one task and one result.
+    return f"trial-{Path(exp.object).name}-{exp.mode}-{exp.method}-{seed}-{tokenize(exp, seed, fingerprint)}"
+
+
+def _cluster_results(jobs: list[tuple[Experiment, int]], address: str):
+    """Yield (job index, record) as the cluster finishes trials. A worker that dies mid-trial: the scheduler
+    re-runs its trials on the other workers; an exception inside a trial is retried twice (memory, a flaky mount),
+    then stops the run. An interrupt cancels every pending trial."""
+    from distributed import as_completed
+    from distributed.client import FutureCancelledError
+    from distributed.scheduler import KilledWorker
+
+    client = _connect(address)
+    fingerprint = trial_fingerprint()
+    futures = []
+    try:
+        workers = client.scheduler_info().get("workers", {})
+        if not workers:
+            print(f"touchreg: no workers at {address} yet; the trials wait for them", file=sys.stderr)
+        for addr, w in workers.items():
+            if w.get("nthreads", 1) > 1:
+                print(f"touchreg: worker {addr} runs {w['nthreads']} threads; start workers with --nthreads 1 "
+                      "(one trial per process, as the local pool)", file=sys.stderr)
+        index: dict[str, list[int]] = {}
+        for i, (exp, seed) in enumerate(jobs):
+            key = _task_key(exp, seed, fingerprint)
+            if key not in index:
+                futures.append(client.submit(cluster_trial, exp, seed, fingerprint, key=key, retries=2))
+            index.setdefault(key, []).append(i)
+        for fut in as_completed(futures, loop=client.loop):
             try:
-                futs = {pool.submit(run_one, exp, seed): i for i, (exp, seed) in enumerate(jobs)}
-                for fut in as_completed(futs):
-                    i = futs[fut]
-                    results[i] = fut.result()
-                    bar.advance(suffix=_suffix(results[i]))
-            except BaseException:  # interrupt, kill or a failed trial: stop now rather than finish the queue
-                _stop_pool(pool)
-                raise
-            finally:
-                if main_thread:
-                    signal.signal(signal.SIGTERM, previous)
-            pool.shutdown()
+                rec = fut.result()
+            except KilledWorker as e:
+                raise ClusterError(f"a trial was on {e.args[1] if len(e.args) > 1 else 'several'} workers that "
+                                   f"died; giving up on it ({fut.key})") from e
+            except FutureCancelledError as e:
+                raise ClusterError(f"the scheduler at {address} cancelled trial {fut.key}") from e
+            for i in index[fut.key]:
+                yield i, rec
+    except BaseException:
+        client.cancel(futures, force=True)
+        raise
+    finally:
+        client.close()
+
+
+def _pool_results(jobs: list[tuple[Experiment, int]], workers: int):
+    """Yield (job index, record) as trials finish: in this process for one worker, else in a process pool."""
+    if workers <= 1:
+        for i, (exp, seed) in enumerate(jobs):
+            yield i, run_one(exp, seed)
+        return
+    # spawn, not fork: numba's OpenMP threading layer is not fork-safe once the parent has run a parallel kernel.
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(os.getpid(),),
+                               mp_context=ctx)
+    try:
+        futs = {pool.submit(run_one, exp, seed): i for i, (exp, seed) in enumerate(jobs)}
+        for fut in as_completed(futs):
+            yield futs[fut], fut.result()
+    except BaseException:  # interrupt, kill or a failed trial: stop now rather than finish the queue
+        _stop_pool(pool)
+        raise
+    pool.shutdown()
+
+
+def run_trials(
+    jobs: list[tuple[Experiment, int]], workers: int = 1, label: str = "trials", progress: bool = True,
+    scheduler: str | None = None, on_result: Callable[[int, dict], None] | None = None, done: int = 0,
+) -> list[dict]:
+    """Run (experiment, seed) jobs — on the Dask cluster at ``scheduler``, else in ``workers`` local processes —
+    and return the records in job order. ``on_result(index, record)`` is called as each trial finishes (in this
+    thread); ``done`` trials finished earlier count on the progress bar."""
+    from tqdm import tqdm
+
+    results: list[dict | None] = [None] * len(jobs)
+    # SIGTERM (kill, a CI timeout) unwinds like Ctrl-C, so pending trials are cancelled and workers stopped.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_exit) if main_thread else None
+    stream = _cluster_results(jobs, scheduler) if scheduler else _pool_results(jobs, workers)
+    bar = tqdm(total=len(jobs) + done, initial=done, desc=label, disable=not progress, file=sys.stderr,
+               dynamic_ncols=True, smoothing=0.05)
+    try:
+        for i, rec in stream:
+            results[i] = rec
+            if on_result is not None:
+                on_result(i, rec)
+            bar.set_postfix_str(_suffix(rec), refresh=False)
+            bar.update()
+    finally:
+        stream.close()  # an interrupt here runs the generator's cleanup (cancel, stop the workers) now
+        bar.close()
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     return results  # type: ignore[return-value]
 
 
@@ -196,10 +320,17 @@ def add_parser(sub) -> None:
     p.add_argument("--particle-floor", type=int, default=ParticleSchedule().floor,
                    help="smallest particle count as the schedule decreases (default %(default)s)")
     p.add_argument("--probe-radius", type=float, default=0.0)
-    p.add_argument("--workers", type=int, default=default_workers())
+    p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
+    add_scheduler_argument(p)
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=main)
+
+
+def add_scheduler_argument(p) -> None:
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                   help="run the trials on this Dask scheduler's workers (pip install 'touchreg[cluster]'; "
+                        "start workers with --nthreads 1) instead of --workers local processes")
 
 
 def _all_methods() -> list[str]:
@@ -257,8 +388,12 @@ def main(args: argparse.Namespace) -> int:
     seeds = trial_seeds(args.seed, args.trials)
     t0 = time.perf_counter()
     workers = min(args.workers, args.trials)
-    trials = run_trials([(exp, s) for s in seeds], workers, f"{args.object}/{args.mode}/{args.method}",
-                        progress=not args.quiet)
+    try:
+        trials = run_trials([(exp, s) for s in seeds], workers, f"{args.object}/{args.mode}/{args.method}",
+                            progress=not args.quiet, scheduler=args.scheduler)
+    except ClusterError as e:
+        print(f"touchreg simulate: {e}", file=sys.stderr)
+        return 2
     wall = time.perf_counter() - t0
     summary = summarize(trials, args.max_contacts)
     summary.update(object=args.object, mode=args.mode, method=args.method, seconds=wall)
@@ -269,7 +404,8 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         meta = {"command": " ".join(sys.argv), "settings": exp.settings.config.to_dict(),
                 "tol_translation": args.tol_translation, "tol_rotation_deg": args.tol_rotation,
-                "max_contacts": args.max_contacts, "seed": args.seed, "workers": workers}
+                "max_contacts": args.max_contacts, "seed": args.seed, "workers": workers,
+                "scheduler": args.scheduler}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"trials": trials, "summary": summary, "meta": meta}, indent=1))
         print(f"wrote {args.json}")

@@ -1,8 +1,8 @@
 """``touchreg table``: the paper's Table I (contacts to convergence per object, mode and method).
 
 Every (object, mode, method, seed) trial is one job of :func:`touchreg.app.simulate.run_trials`, all in
-one process pool behind one progress bar. Every cell uses the same trial seeds (the same hidden poses
-and priors), so differences between methods are paired.
+one process pool (or on one Dask cluster) behind one progress bar. Every cell uses the same trial seeds
+(the same hidden poses and priors), so differences between methods are paired.
 
 Outputs in ``--out DIR``:
 
@@ -12,6 +12,14 @@ Outputs in ``--out DIR``:
   ``object, mode, method, seconds`` (summed trial time of the cell);
 * ``table1_trials.json``: ``{"meta": ..., "trials": [every trial record]}`` (the per-contact error
   curves that ``touchreg figure fig6`` draws).
+* ``table1_run.json`` (the settings, written before the first trial) and ``table1_trials.jsonl`` (each
+  trial as it finishes, one fsync'd line with its cell and seed): ``touchreg table --resume DIR`` after a
+  kill or a crash runs only the trials the journal lacks, with the stored settings, and writes the same
+  table as an uninterrupted run. A directory that holds a run is not started again.
+
+``--scheduler tcp://HOST:PORT`` runs the trials on a Dask cluster instead of the local process pool: the
+same records trial by trial (a trial is a pure function of its cell and seed, one numba thread per worker
+process as locally); a worker that dies mid-trial has its trials re-run on the others.
 
 The paper-comparable count is ``measurements_to_truth`` (DESIGN.md 2.6): contacts, the first included,
 until the estimate's true errors are first within the tolerances; a trial that never gets there within
@@ -23,6 +31,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -30,12 +39,15 @@ from pathlib import Path
 from ..core.filter import ParticleSchedule
 from ..core.simulation import summarize
 from .simulate import (
+    ClusterError,
     Experiment,
     _all_methods,
+    add_scheduler_argument,
     default_workers,
     get_model,
     run_trials,
     settings_from_args,
+    trial_fingerprint,
     trial_seeds,
 )
 
@@ -76,26 +88,44 @@ def _option(text: str) -> tuple[str, object]:
         return key.strip(), value
 
 
+# The settings that define a table's trials: stored in the run file, read back by --resume. Their options default
+# to SUPPRESS so that main() can tell the ones given on the command line (compared with a resumed run's) from
+# these defaults.
+SETTING_DEFAULTS: dict[str, object] = {
+    "trials": 100, "objects": ["A", "B", "C"], "modes": ["auto", "human"],
+    "methods": ["random", "weight", "gauss", "kde"], "stop": "declared", "seed": 0, "max_contacts": 100,
+    "tol_translation": 1.0, "tol_rotation": 1.0, "particles": 3200, "particle_floor": ParticleSchedule().floor,
+    "selector_options": {},
+}
+SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
+RUN_FILE = "table1_run.json"  # the settings, written before the first trial
+JOURNAL = "table1_trials.jsonl"  # one line per finished trial, appended and fsync'd as each one finishes
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("table", help="the paper's Table I: contacts to convergence, paired over methods",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--trials", type=int, default=100, help="trials per cell (paper: 100)")
-    p.add_argument("--objects", type=_csv_list, default=["A", "B", "C"], help="comma list (default A,B,C)")
-    p.add_argument("--modes", type=_csv_list, default=["auto", "human"], help="comma list of auto,human")
-    p.add_argument("--methods", type=_csv_list, default=["random", "weight", "gauss", "kde"],
-                   help="comma list (default random,weight,gauss,kde)")
-    p.add_argument("--stop", choices=("declared", "truth"), default="declared",
+    d, S = SETTING_DEFAULTS, argparse.SUPPRESS
+    p.add_argument("--trials", type=int, default=S, help=f"trials per cell (default {d['trials']}, as the paper)")
+    p.add_argument("--objects", type=_csv_list, default=S, help="comma list (default A,B,C)")
+    p.add_argument("--modes", type=_csv_list, default=S, help="comma list of auto,human (default both)")
+    p.add_argument("--methods", type=_csv_list, default=S, help="comma list (default random,weight,gauss,kde)")
+    p.add_argument("--stop", choices=("declared", "truth"), default=S,
                    help="end a trial at declared convergence (default) or once the truth criterion is met")
-    p.add_argument("--workers", type=int, default=default_workers())
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("table1"), help="output directory (default ./table1)")
-    p.add_argument("--max-contacts", type=int, default=100)
-    p.add_argument("--tol-translation", type=float, default=1.0, help="mesh units")
-    p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
-    p.add_argument("--particles", type=int, default=3200, help="initial particle count J0")
-    p.add_argument("--particle-floor", type=int, default=ParticleSchedule().floor,
-                   help="smallest particle count as the schedule decreases (default %(default)s)")
-    p.add_argument("--selector-option", action="append", default=[], metavar="KEY=VALUE", type=_option,
+    p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
+    add_scheduler_argument(p)
+    p.add_argument("--seed", type=int, default=S, help="default 0")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default ./table1)")
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="finish the interrupted run in DIR: its settings, only the trials its journal lacks")
+    p.add_argument("--max-contacts", type=int, default=S, help=f"default {d['max_contacts']}")
+    p.add_argument("--tol-translation", type=float, default=S, help="mesh units (default 1)")
+    p.add_argument("--tol-rotation", type=float, default=S, help="degrees (default 1)")
+    p.add_argument("--particles", type=int, default=S, help=f"initial particle count J0 (default {d['particles']})")
+    p.add_argument("--particle-floor", type=int, default=S,
+                   help=f"smallest particle count as the schedule decreases (default {d['particle_floor']})")
+    p.add_argument("--selector-option", dest="selector_options", action="append", default=S, metavar="KEY=VALUE",
+                   type=_option,
                    help="an EntropySelector field for every non-random method, e.g. sigma_scale=0.5 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
@@ -182,7 +212,8 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
                 f"{r['median_translation_error']:.2f} / {r['median_rotation_error_deg']:.2f} | "
                 f"{r['mean_select_ms']:.0f} |"
             )
-    lines += ["", f"Command: `{meta['command']}`; {meta['wall_seconds']:.0f} s wall on {meta['workers']} workers.", ""]
+    where = f"the Dask cluster at {meta['scheduler']}" if meta.get("scheduler") else f"{meta['workers']} workers"
+    lines += ["", f"Command: `{meta['command']}`; {meta['wall_seconds']:.0f} s wall on {where}.", ""]
     return "\n".join(lines)
 
 
@@ -200,51 +231,231 @@ def write_outputs(out: Path, rows: list[dict], records: list[dict], meta: dict) 
     return paths
 
 
-def main(args: argparse.Namespace) -> int:
+class RunDirError(ValueError):
+    """An output directory that cannot be started or resumed as asked (the message says why)."""
+
+
+def _trial_key(exp: Experiment, seed: int) -> tuple:
+    return (exp.object, exp.mode, exp.method, int(seed))
+
+
+class TrialJournal:
+    """``table1_trials.jsonl``: one JSON line per finished trial, ``{"cell": [object, mode, method], "seed": s,
+    "trial": record}``, written in one call and fsync'd before the next trial is recorded, so a kill loses at
+    most the line being written. A torn last line (no newline, or not JSON) is cut off on load and its trial
+    runs again; a bad line anywhere else is an error (nothing is changed). An exclusive lock keeps two runs from
+    writing one directory."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._f = None
+
+    def open(self) -> None:
+        import fcntl
+
+        self._f = self.path.open("ab")
+        try:
+            fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.close()
+            raise RunDirError(f"another touchreg table is writing {self.path.parent}") from None
+
+    def load(self) -> tuple[dict[tuple, dict], int]:
+        """The finished trials by (object, mode, method, seed), and the length of a torn last line (cut off)."""
+        data = self.path.read_bytes()
+        done: dict[tuple, dict] = {}
+        pos = 0
+        for n, line in enumerate(data.splitlines(keepends=True), 1):
+            try:
+                entry = json.loads(line)
+                key = (*entry["cell"], int(entry["seed"]))
+                trial = entry["trial"]
+                ok = line.endswith(b"\n") and len(key) == 4 and isinstance(trial, dict)
+            except (ValueError, KeyError, TypeError):
+                ok = False
+            if not ok:
+                if pos + len(line) == len(data):  # the last line: the run was killed while writing it
+                    os.truncate(self.path, pos)
+                    os.fsync(self._f.fileno())
+                    return done, len(line)
+                raise RunDirError(f"{self.path}: line {n} is not a trial record (and not the last line, so not a "
+                                  "write cut short by a kill); repair or remove it, then resume")
+            done.setdefault(key, trial)
+            pos += len(line)
+        return done, 0
+
+    def append(self, key: tuple, trial: dict) -> None:
+        line = json.dumps({"cell": list(key[:3]), "seed": key[3], "trial": trial}) + "\n"
+        self._f.write(line.encode())
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_run_file(out: Path, settings: dict, command: str, fingerprint: str) -> None:
+    """The run's settings, written (atomically, durably) before its first trial so --resume can read them back."""
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (RUN_FILE + ".tmp")
+    with tmp.open("w") as f:
+        json.dump({"format": 1, "settings": settings, "command": command, "fingerprint": fingerprint}, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, out / RUN_FILE)
+    _fsync_dir(out)
+
+
+def read_run_file(out: Path) -> dict:
+    path = out / RUN_FILE
+    if not path.exists():
+        raise RunDirError(f"{out} holds no {RUN_FILE}: not a touchreg table run to resume")
+    try:
+        run = json.loads(path.read_text())
+        if run.get("format") != 1 or set(run["settings"]) != set(SETTING_DEFAULTS):
+            raise ValueError("unknown format")
+    except (ValueError, KeyError, TypeError) as e:
+        raise RunDirError(f"{path}: not a table run file ({e})") from None
+    return run
+
+
+def _normalize(settings: dict) -> dict:
+    """JSON-shaped settings (as stored), duplicates dropped from the lists, so given and stored compare."""
+    s = dict(settings)
+    for k in ("objects", "modes", "methods"):
+        if k in s:
+            s[k] = list(dict.fromkeys(s[k]))
+    if "selector_options" in s:
+        s["selector_options"] = dict(s["selector_options"])
+    return json.loads(json.dumps(s))
+
+
+def _given_settings(args: argparse.Namespace) -> dict:
+    return _normalize({k: getattr(args, k) for k in SETTING_DEFAULTS if hasattr(args, k)})
+
+
+def _show(value) -> str:
+    if isinstance(value, list):
+        return ",".join(map(str, value))
+    if isinstance(value, dict):
+        return " ".join(f"{k}={json.dumps(v)}" for k, v in value.items()) or "(none)"
+    return str(value)
+
+
+def _invalid(s: dict) -> str | None:
+    """Why these settings cannot make a table (None: they can)."""
     from .meshes import MeshLoadError
 
     known = _all_methods()
-    bad = [m for m in args.methods if m not in known]
+    bad = [m for m in s["methods"] if m not in known]
     if bad:
-        print(f"touchreg table: unknown method(s) {', '.join(bad)}; choose from {', '.join(known)}", file=sys.stderr)
-        return 2
-    bad = [m for m in args.modes if m not in ("auto", "human")]
+        return f"unknown method(s) {', '.join(bad)}; choose from {', '.join(known)}"
+    bad = [m for m in s["modes"] if m not in ("auto", "human")]
     if bad:
-        print(f"touchreg table: unknown mode(s) {', '.join(bad)}; choose from auto, human", file=sys.stderr)
-        return 2
-    if args.trials < 1:
-        print("touchreg table: --trials must be >= 1", file=sys.stderr)
-        return 2
+        return f"unknown mode(s) {', '.join(bad)}; choose from auto, human"
+    if s["trials"] < 1:
+        return "--trials must be >= 1"
     try:
-        for o in args.objects:
+        for o in s["objects"]:
             get_model(o)
     except MeshLoadError as e:
-        print(f"touchreg table: {e}", file=sys.stderr)
-        return 2
-    settings = settings_from_args(args)
-    options = dict(args.selector_option)
-    if options:
+        return str(e)
+    if s["selector_options"]:
         from ..core.selection import EntropySelector
 
         try:
-            EntropySelector(**options)
+            EntropySelector(**s["selector_options"])
         except (TypeError, ValueError) as e:
-            print(f"touchreg table: bad --selector-option: {e}", file=sys.stderr)
-            return 2
-    jobs = build_jobs(args.objects, args.modes, args.methods, settings, args.trials, args.seed, options)
+            return f"bad --selector-option: {e}"
+    return None
+
+
+def _settings(args: argparse.Namespace) -> tuple[Path, dict, str, bool]:
+    """(output dir, settings, command, resuming): a new run's from the command line over the defaults; a resumed
+    run's from its run file, refusing command-line settings that differ from them."""
+    given = _given_settings(args)
+    if args.resume is None:
+        out = args.out if args.out is not None else Path("table1")
+        if (out / RUN_FILE).exists() or (out / JOURNAL).exists():
+            raise RunDirError(f"{out} already holds a table run; finish it with --resume {out}, "
+                              "or choose another --out")
+        command = "touchreg " + " ".join(sys.argv[1:]) if sys.argv and "table" in sys.argv else "touchreg table"
+        return out, {**_normalize(SETTING_DEFAULTS), **given}, command, False
+    out = args.resume
+    if args.out is not None and args.out.resolve() != out.resolve():
+        raise RunDirError(f"--out {args.out} and --resume {out} name different directories")
+    run = read_run_file(out)
+    stored = run["settings"]
+    differ = [f"{SETTING_FLAGS[k]} {_show(v)} (the run has {_show(stored[k])})"
+              for k, v in given.items() if v != stored[k]]
+    if differ:
+        raise RunDirError(f"{out} was started with other settings: {'; '.join(differ)}. Resume without them, "
+                          "or start a new run with another --out")
+    if run.get("fingerprint") != trial_fingerprint():
+        print(f"touchreg table: warning: the code or numeric libraries changed since {out} was started; its "
+              "finished trials are kept as they are", file=sys.stderr)
+    return out, stored, run["command"], True
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        out, s, command, resuming = _settings(args)
+    except RunDirError as e:
+        print(f"touchreg table: {e}", file=sys.stderr)
+        return 2
+    problem = _invalid(s)
+    if problem:
+        print(f"touchreg table: {problem}", file=sys.stderr)
+        return 2
+    settings = settings_from_args(argparse.Namespace(**s))
+    jobs = build_jobs(s["objects"], s["modes"], s["methods"], settings, s["trials"], s["seed"],
+                      s["selector_options"])
+    keys = [_trial_key(exp, seed) for exp, seed in jobs]
+    if not resuming:
+        write_run_file(out, s, command, trial_fingerprint())
+    journal = TrialJournal(out / JOURNAL)
     workers = max(1, min(args.workers, len(jobs)))
     t0 = time.perf_counter()
-    records = run_trials(jobs, workers, "table", progress=not args.quiet)
+    try:
+        journal.open()
+        done, torn = journal.load()
+        if set(done) - set(keys):
+            raise RunDirError(f"{journal.path} holds trials that are not in this run's settings")
+        missing = [i for i, k in enumerate(keys) if k not in done]
+        if resuming:
+            print(f"touchreg table: resuming {out}: {len(jobs) - len(missing)} of {len(jobs)} trials done"
+                  f"{f' (cut off a torn last line, {torn} bytes)' if torn else ''}, {len(missing)} to run",
+                  file=sys.stderr)
+        new = run_trials([jobs[i] for i in missing], workers, "table", progress=not args.quiet,
+                         scheduler=args.scheduler, on_result=lambda j, rec: journal.append(keys[missing[j]], rec),
+                         done=len(jobs) - len(missing))
+    except (RunDirError, ClusterError) as e:
+        print(f"touchreg table: {e}", file=sys.stderr)
+        return 2
+    finally:
+        journal.close()
     wall = time.perf_counter() - t0
+    done.update(zip((keys[i] for i in missing), new, strict=True))
+    records = [done[k] for k in keys]
     meta = {
-        "command": "touchreg " + " ".join(sys.argv[1:]) if sys.argv and "table" in sys.argv else "touchreg table",
-        "objects": args.objects, "modes": args.modes, "methods": args.methods, "trials": args.trials,
-        "seed": args.seed, "seeds": trial_seeds(args.seed, args.trials), "stop": args.stop,
-        "max_contacts": args.max_contacts, "tol_translation": args.tol_translation,
-        "tol_rotation_deg": args.tol_rotation, "workers": workers, "wall_seconds": wall,
-        "settings": settings.config.to_dict(), "selector_options": options,
+        "command": command,
+        "objects": s["objects"], "modes": s["modes"], "methods": s["methods"], "trials": s["trials"],
+        "seed": s["seed"], "seeds": trial_seeds(s["seed"], s["trials"]), "stop": s["stop"],
+        "max_contacts": s["max_contacts"], "tol_translation": s["tol_translation"],
+        "tol_rotation_deg": s["tol_rotation"], "workers": workers, "scheduler": args.scheduler,
+        "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
     }
-    rows = cell_rows(records, args.objects, args.modes, args.methods, args.max_contacts)
-    for p in write_outputs(args.out, rows, records, meta):
+    rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"])
+    for p in write_outputs(out, rows, records, meta):
         print(p)
     return 0
