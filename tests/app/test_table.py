@@ -69,3 +69,72 @@ def test_unknown_method_is_an_error(tmp_path, capsys):
     args = _parser().parse_args(["table", "--methods", "random,nope", "--out", str(tmp_path)])
     assert args.func(args) == 2
     assert "nope" in capsys.readouterr().err
+
+
+RESUMABLE = ["table", "--trials", "3", "--objects", "A", "--modes", "human", "--methods", "random",
+             "--particles", "100", "--particle-floor", "100", "--max-contacts", "5", "--workers", "1", "--seed", "4",
+             "--quiet", "--stop", "truth"]
+
+
+def _run(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    return args.func(args)
+
+
+def _outputs(out) -> tuple[list, list]:
+    """table1.json rows and the trials, without timings."""
+    timing = {"seconds", "update_ms_mean", "select_ms_mean", "mean_seconds_per_trial", "mean_select_ms"}
+    rows = [{k: v for k, v in r.items() if k not in timing} for r in json.loads((out / "table1.json").read_text())]
+    trials = [{k: v for k, v in t.items() if k not in timing}
+              for t in json.loads((out / "table1_trials.json").read_text())["trials"]]
+    return rows, trials
+
+
+def test_a_torn_last_journal_line_is_cut_off_and_its_trial_redone(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert _run([*RESUMABLE, "--out", str(out)]) == 0
+    want = _outputs(out)
+    journal = out / "table1_trials.jsonl"
+    lines = journal.read_bytes().splitlines(keepends=True)
+    assert len(lines) == 3 and all(json.loads(x)["trial"]["seed"] == json.loads(x)["seed"] for x in lines)
+    # killed mid-write: half of the last line on disk, and no outputs yet
+    journal.write_bytes(b"".join(lines[:2]) + lines[2][: len(lines[2]) // 2])
+    for name in ("table1.json", "table1_trials.json", "table1.md", "table1.csv"):
+        (out / name).unlink()
+    capsys.readouterr()
+    assert _run(["table", "--resume", str(out), "--quiet", "--workers", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "2 of 3 trials done (cut off a torn last line" in err and "1 to run" in err
+    again = journal.read_bytes().splitlines(keepends=True)
+    assert again[:2] == lines[:2] and len(again) == 3 and json.loads(again[2])["seed"] == json.loads(lines[2])["seed"]
+    assert _outputs(out) == want
+
+
+def test_resume_refuses_other_settings_and_bad_journals_and_loses_nothing(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert _run([*RESUMABLE, "--out", str(out)]) == 0
+    journal = out / "table1_trials.jsonl"
+    kept = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    # the same directory again without --resume
+    assert _run([*RESUMABLE, "--out", str(out)]) == 2
+    assert "already holds a table run" in capsys.readouterr().err
+    # settings that differ from the stored ones are named
+    assert _run(["table", "--resume", str(out), "--trials", "4", "--methods", "random,weight"]) == 2
+    err = capsys.readouterr().err
+    assert "--trials 4 (the run has 3)" in err and "--methods random,weight (the run has random)" in err
+    # the stored settings given again are fine; a finished run resumes to the same table with nothing to run
+    assert _run(["table", "--resume", str(out), "--trials", "3", "--objects", "A", "--quiet"]) == 0
+    assert "3 of 3 trials done" in capsys.readouterr().err
+    assert journal.read_bytes() == kept[journal.name]
+    # a damaged line that is not the last is an error, and the journal is left as it is
+    lines = journal.read_bytes().splitlines(keepends=True)
+    journal.write_bytes(lines[0] + b'{"cell": \n' + b"".join(lines[1:]))
+    damaged = journal.read_bytes()
+    assert _run(["table", "--resume", str(out), "--quiet"]) == 2
+    assert "line 2 is not a trial record" in capsys.readouterr().err
+    assert journal.read_bytes() == damaged
+    # not a run directory at all
+    assert _run(["table", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "not a touchreg table run" in capsys.readouterr().err
+    assert {p.name for p in out.iterdir()} == set(kept)
