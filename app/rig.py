@@ -393,6 +393,8 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
     """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.webapp.add_parser`)."""
     ft = (ft or "sim").strip()
     arm = (arm or "sim").strip().lower()
+    if arm.startswith("ur:") or ft.lower().startswith("ur:"):
+        return ur_rig(ft, arm, realtime=realtime, model=model, scenario=scenario, seed=seed, baud=baud)
     if ft == "sim" or arm == "sim":
         if not (ft == "sim" and arm == "sim"):
             raise HardwareError("the simulated sensor needs the simulated arm (--ft sim --arm sim); with a real "
@@ -418,4 +420,73 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
     rig = Rig(sensor, ManualArm(), None, realtime=realtime,
               description=f"{sensor.device_name} on {url}, manual arm (type the tip position)")
     rig.fake_device = fake  # kept alive with the rig
+    return rig
+
+
+class _URCell:
+    """What a UR rig must close with it: the arm's connection and, for ``ur:fake``, the fake controller."""
+
+    def __init__(self, arm, fake) -> None:
+        self.arm, self.fake = arm, fake
+
+    def stop(self) -> None:
+        if self.arm is not None:
+            self.arm.close()
+        if self.fake is not None:
+            self.fake.stop()
+
+
+def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
+           baud: int | None = None) -> Rig:
+    """``--arm ur:HOST`` and/or ``--ft ur:HOST`` (hardware/README.md, Universal Robots cell). On one host the
+    arm and the wrist sensor share one RTDE connection. ``ur:fake`` (for both) starts a fake controller on
+    loopback around a simulated part placed as with ``--arm sim``, so the scripted operator can run."""
+    from ..hardware import ur
+    from ..hardware.fake_ur import FakeURController
+
+    arm_spec = arm if arm.startswith("ur:") else None
+    ft_spec = ft if ft.lower().startswith("ur:") else None
+    parsed = {spec: ur.parse_ur_spec(spec) for spec in (arm_spec, ft_spec) if spec}
+    hosts = {host for host, _ in parsed.values()}
+    fake = world = None
+    if "fake" in hosts:
+        if not (arm_spec and ft_spec and hosts == {"fake"}):
+            raise HardwareError("ur:fake is one simulated robot cell: use it for both --arm and --ft (its forces "
+                                "come from its simulated part)")
+        world = simulated_rig(model, scenario, seed, realtime=True).world  # the hidden pose, as --arm sim
+        fake = FakeURController(world, seed=seed).start()
+
+    def config(spec: str, **extra) -> ur.URConfig:
+        host, kw = parsed[spec]
+        kw = {**extra, **kw}  # the spec's own options win (the arm's tcp over the sensor's)
+        if host == "fake":
+            host = fake.host
+            kw.update(rtde_port=fake.rtde_port, script_port=fake.script_port)
+            kw.setdefault("tcp", tuple(fake.tcp_offset))
+        return ur.URConfig(host, **kw)
+
+    try:
+        if arm_spec and ft_spec and parsed[arm_spec][0] == parsed[ft_spec][0]:
+            conn = ur.URConnection(config(arm_spec, **parsed[ft_spec][1]))  # one stream for both
+            the_arm, sensor = ur.URArm(conn), ur.URForceSensor(conn)
+        else:
+            the_arm = ur.URArm(config(arm_spec)) if arm_spec else None
+            sensor = ur.URForceSensor(config(ft_spec)) if ft_spec else None
+        if the_arm is not None:
+            the_arm.start()  # connect now: a wrong address fails here, with its message
+    except BaseException:
+        if fake is not None:
+            fake.stop()
+        raise
+    if sensor is None:  # a UR arm with a serial sensor
+        rig = hardware_rig(ft, "manual", realtime=realtime, baud=baud)
+        rig.arm = the_arm
+    else:
+        if the_arm is None and arm != "manual":
+            raise HardwareError(f"unknown arm {arm!r} with --ft {ft}: use --arm ur:HOST or --arm manual")
+        rig = Rig(sensor, the_arm if the_arm is not None else ManualArm(), world, realtime=realtime)
+    where = "fake controller on loopback" if fake is not None else ", ".join(sorted(hosts))
+    rig.description = (f"Universal Robots ({where}): {'arm' if the_arm is not None else 'manual arm'}, "
+                       f"{rig.sensor.device_name}")
+    rig.fake_device = _URCell(the_arm, fake if fake is not None else getattr(rig, "fake_device", None))
     return rig

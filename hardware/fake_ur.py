@@ -650,7 +650,10 @@ class FakeURController:
 
     def _stream(self, c: _Client, now: float) -> None:
         names, types, rid = c.recipe  # type: ignore[misc]
-        pkg = pack_package(PackageType.DATA_PACKAGE, bytes([rid]) + encode_values(types, self._values(names)))
+        vals = self._values(names)
+        if "timestamp" in names:  # the controller's clock ticks evenly, whatever this thread's jitter
+            vals[names.index("timestamp")] = c.next_t - self.t0
+        pkg = pack_package(PackageType.DATA_PACKAGE, bytes([rid]) + encode_values(types, vals))
         # no bursts after a stall of this thread: the next package is one period from now at the latest
         c.next_t = c.next_t + c.period if now - c.next_t < 5 * c.period else now + c.period
         if now < self._hold_until:

@@ -563,6 +563,11 @@ class URConnection:
             s.close()
             self.protocol_errors += 1
             raise self._garbage_error(exc) from exc
+        except OSError as exc:
+            s.close()
+            raise HardwareError(f"{self.config.label} closed the connection during the RTDE handshake ({exc}) — "
+                                f"another RTDE client may hold it, or RTDE is disabled", ErrorKind.DISCONNECTED,
+                                self.config.host, exc) from exc
         except BaseException:
             s.close()
             raise
@@ -609,6 +614,10 @@ class URConnection:
                 except HardwareError as exc:
                     with self._cond:
                         self.last_error = exc
+                except Exception as exc:  # noqa: BLE001 - the reader must outlive any hiccup; retried
+                    with self._cond:
+                        self.last_error = HardwareError(f"reconnecting to {cfg.host} failed: {exc!r}",
+                                                        ErrorKind.DISCONNECTED, cfg.host, exc)
                 continue
             try:
                 self._read_once()
@@ -781,6 +790,7 @@ class URArm:
         self._fault: tuple[ArmState, HardwareError] | None = None  # latched program faults
         self._started = False
         self.conn.add_listener(self._on_state)
+        self.conn.add_lost_listener(self._on_lost)
 
     def start(self) -> URArm:
         if not self._started:
@@ -873,7 +883,13 @@ class URArm:
                                                           "Stop there, then retry")
                 return
             if not c.started:
-                return
+                # a program stopped within one package period never shows PLAYING; the motion shows
+                if c.kind == "move" and st.t > c.sent and float(np.linalg.norm(st.tcp_speed[:3])) > 1e-4:
+                    c.started = True
+                else:
+                    return
+            if float(np.linalg.norm(st.tcp_speed[:3])) > 1e-4:
+                return  # still moving (decelerating)
             c.done = True  # the program ran and has ended
             if c.kind == "move" and c.target is not None and controller_fault(st) is None:
                 miss = float(np.linalg.norm(self._ball(st) - c.target))
@@ -881,6 +897,13 @@ class URArm:
                     self._latch(ArmState.PROGRAM_STOPPED,
                                 f"the motion program stopped {miss:.1f} mm before its target (stopped on the "
                                 f"teach pendant or by another client?) — check the robot, then retry")
+
+    def _on_lost(self, err: HardwareError) -> None:
+        """The connection stopped the arm itself (``stopl``): the running move is over, not 'stopped by
+        someone else'; the caller saw the loss as an error from ``is_moving`` / ``tip_position``."""
+        with self._lock:
+            if self._cmd is not None:
+                self._cmd.done = True
 
     def _latch(self, state: ArmState, message: str) -> None:
         self._fault = (state, HardwareError(f"{message} ({self.config.host})", ErrorKind.ARM, self.config.host))

@@ -1,0 +1,432 @@
+"""The UR adapter (hardware/ur.py) against the fake controller (hardware/fake_ur.py) on loopback sockets.
+
+The fake serves the real RTDE byte protocol and runs the URScript the adapter sends on a SimulatedWorld,
+so motion, contact and force are the simulation's.  Every wait polls a condition with a generous deadline
+(the machine is loaded); latencies are asserted against those deadlines, not measured.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from touchreg.core.geometry import MeshModel
+from touchreg.core.objects import make_demo_part
+from touchreg.hardware.arm import GuardedMoveConfig, MotionArm, guarded_move
+from touchreg.hardware.contact import ContactConfig
+from touchreg.hardware.errors import ErrorKind, HardwareError
+from touchreg.hardware.fake_ur import FakeURController, parse_statement, split_program
+from touchreg.hardware.sim import SimulatedWorld
+from touchreg.hardware.ur import (
+    ArmState,
+    FrameReader,
+    PackageType,
+    RTDEProtocolError,
+    URArm,
+    URConfig,
+    URConnection,
+    URForceSensor,
+    decode_values,
+    encode_values,
+    pack_package,
+    parse_ur_spec,
+)
+from touchreg.hardware.wrench import ForceSensor, SensorState
+
+DEADLINE = 30.0  # s: every wait for a condition (loaded machine)
+# The guarded moves' detector: stale after 0.5 s without a sample instead of 0.1 s. The fake, the adapter and
+# the test share one Python process on a machine at load ~20, where a thread can wait >0.1 s for its turn.
+GUARD = GuardedMoveConfig(coarse_speed=10.0, contact=ContactConfig(stale_timeout=0.5))
+TCP = (0.0, 0.0, 0.12)  # ball centre 120 mm along the tool z axis (the fake's tool)
+T_PART = np.eye(4)
+T_PART[:3, 3] = [400.0, -50.0, 5.0]
+XY = np.array([520.0, -20.0])  # above a flat part of the demo part's top (object x, y = 120, 30)
+TOP = 36.5  # ball-centre z touching the top there (object z 30 + 5 + probe radius 1.5)
+
+
+def wait(pred, timeout: float = DEADLINE, period: float = 0.005) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(period)
+    return bool(pred())
+
+
+@pytest.fixture(scope="module")
+def model() -> MeshModel:
+    mesh, _ = make_demo_part()
+    m = MeshModel(mesh, probe_radius=1.5)
+    m.query(np.zeros((1, 3)))  # compile the kernels once, before any fake serves
+    return m
+
+
+class Cell:
+    def __init__(self, model: MeshModel, z: float = 120.0, series: str = "e", **cfg) -> None:
+        self.world = SimulatedWorld(model, T_PART, start_position=[*XY, z], realtime=True)
+        self.fake = FakeURController(self.world, series=series, tcp_offset=TCP).start()
+        kw = dict(rtde_port=self.fake.rtde_port, script_port=self.fake.script_port, tcp=TCP, deadline=1.0)
+        kw.update(cfg)
+        self.config = URConfig("127.0.0.1", **kw)
+        self.arm = URArm(self.config).start()
+        self.sensor = URForceSensor(self.config)
+        self.sensor.start()
+
+    def close(self) -> None:
+        self.arm.close()
+        self.sensor.stop()
+        self.fake.stop()
+
+    def moving_fast(self) -> bool:
+        return self.fake.speed_mm_s() > 1.0
+
+
+@pytest.fixture
+def cell(model):
+    c = Cell(model)
+    yield c
+    c.close()
+
+
+# -- wire format ----------------------------------------------------------------------------------------
+def test_package_bytes_follow_the_rtde_framing():
+    # protocol version request: size 5 (header included), 'V', uint16 2, all big-endian
+    assert pack_package(PackageType.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2)) == b"\x00\x05V\x00\x02"
+    types = ["DOUBLE", "INT32", "VECTOR6D", "UINT32"]
+    vals = [1.5, -3, (1, 2, 3, 4, 5, 6), 7]
+    data = encode_values(types, vals)
+    assert data[:8] == struct.pack(">d", 1.5) and data[8:12] == b"\xff\xff\xff\xfd" and len(data) == 8 + 4 + 48 + 4
+    assert decode_values(types, data) == [1.5, -3, (1.0, 2.0, 3.0, 4.0, 5.0, 6.0), 7]
+    with pytest.raises(RTDEProtocolError, match="needs 64"):
+        decode_values(types, data[:-1])
+    # a package split anywhere comes out whole, once
+    stream = pack_package(PackageType.DATA_PACKAGE, b"\x01" + data) + pack_package(PackageType.START, b"\x01")
+    r = FrameReader()
+    got = [p for i in range(len(stream)) for p in r.feed(stream[i:i + 1])]
+    assert got == [(PackageType.DATA_PACKAGE, b"\x01" + data), (PackageType.START, b"\x01")]
+
+
+@pytest.mark.parametrize("junk", [b"\x00\x01U", b"\x00\x05Z\x00\x00", b"\xff\xff\xff\xff", b"HTTP/1.1 200"])
+def test_short_or_unknown_frames_are_a_protocol_error(junk):
+    with pytest.raises(RTDEProtocolError, match="not an RTDE package"):
+        FrameReader().feed(junk)
+
+
+def test_spec_parsing():
+    host, kw = parse_ur_spec("ur:192.168.1.10?tcp=0,0,0.12&hz=500&fsign=-1")
+    assert host == "192.168.1.10" and kw == {"tcp": (0.0, 0.0, 0.12), "frequency": 500.0, "force_sign": -1.0}
+    assert parse_ur_spec("ur:robot.local") == ("robot.local", {})
+    for bad, msg in (("ur:", "no host"), ("ur:h?tcp=0,0,120", "metres"), ("ur:h?speed=3", "unknown option"),
+                     ("ur:h?hz=-1", "positive"), ("ur:h?tcp=1,2", "three")):
+        with pytest.raises(HardwareError, match=msg):
+            parse_ur_spec(bad)
+
+
+def test_fake_script_parser():
+    assert parse_statement("movel(pose_add(get_actual_tcp_pose(), p[0.001,0,-2e-3,0,0,0]), a=0.5, v=0.01)") == (
+        "movel", [("call", "pose_add", [("call", "get_actual_tcp_pose", [], {}),
+                                        ("pose", [0.001, 0.0, -0.002, 0.0, 0.0, 0.0])], {})], {"a": 0.5, "v": 0.01})
+    assert split_program("def f():\n  stopl(0.5)  # stop\nend\nstopl(1)\n") == [["stopl(0.5)"], ["stopl(1)"]]
+
+
+# -- handshake, positions ------------------------------------------------------------------------------------
+def test_handshake_and_recipe(cell):
+    hs = cell.fake.handshakes
+    assert len(hs) == 1 and hs[0]["protocol"] == 2 and hs[0]["frequency"] == 125.0
+    assert {"timestamp", "actual_TCP_pose", "actual_TCP_speed", "actual_TCP_force", "robot_mode", "safety_mode",
+            "safety_status", "runtime_state"} == set(hs[0]["names"])
+    conn = cell.arm.conn
+    assert conn is cell.sensor.conn  # one RTDE stream for the arm and the sensor of one host
+    assert conn.version == cell.fake.version and conn.e_series
+    assert dict(zip(conn.names, conn.types, strict=True))["actual_TCP_pose"] == "VECTOR6D"
+    assert cell.fake.rtde_connections == 1
+    assert wait(lambda: cell.sensor.health().rate_hz > 60)  # 125 Hz nominal
+    assert cell.sensor.state is SensorState.STREAMING and isinstance(cell.sensor, ForceSensor)
+    assert isinstance(cell.arm, MotionArm) and cell.arm.state is ArmState.READY
+
+
+def test_cb3_handshake_drops_outputs_it_lacks(model):
+    c = Cell(model, series="cb3", frequency=500.0)
+    try:
+        hs = c.fake.handshakes
+        assert len(hs) == 2 and "safety_status" in hs[0]["names"] and "safety_status" not in hs[1]["names"]
+        assert hs[1]["frequency"] == 125.0  # clamped to what a CB3 streams
+        assert not c.arm.conn.e_series and c.arm.conn.has_force
+        assert wait(lambda: c.arm.state is ArmState.READY)
+    finally:
+        c.close()
+
+
+def test_tip_position_in_mm_matches_the_fake(cell):
+    assert np.allclose(cell.arm.tip_position(), cell.fake.ball_mm(), atol=1e-6)
+    R = cell.arm.tcp_rotation()
+    assert np.allclose(R, Rotation.from_rotvec(cell.fake.rotvec).as_matrix(), atol=1e-9)
+    # the TCP reported on the wire is 120 mm *above* the ball (tool z points down): the offset went through R
+    assert np.allclose(cell.fake.tcp_pose()[:3] * 1000 - cell.fake.ball_mm(), [0, 0, 120.0], atol=1e-6)
+    start = cell.arm.tip_position()
+    cell.arm.move_relative(np.array([10.0, -4.0, 5.0]), 25.0)
+    assert np.allclose(cell.arm.tip_position(), start + [10.0, -4.0, 5.0], atol=0.01)
+    assert np.allclose(cell.arm.tip_position(), cell.fake.ball_mm(), atol=0.01)
+    cell.arm.move_to(start, 50.0)
+    assert np.allclose(cell.fake.ball_mm(), start, atol=0.01)
+    assert not cell.arm.is_moving() and cell.fake.speed_mm_s() == 0.0
+    assert cell.fake.errors == []
+    assert cell.fake.statements[0][0] == "movel"
+
+
+def test_motion_is_bounded(cell):
+    with pytest.raises(HardwareError, match="refused"):
+        cell.arm.start_move(np.array([0.0, 0.0, 400.0]), 10.0)
+    with pytest.raises(HardwareError, match="bad move"):
+        cell.arm.start_move(np.array([0.0, np.nan, 1.0]), 10.0)
+    cell.arm.start_move(np.array([0.0, 0.0, 20.0]), 5000.0)  # clamped to max_speed (100 mm/s)
+    assert wait(cell.moving_fast)
+    assert cell.fake.speed_mm_s() == pytest.approx(100.0)
+    assert wait(lambda: not cell.arm.is_moving())
+
+
+# -- contact -------------------------------------------------------------------------------------------------
+def test_guarded_two_speed_move_stops_on_contact(model):
+    c = Cell(model, z=TOP + 8.0)
+    try:
+        res = guarded_move(c.arm, c.sensor, [0.0, 0.0, -1.0], dataclasses.replace(GUARD, max_travel=20.0))
+        assert res.ok, res.message
+        depth = -float(c.world.true_distance(res.position)[0])
+        # The reported tip lies inside the surface by the force threshold over the stiffness (0.5 N /
+        # 20 N/mm = 0.025 mm) plus the fine speed (1 mm/s) times the detection delay: a 125 Hz sample, two
+        # for the debounce, the 5 ms poll, plus scheduling (allowed: 200 ms on a loaded machine).
+        assert 0.0 < depth < res.threshold / 20.0 + 1.0 * (0.024 + 0.005 + 0.2), depth
+        assert -float(c.world.true_distance(res.coarse_position)[0]) > depth  # coarse went deeper
+        assert abs(res.position[2] - TOP) < 0.3
+        # backed off by 0.5 mm and at rest: the fake reports zero speed and no force
+        assert wait(lambda: not c.arm.is_moving())
+        assert c.fake.speed_mm_s() == 0.0 and np.linalg.norm(c.fake.contact_force()) == 0.0
+        # 0.5 mm above where it stopped, which is a little below where it was read (it moved on at 1 mm/s
+        # until the stopl ran: allowed 200 ms)
+        assert res.position[2] + 0.5 - 0.2 < c.arm.tip_position()[2] < res.position[2] + 0.5 + 0.01
+        # the sensor saw the contact in the base frame: the part pushed up (+z) on the probe
+        peak = max(w.fz for w in c.sensor.samples_since(0, raw=True))
+        assert peak > c.fake.force_bias[2] + res.threshold
+    finally:
+        c.close()
+
+
+def test_pressing_gives_the_contact_force_in_the_base_frame(model):
+    c = Cell(model, z=TOP + 1.0)
+    try:
+        c.arm.move_relative(np.array([0.0, 0.0, -1.2]), 1.0)  # 0.2 mm into the top: 4 N at 20 N/mm
+        assert wait(lambda: c.sensor.latest(raw=True).fz > 3.0)
+        seq = c.sensor.last_seq
+        assert wait(lambda: c.sensor.last_seq > seq + 30)
+        f = np.mean([w.force for w in c.sensor.samples_since(seq, raw=True)], axis=0) - c.fake.force_bias
+        assert np.allclose(f, [0.0, 0.0, 0.2 * 20.0], atol=0.1)
+    finally:
+        c.close()
+
+
+# -- faults --------------------------------------------------------------------------------------------------
+def _start_free_move(cell: Cell) -> None:
+    cell.arm.start_move(np.array([60.0, 0.0, 0.0]), 10.0)  # 6 s through free space above the part
+    assert wait(cell.moving_fast) and wait(lambda: cell.arm.state is ArmState.MOVING)
+
+
+def _fault_seen(cell: Cell, state: ArmState) -> float:
+    """Seconds from now until the arm shows ``state``."""
+    t0 = time.monotonic()
+    assert wait(lambda: cell.arm.state is state), cell.arm.state
+    return time.monotonic() - t0
+
+
+def test_protective_stop_mid_guarded_move(model):
+    c = Cell(model)  # 78 mm above the top: the coarse phase takes ~8 s
+    try:
+        out: dict = {}
+
+        def run():
+            try:
+                out["result"] = guarded_move(c.arm, c.sensor, [0, 0, -1], dataclasses.replace(GUARD, max_travel=100.0))
+            except HardwareError as exc:
+                out["error"] = exc
+
+        th = threading.Thread(target=run)
+        th.start()
+        assert wait(c.moving_fast)
+        c.fake.protective_stop()
+        assert _fault_seen(c, ArmState.PROTECTIVE_STOP) < DEADLINE
+        th.join(DEADLINE)
+        assert not th.is_alive()
+        err = out.get("error")
+        assert err is not None and err.kind is ErrorKind.ARM and "protective stop" in str(err), out
+        assert c.fake.speed_mm_s() == 0.0
+        with pytest.raises(HardwareError, match="protective stop"):
+            c.arm.start_move(np.array([0.0, 0.0, 1.0]), 5.0)
+        c.fake.unlock_protective_stop()
+        assert wait(lambda: c.arm.state is ArmState.READY)
+        c.arm.move_relative(np.array([0.0, 0.0, 2.0]), 20.0)  # moves again once unlocked
+    finally:
+        c.close()
+
+
+def test_force_limit_protective_stop(model):
+    c = Cell(model, z=TOP + 2.0)
+    c.fake.protective_stop_force = 30.0
+    try:
+        c.arm.start_move(np.array([0.0, 0.0, -10.0]), 5.0)  # into the part, nobody watching the force
+        assert _fault_seen(c, ArmState.PROTECTIVE_STOP) < DEADLINE
+        assert c.fake.speed_mm_s() == 0.0
+        with pytest.raises(HardwareError, match="protective stop"):
+            c.arm.is_moving()
+        # the controller stopped it at its limit: ~1.5 mm inside at 20 N/mm, not 8 mm
+        assert -float(c.world.true_distance(c.fake.ball_mm())[0]) < 30.0 / 20.0 + 0.5
+    finally:
+        c.close()
+
+
+def test_emergency_stop(cell):
+    _start_free_move(cell)
+    cell.fake.emergency_stop()
+    assert _fault_seen(cell, ArmState.EMERGENCY_STOP) < DEADLINE
+    assert cell.fake.speed_mm_s() == 0.0
+    with pytest.raises(HardwareError, match="emergency stop") as ei:
+        cell.arm.is_moving()
+    assert ei.value.kind is ErrorKind.ARM
+    n = len(cell.fake.programs)
+    with pytest.raises(HardwareError, match="emergency stop"):
+        cell.arm.start_move(np.array([1.0, 0.0, 0.0]), 5.0)
+    assert len(cell.fake.programs) == n  # nothing sent while e-stopped
+    cell.fake.release_emergency_stop()
+    assert wait(lambda: cell.arm.state is ArmState.READY)
+
+
+@pytest.mark.parametrize("how", ["stop", "pause"])
+def test_program_stopped_on_the_pendant(cell, how):
+    _start_free_move(cell)
+    (cell.fake.stop_program if how == "stop" else cell.fake.pause_program)()
+    assert wait(lambda: cell.fake.speed_mm_s() == 0.0)
+
+    def raised() -> bool:
+        try:
+            cell.arm.is_moving()
+        except HardwareError as exc:
+            raised.msg = str(exc)
+            return True
+        return False
+
+    assert wait(raised)
+    assert ("paused" if how == "pause" else "before its target") in raised.msg
+    assert cell.arm.state is ArmState.PROGRAM_STOPPED
+    cell.fake.stop_program()
+    cell.arm.move_relative(np.array([-5.0, 0.0, 0.0]), 20.0)  # a new command clears it
+    assert cell.arm.state is ArmState.READY
+
+
+def test_program_that_never_starts(cell):
+    cell.fake.program_start_delay = 1e6  # e.g. not in remote control: the controller ignores the program
+    cell.arm.start_move(np.array([5.0, 0.0, 0.0]), 10.0)
+    with pytest.raises(HardwareError, match="did not run the motion program"):
+        assert wait(lambda: not cell.arm.is_moving())
+    assert cell.arm.state is ArmState.PROGRAM_NOT_STARTED
+
+
+def test_connection_drop_mid_move_stops_the_arm_and_reconnects(cell):
+    _start_free_move(cell)
+    cell.fake.drop_connections(refuse=1.0)
+    assert _fault_seen(cell, ArmState.CONNECTION_LOST) < DEADLINE
+    # the adapter cannot see the arm any more: it stopped it over the script connection
+    assert wait(lambda: cell.fake.speed_mm_s() == 0.0)
+    assert any(p.startswith("stopl") for p in cell.fake.programs)
+    with pytest.raises(HardwareError) as ei:
+        cell.arm.tip_position()
+    assert ei.value.kind is ErrorKind.DISCONNECTED
+    assert cell.sensor.state is SensorState.DISCONNECTED
+    # back by itself once the controller accepts connections again
+    assert wait(lambda: cell.arm.state is ArmState.READY)
+    assert cell.fake.rtde_connections >= 2 and cell.arm.conn.reconnects >= 1
+    assert np.allclose(cell.arm.tip_position(), cell.fake.ball_mm(), atol=1e-6)
+    assert wait(lambda: cell.sensor.state is SensorState.STREAMING)
+    assert cell.sensor.health().reconnects >= 1
+    cell.arm.move_relative(np.array([-5.0, 0.0, 0.0]), 20.0)
+
+
+def test_packet_delay_beyond_the_deadline_is_a_lost_connection(cell):
+    _start_free_move(cell)
+    cell.fake.delay_packets(3.0)  # deadline 1 s
+    assert _fault_seen(cell, ArmState.CONNECTION_LOST) < DEADLINE
+    assert wait(lambda: cell.fake.speed_mm_s() == 0.0)  # stopped through the script connection
+    assert "no RTDE data" in cell.arm.conn.last_error.message
+    assert wait(lambda: cell.arm.state is ArmState.READY)
+
+
+def test_short_packet_delay_keeps_the_controllers_sample_spacing(cell):
+    assert wait(lambda: cell.sensor.last_seq > 10)
+    seq = cell.sensor.last_seq
+    cell.fake.delay_packets(0.3)  # below the 1 s deadline: held, then delivered in one burst
+    assert wait(lambda: cell.sensor.last_seq > seq + 80)
+    t = np.array([w.t for w in cell.sensor.samples_since(seq, raw=True)])
+    dt = np.diff(t)
+    assert np.all(dt > 0)
+    # the burst arrived within microseconds; the stamps keep the controller's 8 ms spacing (but for the
+    # odd sample where a faster delivery moved the clock offset estimate)
+    assert np.mean(np.abs(dt - 0.008) < 0.001) > 0.9, dt
+    assert cell.arm.state is ArmState.READY and cell.arm.conn.reconnects == 0
+
+
+@pytest.mark.parametrize("junk", [b"\xde\xad\xbe\xef" * 4, b"\x00\x01U", pack_package(PackageType.DATA_PACKAGE,
+                                                                                      b"\x07" + b"\x00" * 8)])
+def test_garbage_on_the_socket_is_a_clear_error_then_reconnects(cell, junk):
+    assert wait(lambda: cell.arm.conn.seq > 5)
+    cell.fake.send_raw(junk)
+    assert wait(lambda: cell.arm.conn.protocol_errors >= 1)
+    err = cell.arm.conn.last_error
+    assert err.kind is ErrorKind.GARBAGE and "not RTDE" in str(err) and "RTDE interface" in str(err)
+    assert wait(lambda: cell.fake.rtde_connections >= 2 and cell.arm.state is ArmState.READY)
+
+
+def _server(reply: bytes | None):
+    """A TCP server on loopback that sends ``reply`` on connect (None: accepts and stays silent)."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    conns = []
+
+    def run():
+        try:
+            s, _ = srv.accept()
+        except OSError:
+            return
+        conns.append(s)
+        if reply:
+            s.sendall(reply)
+
+    threading.Thread(target=run, daemon=True).start()
+    return srv, conns
+
+
+def test_connect_errors_say_what_to_check():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nobody listens here
+    with pytest.raises(HardwareError, match="connection refused") as ei:
+        URConnection(URConfig("127.0.0.1", rtde_port=port, connect_timeout=2.0)).acquire()
+    assert ei.value.kind is ErrorKind.REFUSED
+    srv, _ = _server(b"Connected: Universal Robots Dashboard Server\n")  # the wrong port
+    try:
+        with pytest.raises(HardwareError, match="not RTDE") as ei:
+            URConnection(URConfig("127.0.0.1", rtde_port=srv.getsockname()[1], connect_timeout=2.0)).acquire()
+        assert ei.value.kind is ErrorKind.GARBAGE
+    finally:
+        srv.close()
+    srv, _ = _server(None)
+    try:
+        with pytest.raises(HardwareError, match="did not answer") as ei:
+            URConnection(URConfig("127.0.0.1", rtde_port=srv.getsockname()[1], connect_timeout=0.5)).acquire()
+        assert ei.value.kind is ErrorKind.TIMEOUT
+    finally:
+        srv.close()
