@@ -1,4 +1,4 @@
-"""``touchreg sensor {robotiq,ascii}:URL`` — a terminal diagnostic for integrators.
+"""``touchreg sensor {robotiq,ascii,netft}:URL`` — a terminal diagnostic for integrators.
 
 Live mode (default): one status line refreshed ~10 times a second — sensor state, rate, the raw wrench,
 the contact signal and state, frame/CRC/resync counters; problems (wrong port, unplugged cable, wrong
@@ -10,7 +10,8 @@ line of health counters (``{"frames":…, "crc_errors":…, "resyncs":…}``), a
 
 URL is anything ``serial.serial_for_url`` accepts: a device path (``/dev/ttyUSB0``,
 ``/dev/serial/by-id/…``), a pty, ``loop://``, ``socket://HOST:PORT``.  ``fake`` starts a built-in fake device
-on a pseudo-terminal, to try the command without hardware.
+on a pseudo-terminal, to try the command without hardware.  ``netft:HOST[:PORT][?cpf=…&cpt=…]`` is an ATI
+Net F/T over UDP (``touchreg.hardware.netft``); ``netft:fake`` starts a fake one on 127.0.0.1.
 
 Exit codes: 0 done / Ctrl-C, 1 no samples in time, 2 the port could not be opened or a bad argument.
 """
@@ -30,20 +31,24 @@ from touchreg.hardware.ascii_sensor import AsciiLineSensor
 from touchreg.hardware.contact import ContactConfig, ContactDetector, ContactEventKind, DetectorState
 from touchreg.hardware.errors import HardwareError
 from touchreg.hardware.fake_ft300 import FakeAsciiDevice, FakeFT300, PtyTransport
+from touchreg.hardware.fake_netft import FakeNetFT
+from touchreg.hardware.netft import NetFT, parse_netft_spec
 from touchreg.hardware.robotiq import FT300_BAUD, RobotiqFT300
 from touchreg.hardware.serial_stream import SerialStreamSensor
 
 __all__ = ["add_parser", "main", "run", "parse_spec"]
 
-KINDS = ("robotiq", "ascii")
+KINDS = ("robotiq", "ascii", "netft")
 
 
 def parse_spec(spec: str) -> tuple[str, str]:
     """'robotiq:/dev/ttyUSB0' -> ('robotiq', '/dev/ttyUSB0'); the URL may itself contain ':'."""
     kind, sep, url = spec.partition(":")
     if not sep or kind.lower() not in KINDS or not url:
-        raise ValueError(f"sensor must be robotiq:URL or ascii:URL (e.g. robotiq:/dev/ttyUSB0, "
-                         f"ascii:socket://127.0.0.1:5000, robotiq:fake), not {spec!r}")
+        raise ValueError(f"sensor must be robotiq:URL or ascii:URL, or netft:HOST (e.g. robotiq:/dev/ttyUSB0, "
+                         f"ascii:socket://127.0.0.1:5000, netft:192.168.1.1, robotiq:fake), not {spec!r}")
+    if kind.lower() == "netft" and url != "fake":
+        parse_netft_spec(url)  # a bad address or option is a usage error here, before anything opens
     return kind.lower(), url
 
 
@@ -67,8 +72,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p = subparsers.add_parser(
         "sensor", help="live diagnostic of a force/torque sensor (robotiq:URL or ascii:URL)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("spec", metavar="{robotiq,ascii}:URL",
-                   help="sensor type and port, e.g. robotiq:/dev/ttyUSB0, ascii:/dev/ttyACM0, robotiq:fake")
+    p.add_argument("spec", metavar="{robotiq,ascii,netft}:URL",
+                   help="sensor type and port, e.g. robotiq:/dev/ttyUSB0, ascii:/dev/ttyACM0, netft:192.168.1.1, "
+                        "robotiq:fake, netft:fake")
     p.add_argument("--baud", type=int, default=None,
                    help=f"baud rate (robotiq default {FT300_BAUD}, ascii default 115200)")
     p.add_argument("--samples", type=int, default=None, metavar="N",
@@ -88,13 +94,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
-def _make_sensor(kind: str, url: str, args: argparse.Namespace) -> SerialStreamSensor:
+def _make_sensor(kind: str, url: str, args: argparse.Namespace) -> SerialStreamSensor | NetFT:
+    if kind == "netft":
+        return NetFT.from_spec(url)
     if kind == "robotiq":
         return RobotiqFT300(url, baudrate=args.baud or FT300_BAUD)
     return AsciiLineSensor(url, baudrate=args.baud or 115200, axis=args.axis, force_scale=args.scale)
 
 
-def _start_fake(kind: str) -> FakeFT300 | FakeAsciiDevice:
+def _start_fake(kind: str) -> FakeFT300 | FakeAsciiDevice | FakeNetFT:
+    if kind == "netft":  # on 127.0.0.1; its ``url`` is the spec after "netft:"
+        return FakeNetFT().start()
     link = os.path.join(tempfile.gettempdir(), f"touchreg-fake-{kind}-{os.getpid()}")
     dev = FakeFT300(PtyTransport(link)) if kind == "robotiq" else FakeAsciiDevice(PtyTransport(link))
     return dev.start()  # type: ignore[return-value]
@@ -118,7 +128,10 @@ def _json_samples(sensor: SerialStreamSensor, n: int, timeout: float, out: TextI
             err.write(f"error: only {printed} of {n} samples within {timeout:g} s: {why}\n")
             return 1
         time.sleep(0.01)
-    out.write(json.dumps(sensor.health().counters()) + "\n")
+    counters = sensor.health().counters()
+    if isinstance(sensor, NetFT):
+        counters.update(sensor.rdt_counters())
+    out.write(json.dumps(counters) + "\n")
     out.flush()
     return 0
 
@@ -153,8 +166,7 @@ def _live(sensor: SerialStreamSensor, args: argparse.Namespace, out: TextIO) -> 
             line = f"{h.state.value:<12} waiting for data..."
         else:
             line = (f"{h.state.value:<12} {h.rate_hz:6.1f} Hz  F [{w.fx:+8.3f} {w.fy:+8.3f} {w.fz:+8.3f}] N  "
-                    f"T [{w.tx:+7.4f} {w.ty:+7.4f} {w.tz:+7.4f}] N·m  frames {h.frames} crc {h.crc_errors} "
-                    f"resync {h.resyncs}  {contact_note}")
+                    f"T [{w.tx:+7.4f} {w.ty:+7.4f} {w.tz:+7.4f}] N·m  {_counters(sensor, h)}  {contact_note}")
         now = time.monotonic()
         if tty:
             out.write("\r\x1b[K" + line)
@@ -166,11 +178,20 @@ def _live(sensor: SerialStreamSensor, args: argparse.Namespace, out: TextIO) -> 
     return 0
 
 
+def _counters(sensor, h) -> str:
+    if isinstance(sensor, NetFT):
+        c = sensor.rdt_counters()
+        return (f"records {c['frames']} lost {c['lost']} dup {c['duplicates']} late {c['stale']} "
+                f"garbage {c['garbage'] + c['out_of_window']} status {c['status_errors']}")
+    return f"frames {h.frames} crc {h.crc_errors} resync {h.resyncs}"
+
+
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
     out = out or sys.stdout
     err = err or sys.stderr
     try:
         kind, url = parse_spec(args.spec)
+        sensor = None if url == "fake" else _make_sensor(kind, url, args)
     except ValueError as exc:
         err.write(f"error: {exc}\n")
         return 2
@@ -182,7 +203,7 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         fake = _start_fake(kind)
         url = fake.url
         err.write(f"started a fake {kind} device at {url}\n")
-    sensor = _make_sensor(kind, url, args)
+        sensor = _make_sensor(kind, url, args)
     try:
         sensor.start()
     except HardwareError as exc:

@@ -31,6 +31,7 @@ class ErrorKind(enum.Enum):
     GARBAGE = "garbage"  # bytes arrive but never a valid frame: wrong baud or wrong device
     SILENT = "silent"  # the port is open but nothing arrives
     TIMEOUT = "timeout"  # a blocking call waited too long for samples
+    DEVICE_FAULT = "device_fault"  # the device itself reports a fault (e.g. a Net F/T status word)
     ARM = "arm"  # arm-side problem (unreachable, protective stop, bad input)
     OTHER = "other"
 
