@@ -5,6 +5,13 @@
 ``MeshLoadError`` with a one-line message that names the file. A mesh that loads but is not
 watertight is still valid (the estimator only needs the surface); such conditions are listed in
 ``mesh.metadata["warnings"]``.
+
+Units.  STL (and most exports) do not say their unit; touchreg works in mm.  ``units="mm" | "cm" | "m" |
+"in"`` converts to mm at load; a mesh whose largest bounding-box side is then outside 5 mm .. 5 m is
+refused with a message naming the units under which it would be plausible (a part exported in metres,
+0.11 across, would otherwise give registrations that all fail).  ``units=None`` (the default, for meshes
+whose unit nobody stated) keeps the numbers as they are (mm assumed) and only adds that hint to
+``metadata["warnings"]``.  ``metadata["units"]`` and ``metadata["scale_to_mm"]`` record what was done.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ STATIC_DIR = Path(touchreg.static.__file__).resolve().parent
 SUPPORTED_SUFFIXES = (".stl", ".obj", ".ply", ".glb", ".off")
 _NAMES = {name.lower(): name for name in objects.OBJECTS}  # "a" -> "A", "demo" -> "demo"
 FEATURES_FILE = "demo_features.json"
+MESH_UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}  # mm per unit
+PLAUSIBLE_SIZE_MM = (5.0, 5000.0)  # largest bounding-box side of a part that can be probed
 
 
 class MeshLoadError(ValueError):
@@ -40,8 +49,10 @@ def resolve_mesh_path(spec: str | Path, static_dir: Path = STATIC_DIR) -> Path:
     return static_dir / f"{name}.stl" if name is not None else Path(spec).expanduser()
 
 
-def load_mesh(spec: str | Path) -> trimesh.Trimesh:
-    """Load a triangle mesh by object name or path, validated; see the module docstring."""
+def load_mesh(spec: str | Path, units: str | None = None) -> trimesh.Trimesh:
+    """Load a triangle mesh by object name or path, validated, in mm; see the module docstring."""
+    if units is not None and str(units).strip().lower() not in MESH_UNITS:
+        raise MeshLoadError(spec, f"unknown units {units!r}; use one of {', '.join(MESH_UNITS)}")
     path = resolve_mesh_path(spec)
     if not path.exists():
         raise MeshLoadError(path, "no such file")
@@ -61,7 +72,28 @@ def load_mesh(spec: str | Path) -> trimesh.Trimesh:
         raise MeshLoadError(
             path, f"not a readable {suffix[1:].upper()} mesh ({type(exc).__name__}: {exc})"
         ) from exc
-    return _validated(path, _as_trimesh(path, loaded))
+    return _in_mm(path, _validated(path, _as_trimesh(path, loaded)), units)
+
+
+def _in_mm(path: Path, mesh: trimesh.Trimesh, units: str | None) -> trimesh.Trimesh:
+    """Scale to mm and check that the size is plausible for a part (see the module docstring)."""
+    unit = None if units is None else str(units).strip().lower()
+    size = float(np.ptp(mesh.vertices, axis=0).max())  # in the file's own numbers
+    lo, hi = PLAUSIBLE_SIZE_MM
+    plausible = [f"units='{u}' ({size * k:g} mm)" for u, k in MESH_UNITS.items() if lo <= size * k <= hi]
+    hint = f"if it is {' or '.join(plausible)}, load it so" if plausible else "no unit makes it plausible"
+    factor = MESH_UNITS[unit or "mm"]
+    if not lo <= size * factor <= hi:
+        what = (f"{size:g} {unit} across ({size * factor:g} mm)" if unit else
+                f"{size:g} across: as mm that is implausible for a part")
+        if unit is not None:
+            raise MeshLoadError(path, f"{what}, outside {lo:g} mm .. {hi / 1000:g} m; {hint}")
+        mesh.metadata["warnings"].append(f"{what} ({lo:g} mm .. {hi / 1000:g} m expected); {hint}")
+    if factor != 1.0:
+        mesh.apply_scale(factor)
+    mesh.metadata["units"] = unit or "mm (assumed)"
+    mesh.metadata["scale_to_mm"] = factor
+    return mesh
 
 
 def _as_trimesh(path: Path, loaded: Any) -> trimesh.Trimesh:
