@@ -3,8 +3,12 @@
 ``--ft sim --arm sim`` (the default) builds a :class:`touchreg.hardware.sim.SimulatedWorld` with a hidden
 true pose of the object drawn as in the paper's simulations (``core.simulation.draw_world``: the
 human-guided prior, yaw anywhere in +-180 deg, or the automatic one); its arm starts above the part.
-``--ft robotiq:URL|ascii:URL --arm manual`` is the human-guided set-up with real hardware: the operator
-jogs the robot with its teach pendant and types the tip position.
+``--ft robotiq:URL|ascii:URL|netft:HOST --arm manual`` is the human-guided set-up with real hardware: the
+operator jogs the robot with its teach pendant and types the tip position.
+
+Frames: the sensor is always wrapped in :class:`touchreg.hardware.frames.RobotFrameSensor` (:func:`frame_sensor`),
+so every wrench the rig, its detector and the guarded moves see is in robot axes: the arm's
+``tcp_rotation()`` (identity for the manual arm) times the mount rotation (``ft_mount``, ``--ft-mount``).
 
 A monitor thread (``realtime``) polls the contact detector every 5 ms. The detector works on the force
 magnitude (in the human-guided mode the approach direction is whatever the operator chose). At an onset it
@@ -28,7 +32,8 @@ import numpy as np
 
 from ..hardware.arm import GuardedMoveConfig, GuardedMoveResult, ManualArm, guarded_move
 from ..hardware.contact import ContactConfig, ContactDetector, ContactEventKind, DetectorState
-from ..hardware.errors import HardwareError
+from ..hardware.errors import ErrorKind, HardwareError
+from ..hardware.frames import RobotFrameSensor, ToolLoad, parse_rotation
 from ..hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld
 from ..hardware.wrench import SensorState
 
@@ -354,6 +359,17 @@ class Rig:
 
 
 # -- factories -------------------------------------------------------------------------------------------------
+def frame_sensor(sensor, arm, mount: str | np.ndarray | None = None, tool: ToolLoad | None = None) -> RobotFrameSensor:
+    """The sensor with its wrenches in robot axes (``f_robot = R_robot_flange · R_flange_sensor · f_sensor``).
+
+    ``mount`` is the ``--ft-mount`` text (``rz=90``, ``A,B,C`` degrees, ``rotvec=X,Y,Z``) or a (3,3) matrix."""
+    try:
+        R = parse_rotation(mount) if mount is None or isinstance(mount, str) else np.asarray(mount, float)
+        return RobotFrameSensor.for_arm(sensor, arm, R, tool)
+    except ValueError as exc:
+        raise HardwareError(f"--ft-mount: {exc}", ErrorKind.OTHER) from exc
+
+
 def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_noise: float = 0.01,
                   sensor: SimSensorConfig | None = None, clearance: float | None = None,
                   guarded: GuardedMoveConfig = APP_GUARDED) -> Rig:
@@ -383,14 +399,17 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
     arm_cfg = SimArmConfig(position_noise=arm_noise, protective_stop_force=45.0)
     world = SimulatedWorld(model, T, sensor=sensor or SimSensorConfig(), arm=arm_cfg,
                            start_position=start, seed=int(seed) & 0xFFFFFFFF, realtime=realtime)
-    return Rig(world.sensor, world.arm, world, realtime=realtime, guarded=guarded,
-               jog_speed=max(5.0, 0.05 * model.scale),
+    cfg = world.sensor_config
+    tool = ToolLoad(cfg.tool_mass_kg, cfg.tool_com_m) if cfg.tool_mass_kg else None
+    return Rig(frame_sensor(world.sensor, world.arm, cfg.mount(), tool), world.arm, world, realtime=realtime,
+               guarded=guarded, jog_speed=max(5.0, 0.05 * model.scale),
                description=f"simulated F/T sensor and arm ({scenario.mode} prior)")
 
 
 def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
-                 baud: int | None = None) -> Rig:
-    """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.webapp.add_parser`)."""
+                 baud: int | None = None, ft_mount: str | None = None, tool: ToolLoad | None = None) -> Rig:
+    """Build the rig from the ``--ft`` / ``--arm`` / ``--ft-mount`` flags (see
+    :func:`touchreg.app.webapp.add_parser`)."""
     ft = (ft or "sim").strip()
     arm = (arm or "sim").strip().lower()
     if ft == "sim" or arm == "sim":
@@ -404,10 +423,17 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
 
     kind, url = parse_spec(ft)
     fake = None
-    if url == "fake":  # a built-in fake device on a pty (touchreg sensor robotiq:fake does the same)
+    if url == "fake":  # a built-in fake device on a pty / loopback (touchreg sensor robotiq:fake does the same)
         fake = _start_fake(kind)
         url = fake.url
-    if kind == "robotiq":
+    if kind == "netft":
+        from ..hardware.netft import NetFT
+
+        try:
+            sensor = NetFT.from_spec(url)
+        except ValueError as exc:
+            raise HardwareError(f"--ft netft:{url}: {exc}", ErrorKind.BAD_URL) from exc
+    elif kind == "robotiq":
         from ..hardware.robotiq import FT300_BAUD, RobotiqFT300
 
         sensor = RobotiqFT300(url, baudrate=baud or FT300_BAUD)
@@ -415,7 +441,8 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
         from ..hardware.ascii_sensor import AsciiLineSensor
 
         sensor = AsciiLineSensor(url, baudrate=baud or 115200)
-    rig = Rig(sensor, ManualArm(), None, realtime=realtime,
+    manual = ManualArm()
+    rig = Rig(frame_sensor(sensor, manual, ft_mount, tool), manual, None, realtime=realtime,
               description=f"{sensor.device_name} on {url}, manual arm (type the tip position)")
     rig.fake_device = fake  # kept alive with the rig
     return rig

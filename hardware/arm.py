@@ -1,8 +1,10 @@
 """Arms: the ``Arm`` protocol, a manual (teach-pendant) arm, and the guarded two-speed move.
 
 Frames and units: every position is the probe **ball centre** (the TCP) in robot coordinates, in the
-mesh's length unit (mm for real parts); speeds in that unit per second.  The F/T sensor frame is taken
-to be aligned with the robot frame (see :mod:`touchreg.hardware.wrench`).
+mesh's length unit (mm for real parts); speeds in that unit per second.  An arm that knows its wrist
+orientation exposes ``tcp_rotation()`` (:class:`OrientedArm`, robot-from-flange); the app then turns the
+F/T sensor's wrench into robot coordinates with it (:mod:`touchreg.hardware.frames`), so the contact
+detector projects on a robot-frame approach direction at any wrist angle.
 
 Adding an adapter for a real arm (see ``hardware/README.md``): implement :class:`Arm` (``tip_position``)
 for human-guided registration; for automatic registration also :class:`MotionArm` — a blocking
@@ -24,6 +26,7 @@ from .wrench import REAL_CLOCK, Clock, ForceSensor
 
 __all__ = [
     "Arm",
+    "OrientedArm",
     "MotionArm",
     "ManualArm",
     "parse_position",
@@ -39,6 +42,15 @@ class Arm(Protocol):
 
     def tip_position(self) -> np.ndarray:
         """(3,) ball-centre position, robot frame."""
+        ...
+
+
+@runtime_checkable
+class OrientedArm(Arm, Protocol):
+    """An arm that reports its wrist orientation (a UR over RTDE, the simulated arm)."""
+
+    def tcp_rotation(self) -> np.ndarray:
+        """(3,3) robot-from-flange rotation now (the F/T sensor's mount rotation is applied on top)."""
         ...
 
 
@@ -114,6 +126,13 @@ class ManualArm:
         if self.require_fresh:
             self._fresh = False
         return self._pos.copy()
+
+    def tcp_rotation(self) -> np.ndarray:
+        """Identity: the operator types positions only, so the wrist orientation is unknown and taken as fixed
+        (flange axes = robot axes, the sensor's mount rotation on top).  Caveat: if the operator turns the
+        wrist, the wrench is no longer in robot axes — the app's monitor uses the force magnitude, which does
+        not depend on the orientation, but a tare taken before the turn then shows the tool's weight change."""
+        return np.eye(3)
 
 
 # -- guarded move -------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Contact detection on a force/torque stream (``reference/hardware.md`` §2, CMM / Klipper practice).
 
 Signal.  With the rest bias ``F0`` (mean of ``bias_samples`` samples taken at rest, right before the
-approach, in the final probe orientation) and the approach direction ``d`` (unit, sensor = robot frame):
+approach, in the final probe orientation) and the approach direction ``d`` (unit, in the frame of the
+wrenches fed: robot axes when the sensor is a :class:`~touchreg.hardware.frames.RobotFrameSensor`, as in the app):
 
     s = -(F - F0) · d          (the surface pushes back against the motion, so s > 0 in contact)
     s = |F - F0|               (``direction=None``: any direction, more sensitive to cable tugs)
@@ -41,7 +42,7 @@ __all__ = ["ContactConfig", "ContactDetector", "ContactEvent", "ContactEventKind
 class ContactConfig:
     """Detector parameters (forces in N, times in s)."""
 
-    direction: tuple[float, float, float] | None = (0.0, 0.0, -1.0)  # approach direction, sensor frame
+    direction: tuple[float, float, float] | None = (0.0, 0.0, -1.0)  # approach, frame of the wrenches fed
     k_sigma: float = 5.0
     f_min: float = 0.5
     f_max: float = 40.0

@@ -5,14 +5,20 @@ The world holds ``T_robot_object`` (4x4, object coords -> robot coords) and the 
 ``distance = 0`` is where the ball centre touches.  With the tip (ball centre) at robot position ``x``:
 
     x_O = T^-1 x,  q = model.query(x_O),  p = max(0, -q.distance)            (penetration)
-    F   = k p (R n_O)  +  friction  +  b(t)  +  noise                        (force on the probe, N)
-    tau = r_probe x F  +  b_tau(t)  +  noise                                 (N·m, lever arm in metres)
+    F   = k p (R n_O)  +  friction                                           (force on the probe, robot frame)
+    F_s = R_rsᵀ F  +  m R_rsᵀ g  +  b(t)  +  noise                           (what the sensor measures, N)
+    tau = r_probe x R_rsᵀ F  +  c x m R_rsᵀ g  +  b_tau(t)  +  noise         (N·m, sensor frame, lever in m)
 
 with ``R`` the rotation of ``T``, ``k`` the contact stiffness (arm + sensor + probe compliance, N per
 length unit), ``b(t) = b0 + drift_rate t + random walk`` the slowly drifting bias, white Gaussian noise,
 samples at a fixed ``rate_hz`` that reach the driver ``latency`` (+ uniform ``latency_jitter``) seconds
 later and are stamped then, as the serial drivers stamp on receipt.
-**Sensor frame = robot frame** (no sensor rotation is modelled).
+**The sensor measures in its own frame**: ``R_rs = R_rf · R_fs`` with the arm's wrist orientation ``R_rf``
+(``arm.tcp_rotation()``, identity until ``arm.set_tcp_rotation``) and the mount rotation ``R_fs``
+(``SimSensorConfig.mount_rotation``); the bias ``b`` is a sensor-frame offset and ``m``, ``c`` the tool's
+mass and centre of mass (``tool_mass_kg``, ``tool_com_m``; 0 by default).  With both rotations identity
+the sensor frame is the robot frame.  Readers that want robot-frame wrenches wrap the sensor in
+:class:`touchreg.hardware.frames.RobotFrameSensor`.
 
 The arm moves the tip along straight segments at a finite speed; ``stop()`` is instant.  Its
 ``tip_position()`` is what the controller reports: the true position plus ``position_noise``.
@@ -66,8 +72,14 @@ class SimSensorConfig:
     latency: float = 0.01  # s from measurement to the driver's buffer (minimum)
     latency_jitter: float = 0.004  # s, uniform extra latency (USB adapters deliver in bursts)
     friction: float = 0.0  # Coulomb coefficient against sliding
-    probe_length_m: float = 0.15  # sensor origin to ball centre, along -z of the robot frame [m]
+    probe_length_m: float = 0.15  # sensor origin to ball centre, along the sensor's -z [m]
     force_resolution: float = 0.0  # output quantum (FT 300 streams 0.01 N); 0 = none
+    mount_rotation: tuple[tuple[float, float, float], ...] | None = None  # R_flange_sensor; None = identity
+    tool_mass_kg: float = 0.0  # probe + adapter below the sensor (its weight turns with the wrist)
+    tool_com_m: tuple[float, float, float] = (0.0, 0.0, -0.075)  # its centre of mass, sensor frame [m]
+
+    def mount(self) -> np.ndarray:
+        return np.eye(3) if self.mount_rotation is None else np.asarray(self.mount_rotation, dtype=float)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,10 +243,24 @@ class SimulatedArm:
         self._t0 = world.time
         self._t1 = world.time
         self.protective_stop = False
+        self._R = np.eye(3)  # robot-from-flange: the wrist orientation
 
     @property
     def clock(self) -> SimulatedWorld:
         return self.world
+
+    def tcp_rotation(self) -> np.ndarray:
+        """(3,3) robot-from-flange: the current wrist orientation."""
+        with self.world._lock:
+            return self._R.copy()
+
+    def set_tcp_rotation(self, R: np.ndarray) -> None:
+        """Turn the wrist about the TCP (the ball centre stays put) instantly — test set-up, like teleport."""
+        R = np.asarray(R, dtype=float)
+        if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise HardwareError(f"not a rotation matrix: {R.tolist()}", ErrorKind.ARM)
+        with self.world._lock:
+            self._R = R.copy()
 
     # trajectory: p(t) = p0 + vel * (clip(t, t0, t1) - t0)
     def positions_at(self, t: np.ndarray) -> np.ndarray:
@@ -389,9 +415,15 @@ class SimulatedForceSensor(BufferedSensor):
         walk = self._walk + np.cumsum(steps, axis=0)
         self._walk = walk[-1]
         bias_f = np.asarray(cfg.bias_force) + np.outer(ts - w.t_start, cfg.drift_rate) + walk
-        force = f + bias_f + rng.normal(0.0, cfg.noise_force, (n, 3))
+        R_rs = arm._R @ cfg.mount()
+        f_s = f @ R_rs  # rows: R_rsᵀ f, the contact force in the sensor frame
+        force = f_s + bias_f + rng.normal(0.0, cfg.noise_force, (n, 3))  # (draw order kept: same seeds, same runs)
         lever = np.array([0.0, 0.0, -cfg.probe_length_m])
-        torque = np.cross(lever, f) + np.asarray(cfg.bias_torque) + rng.normal(0.0, cfg.noise_torque, (n, 3))
+        torque = np.cross(lever, f_s) + np.asarray(cfg.bias_torque) + rng.normal(0.0, cfg.noise_torque, (n, 3))
+        if cfg.tool_mass_kg:
+            g_s = cfg.tool_mass_kg * (R_rs.T @ np.array([0.0, 0.0, -9.80665]))
+            force = force + g_s
+            torque = torque + np.cross(np.asarray(cfg.tool_com_m, dtype=float), g_s)
         if cfg.force_resolution > 0:
             force = np.round(force / cfg.force_resolution) * cfg.force_resolution
         return np.concatenate([force, torque], axis=1)

@@ -2,10 +2,10 @@
 
 Frames and units
 ----------------
-A :class:`Wrench` is (fx, fy, fz) in newtons and (tx, ty, tz) in newton-metres **in the sensor frame**.
-In touchreg the sensor frame is taken to be aligned with the robot frame (the simulated sensor is built
-that way; with a real sensor, mount or rotate it so), so a wrench can be projected directly on a robot-frame
-approach direction.  ``t`` is a ``time.monotonic()`` stamp (the simulated sensor uses its world clock),
+A :class:`Wrench` is (fx, fy, fz) in newtons and (tx, ty, tz) in newton-metres.  Drivers deliver it **in
+the sensor frame**; the app wraps every sensor in :class:`touchreg.hardware.frames.RobotFrameSensor`, whose
+wrenches are in robot axes (wrist orientation x mount rotation), so the contact detector can project them
+on a robot-frame approach direction.  ``t`` is a ``time.monotonic()`` stamp (the simulated sensor uses its world clock),
 ``seq`` a per-sensor sample counter starting at 1, so ``samples_since(0)`` returns everything kept.
 
 Threading model

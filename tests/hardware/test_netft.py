@@ -397,3 +397,28 @@ def test_cli_live_readings_in_a_subprocess() -> None:
     assert "Net F/T on 127.0.0.1:" in text
     assert "streaming" in text and " N " in text and "lost 0" in text
     assert "CONTACT" in text  # the demo press along +z every 4 s, seen along the approach -z
+
+
+def test_the_fake_streams_a_simulated_world_contact_force() -> None:
+    import trimesh
+    from touchreg.core.geometry import MeshModel
+    from touchreg.hardware.fake_netft import world_signal
+    from touchreg.hardware.sim import SimulatedWorld
+
+    world = SimulatedWorld(MeshModel(trimesh.creation.box(extents=(50.0, 50.0, 20.0)), probe_radius=1.5),
+                           np.eye(4), start_position=(0.0, 0.0, 30.0))
+    with FakeNetFT(signal=world_signal(world), rate_hz=300, http=False) as dev:
+        sensor = NetFT.from_spec(dev.url)
+        sensor.start()
+        try:
+            assert wait_for(lambda: sensor.health().frames > 10)
+            assert abs(sensor.latest().fz) < 1e-6  # free
+            world.arm.teleport([0.0, 0.0, 10.0 + 1.5 - 0.5])  # 0.5 mm into the top face
+            n = sensor.last_seq
+            assert wait_for(lambda: sensor.last_seq > n + 5)
+            w = sensor.latest()
+            k = world.sensor_config.stiffness
+            np.testing.assert_allclose(w.force, [0.0, 0.0, k * 0.5], atol=1e-5)
+            np.testing.assert_allclose(w.torque, np.cross([0, 0, -0.15], w.force), atol=1e-5)
+        finally:
+            sensor.stop()
