@@ -6,7 +6,8 @@ baud rate) are printed on their own line with what to check.  Ctrl-C exits clean
 
 ``--samples N --json``: print the first N delivered samples as JSON lines
 (``{"t":…, "seq":…, "fx":…, "fy":…, "fz":…, "tx":…, "ty":…, "tz":…}``, N and N·m, no bias applied), then one
-line of health counters (``{"frames":…, "crc_errors":…, "resyncs":…}``), and exit.
+line of health counters (``{"frames":…, "crc_errors":…, "resyncs":…}``; a Net F/T adds its RDT counters: lost,
+duplicates, stale, garbage, status_errors, …), and exit.
 
 URL is anything ``serial.serial_for_url`` accepts: a device path (``/dev/ttyUSB0``,
 ``/dev/serial/by-id/…``), a pty, ``loop://``, ``socket://HOST:PORT``.  ``fake`` starts a built-in fake device
