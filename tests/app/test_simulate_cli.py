@@ -113,7 +113,9 @@ def test_a_killed_run_leaves_no_workers_behind(tmp_path, sig):
         proc.send_signal(sig)
         rc = proc.wait(timeout=30)
         assert rc != 0 and not out.exists()  # interrupted: no (partial) results written as if complete
-        deadline = time.monotonic() + 15
+        # A worker notices within its watcher's period once it holds the GIL; numba compiling a kernel on first
+        # use holds it for tens of seconds on a loaded machine, so the wait is generous (a condition wait).
+        deadline = time.monotonic() + 180
         while time.monotonic() < deadline and any(_alive(p) for p in workers):
             time.sleep(0.2)
         assert not any(_alive(p) for p in workers)
