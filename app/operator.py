@@ -31,7 +31,7 @@ import numpy as np
 
 from ..core.pose import Pose
 from .rig import Rig
-from .session import Session, SessionError, View
+from .session import Session, View
 
 
 class Target(Protocol):
@@ -248,8 +248,4 @@ class ScriptedOperator:
 def register(session: Session, rig: Rig, **operator_kw) -> tuple[View, ScriptedOperator]:
     """Run a whole scripted registration on a session (convenience for tests and the benchmark)."""
     op = ScriptedOperator(SessionTarget(session), rig, seed=session.settings.seed, **operator_kw)
-    try:
-        view = op.run()
-    except SessionError:
-        raise
-    return view, op
+    return op.run(), op

@@ -254,11 +254,6 @@ class Rig:
                                       "manual" if isinstance(self.arm, ManualArm) else source)
         return self.pending
 
-    def take_pending(self) -> PendingContact | None:
-        with self.lock:
-            p, self.pending = self.pending, None
-            return p
-
     def clear_pending(self) -> None:
         with self.lock:
             self.pending = None

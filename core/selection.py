@@ -61,18 +61,9 @@ Beyond the paper (options of :class:`EntropySelector`; method names in ``METHODS
   likelihoods of q's contact under the subsample (with the facing term) reweight it,
   ``H(w) - H(w')``, plus the angular term by the determinant lemma,
   ``sum_k w'_k 1/2 log(1 + H_k Sigma_k H_k^T / R)``.
-Two more variants are presets of :func:`make_selector` but not in ``METHODS`` (no gain measured over
-the paper's estimators in small paired runs):
-
-* ``frame="anchor"`` (``kde-anchor``): the position term on the anchors ``p0`` instead of the positions
-  at the hypothetical contact. In the anchor-form RBPF the state is ``(p0, theta)`` and the path
-  ``s_0:t`` is a function of it, so ``H(p0) + E[H(theta | p0)]`` is eq. 2 for the filter's own state;
-  the paper's ``s_t`` adds a lever-arm spread ``|R u| * angle std`` that grows with the candidate's
-  distance.
-* ``frame="reference"`` with ``angle_floor_deg`` (``kde-pose``): the position term on the object's
-  reference point in robot coordinates (what the translation error is measured on) with a kernel of
-  the translation tolerance, and the angular term on ``Sigma + floor^2 I``: information finer than
-  the tolerances is worth little.
+Two more variants, the position term on the anchors ``p0`` (``kde-anchor``) and on the reference point
+with an angular floor (``kde-pose``), were tried and removed: no gain over ``kde``
+(docs/results/selection-variants.md).
 """
 
 from __future__ import annotations
@@ -125,8 +116,8 @@ class EntropySelector:
     ``M, C, K_fraction`` as in the paper (10, 5, 1/10). The kernel width ``sigma`` of the kde estimators
     is ``sigma_scale * sqrt(sigma_f^2 + sigma_z^2)`` of the filter's measurement model unless given
     absolutely; ``n`` is the kernel exponent of eq. 10 (2 for ``kde``, 0.5 for ``kde-heavy``).
-    ``angular=False`` drops the eq. 3-4 term. ``frame``, ``angle_floor_deg``, ``pool``, ``proxy``,
-    ``proxy_within``, ``proxy_only``: the variants beyond the paper (module docstring).
+    ``angular=False`` drops the eq. 3-4 term. ``pool``, ``proxy``, ``proxy_within``, ``proxy_only``: the
+    variants beyond the paper (module docstring).
     """
 
     estimator: str = "kde"
@@ -139,8 +130,6 @@ class EntropySelector:
     sigma_scale: float = 1.0
     n: float | None = None
     angular: bool = True
-    frame: str = "contact"  # "contact" (paper: positions at the hypothetical contact) | "anchor" | "reference"
-    angle_floor_deg: float = 0.0  # angular term on Sigma + floor^2 I (0: the paper's eq. 4)
     pool: int = 1  # prescreen pool = pool * M candidates (1: no prescreen, the paper)
     proxy_particles: int = 64
     proxy_only: bool = False  # the information-gain proxy is the whole score (no hypothetical updates)
@@ -152,8 +141,6 @@ class EntropySelector:
     def __post_init__(self) -> None:
         if self.estimator not in ("weight", "gauss", "kde", "kde-heavy"):
             raise ValueError(f"unknown entropy estimator {self.estimator!r}")
-        if self.frame not in ("contact", "anchor", "reference"):
-            raise ValueError(f"frame must be 'contact', 'anchor' or 'reference', got {self.frame!r}")
         if self.M < 1 or self.C < 1 or not 0 < self.K_fraction <= 1 or self.pool < 1:
             raise ValueError("need M >= 1, C >= 1, 0 < K_fraction <= 1, pool >= 1")
         if not self.name:
@@ -223,15 +210,15 @@ class EntropySelector:
             approach = expected_approaches(filt, scenario, candidates, Y[draws_local])[hit]
 
         anchor, rotation, cov = ps.anchor[Y], ps.rotation[Y], ps.cov[Y]
-        floor = np.radians(self.angle_floor_deg)
         H_hit = hypothetical_entropies(
             anchor, rotation, cov, wY, u[hit], filt.model, filt.config.measurement, passes,
-            self.estimator, self.angular, self.frame, floor, approach, **opts,
+            self.estimator, self.angular, approach, **opts,
         )
-        # What a missed draw contributes: the entropy of Y as it is (no update).
-        now = self._current_positions(filt, Y)
-        Sigma_now = _angular_cov(cov, floor)[None] if self.angular else None
-        H_now = float(_entropy(now[None], wY[None], Sigma_now, self.estimator, opts)[0])
+        # What a missed draw contributes: the entropy of Y as it is (no update), positions at the latest contact.
+        u_now = (filt.contacts[-1] - filt.c0)[None]
+        now = (anchor[None] + np.einsum("bkac,bc->bka", rotation[None], u_now))[0]
+        Sigma_now = cov[None] if self.angular else None
+        H_now = float(rbpf_entropy(now[None], wY[None], Sigma_now, self.estimator, **opts)[0])
         H_draw = np.full((M, C), H_now)
         H_draw[hit] = H_hit
         H_m = H_draw.mean(axis=1)
@@ -243,11 +230,6 @@ class EntropySelector:
         points = np.where(any_hit[:, None], pts[np.arange(M), first], np.nan)
         return SelectionResult(candidates, H_m, H_draw, hit, Y[draws_local], chosen, H_now, points, K, Y,
                                time.perf_counter() - t0)
-
-    def _current_positions(self, filt: RBPF, Y: np.ndarray) -> np.ndarray:
-        ps = filt.particles
-        disp = (filt.contacts[-1] - filt.c0)[None]
-        return _frame_positions(self.frame, ps.anchor[Y], ps.rotation[Y][None], disp, filt.model)[0]
 
     def information_gain(
         self, filt: RBPF, scenario: Scenario, candidates: list[Touch], rng: np.random.Generator
@@ -393,8 +375,6 @@ def hypothetical_entropies(
     passes: int = 3,
     estimator: str = "kde",
     angular: bool = True,
-    frame: str = "contact",
-    angle_floor: float = 0.0,
     approach: np.ndarray | None = None,
     **entropy_kw,
 ) -> np.ndarray:
@@ -420,37 +400,9 @@ def hypothetical_entropies(
     ll = up.log_likelihood.reshape(B, K)
     lw = np.log(np.maximum(weights, 1e-300))[None] + ll
     w_new = np.exp(lw - lw.max(axis=1, keepdims=True))
-    if frame == "contact":  # p0 + R' u, computed by the update kernel
-        pos = up.position.reshape(B, K, 3)
-    else:
-        pos = _frame_positions(frame, anchor, up.rotation.reshape(B, K, 3, 3), u, model)
-    Sigma = _angular_cov(up.cov.reshape(B, K, 3, 3), angle_floor) if angular else None
-    return _entropy(pos, w_new, Sigma, estimator, entropy_kw)
-
-
-def _frame_positions(frame: str, anchor: np.ndarray, rotation: np.ndarray, u: np.ndarray, model) -> np.ndarray:
-    """Positions the position term is taken on, (B, K, 3), for rotations (B, K, 3, 3) and displacements
-    (B, 3): ``contact`` ``p0 + R u`` (paper), ``anchor`` ``p0``, ``reference`` the object's reference
-    point in robot coordinates up to the constant ``c_0``, ``R^T (ref - p0)`` (what the error is
-    measured on)."""
-    B = rotation.shape[0]
-    if frame == "anchor":
-        return np.broadcast_to(anchor, (B,) + anchor.shape)
-    if frame == "reference":
-        x = np.broadcast_to(model.reference_point - anchor, rotation.shape[:-1])
-        return np.einsum("bkca,bkc->bka", rotation, x)
-    return anchor[None] + np.einsum("bkac,bc->bka", rotation, u)
-
-
-def _angular_cov(Sigma: np.ndarray, floor: float) -> np.ndarray:
-    """``Sigma + floor^2 I``: the rotation uncertainty blurred at the resolution that matters (0: eq. 4 as is)."""
-    if floor <= 0:
-        return Sigma
-    return Sigma + floor**2 * np.eye(3)
-
-
-def _entropy(pos, w, Sigma, estimator: str, opts: dict) -> np.ndarray:
-    return rbpf_entropy(pos, w, Sigma, estimator, **opts)
+    pos = up.position.reshape(B, K, 3)  # p0 + R' u, computed by the update kernel
+    Sigma = up.cov.reshape(B, K, 3, 3) if angular else None
+    return rbpf_entropy(pos, w_new, Sigma, estimator, **entropy_kw)
 
 
 def make_selector(method: str, **options) -> EntropySelector:
@@ -460,11 +412,9 @@ def make_selector(method: str, **options) -> EntropySelector:
         "gauss": dict(estimator="gauss"),
         "kde": dict(estimator="kde", n=2.0),
         "kde-heavy": dict(estimator="kde-heavy", n=0.5),
-        "kde-anchor": dict(estimator="kde", n=2.0, frame="anchor"),
         "eig": dict(estimator="kde", pool=8, proxy_only=True, proxy_within=True),
         "weight-targeted": dict(estimator="weight", pool=8, proxy="weight"),
         "kde-targeted": dict(estimator="kde", n=2.0, pool=8, proxy="weight"),
-        "kde-pose": dict(estimator="kde", n=2.0, frame="reference", sigma=1.0, angle_floor_deg=1.0),
     }
     if method not in presets:
         raise ValueError(f"unknown selection method {method!r}; choose from random, {', '.join(METHODS)}")

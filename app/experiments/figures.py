@@ -154,7 +154,6 @@ _METHOD_STYLE = {
     "gauss": dict(color="tab:red"),
     "kde": dict(color="tab:green"),
     "kde-heavy": dict(color="tab:purple"),
-    "kde-anchor": dict(color="tab:olive"),
     "kde-targeted": dict(color="tab:orange"),
     "eig": dict(color="tab:cyan"),
     "weight-targeted": dict(color="tab:brown"),

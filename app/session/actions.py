@@ -346,10 +346,6 @@ class Session:
             self._changed()
             return rec
 
-    def suggest(self) -> Suggestion | None:
-        """The current suggestion for the next touch (None before the start and once converged)."""
-        return self.view.suggestion
-
     def skip_suggestion(self) -> Suggestion | None:
         """Another suggestion for the same state (the current one cannot be reached, or missed the part)."""
         with self.lock:

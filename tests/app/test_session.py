@@ -314,7 +314,7 @@ def test_killed_session_resumes_with_every_contact(tmp_path):
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(log)], env=env)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 240  # a loaded machine: imports and compilation take their time
         while time.monotonic() < deadline and proc.poll() is None:
             if log.exists() and sum(e["event"] == "contact" for e in read_log(log)) >= 4:
                 break

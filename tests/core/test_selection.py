@@ -148,7 +148,7 @@ def _grid_solid_faces(n: int) -> np.ndarray:
     return np.concatenate([top, bottom, walls])
 
 
-@pytest.mark.parametrize("method", ["weight", "gauss", "kde", "kde-heavy", "kde-pose"])
+@pytest.mark.parametrize("method", ["weight", "gauss", "kde", "kde-heavy"])
 def test_prefers_the_touch_where_two_modes_disagree(method):
     """Two equally weighted modes 5 apart in x. A touch whose x lands on the ridge under one mode and on
     the flat under the other tells them apart; a touch at the same lever arm on the flat does not."""
