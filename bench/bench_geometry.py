@@ -23,7 +23,7 @@ from touchreg.core.geometry import MeshModel
 
 def heightfield_solid(cells: int, spacing: float = 1.0, zmax: float = 10.0, base: float = -10.0,
                       seed: int = 0) -> trimesh.Trimesh:
-    """Closed heightfield like object A (DESIGN.md 3): (cells+1)^2 top vertices with z ~ U[0, zmax],
+    """Closed heightfield like object A (docs/design.md, "Simulation"): (cells+1)^2 top vertices with z ~ U[0, zmax],
     vertical walls down to ``base``, a flat base fanned around its centre (long thin triangles, as in CAD
     meshes and in core/objects.py)."""
     rng = np.random.default_rng(seed)
@@ -91,7 +91,7 @@ def bench_mesh(name: str, mesh: trimesh.Trimesh, n_points: int, repeats: int, tr
             speedup_best=t_tm_full / min(row[k] for k in row if k.startswith("query_s_")),
             max_abs_dist_diff=float(np.max(np.abs(np.abs(q.distance) - d_tm))),
         )
-    # rays: vertical probes from above, as in the automatic mode (DESIGN.md 2.5)
+    # rays: vertical probes from above, as in the automatic mode (docs/design.md, "Selection")
     lo, hi = model.bounds
     o = np.column_stack([rng.uniform(lo[0], hi[0], n_points), rng.uniform(lo[1], hi[1], n_points),
                          np.full(n_points, hi[2] + 5.0)])

@@ -13,8 +13,7 @@ shared by several triangles).
 
 Measured 2026-12-14 (one thread, 16 000 points at N(0, 0.5) off the surface): A 83-110 ns vs 257 ns per query
 (BVH), C 173-190 ns vs 402 ns, build 0.06-0.26 s at cell sizes 1-2 units. Why it is not in the product yet: see
-the session-3 note of issue 6 (it would cut the update and the table runs, and move the issue's overhead
-ratio the wrong way).
+issue 6 (it would cut the update and the table runs, and move the issue's overhead ratio the wrong way).
 """
 
 from __future__ import annotations

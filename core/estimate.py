@@ -1,4 +1,4 @@
-"""Pose estimate, its uncertainty, the stopping rule and per-contact residuals (DESIGN.md 2.6).
+"""Pose estimate, its uncertainty, the stopping rule and per-contact residuals (docs/design.md, "Stopping rule").
 
 Conventions. The filter estimates object-from-robot ``x_O = R x_R + b``. What a user wants is the
 object in robot coordinates, ``T_robot_object = [[R^T, -R^T b], [0, 1]]``. Errors are measured on the

@@ -1,4 +1,4 @@
-"""Initial particle sets for the automatic and the human-guided priors (DESIGN.md 2.4, paper Sec. V-A).
+"""Initial particle sets for the automatic and the human-guided priors (docs/design.md, "Priors"; paper Sec. V-A).
 
 * Automatic: the probe's first x, y lies within +-``halfwidth`` (15) of the object centre; angles are
   small. Particles: anchors uniform (area-weighted) on the probe-accessible surface inside that square,

@@ -1,7 +1,7 @@
 """Small SO(3) helpers on top of :mod:`scipy.spatial.transform.Rotation`.
 
 All functions are vectorized over leading dimensions. Rotations are 3x3 matrices; perturbations are
-left-multiplied rotation vectors, ``R = Exp([delta]x) R_bar`` (DESIGN.md 2.1, error-state EKF).
+left-multiplied rotation vectors, ``R = Exp([delta]x) R_bar`` (docs/design.md, "Estimator": error-state EKF).
 """
 
 from __future__ import annotations

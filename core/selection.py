@@ -1,4 +1,4 @@
-"""Entropy-based motion selection (paper Sec. IV, Algorithm 1; DESIGN.md 2.5).
+"""Entropy-based motion selection (paper Sec. IV, Algorithm 1; docs/design.md, "Selection").
 
 Algorithm 1. Keep ``Y``, the ``K`` highest-weight particles (``K = K_fraction * J``, paper 1/10; ties,
 e.g. right after resampling, broken at random so ``Y`` is not biased towards low particle indices).

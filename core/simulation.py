@@ -150,7 +150,7 @@ class World:
 
 
 def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[World, Prior, np.ndarray]:
-    """Ground truth per DESIGN.md 2.4, the prior the filter starts from, and the measured first contact."""
+    """Ground truth as in docs/design.md, "Priors", the prior the filter starts from, and the measured first contact."""
     c0_true = rng.uniform([-100.0, -100.0, 0.0], [100.0, 100.0, 100.0])
     for _ in range(1000):
         if scenario.mode == "auto":
@@ -277,7 +277,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
 
 
 def summarize(trials: list[dict], max_contacts: int = 100) -> dict:
-    """Table statistics over trials (DESIGN.md 2.6 and issue 2's keys). A failed trial counts as the cap."""
+    """Table statistics over trials (docs/design.md, "Stopping rule": the counts). A failed trial counts as the cap."""
     n = len(trials)
     m = np.array([t["measurements_to_truth"] if t["success"] else max_contacts for t in trials], float)
     declared = [t for t in trials if t["declared"]]

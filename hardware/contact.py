@@ -1,4 +1,4 @@
-"""Contact detection on a force/torque stream (``reference/hardware.md`` §2, CMM / Klipper practice).
+"""Contact detection on a force/torque stream (docs/design.md, "Hardware"; CMM / Klipper practice).
 
 Signal.  With the rest bias ``F0`` (mean of ``bias_samples`` samples taken at rest, right before the
 approach, in the final probe orientation) and the approach direction ``d`` (unit, sensor = robot frame):

@@ -1,6 +1,6 @@
 """CRC-16/MODBUS, the few Modbus RTU frames the FT 300 needs, and the resynchronizing stream-frame parser.
 
-Robotiq FT 300 / FT 300-S stream frame (``reference/hardware.md`` §1.1; Robotiq's ``rq_sensor_com.cpp``)::
+Robotiq FT 300 / FT 300-S stream frame (docs/design.md, "Hardware"; Robotiq's ``rq_sensor_com.cpp``)::
 
     offset 0   2 bytes   header 0x20 0x4E
     offset 2  12 bytes   Fx, Fy, Fz, Mx, My, Mz as int16 little-endian; forces /100 -> N, torques /1000 -> N·m

@@ -1,6 +1,6 @@
 """Robotiq FT 300 / FT 300-S driver (RS-485 behind a USB FTDI adapter, 19200 8N1, Modbus slave 9).
 
-Dialogue (``reference/hardware.md`` §1.1, after Robotiq's ``rq_sensor_com.cpp``):
+Dialogue (docs/design.md, "Hardware"; after Robotiq's ``rq_sensor_com.cpp``):
 
 1. open the port and write ``START_STREAM`` (Modbus function 16: 0x0200 to register 410); the sensor echoes
    the write and then streams 16-byte frames at about 100 Hz.  Writing it while already streaming is

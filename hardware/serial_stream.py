@@ -1,6 +1,6 @@
 """The reader thread every serial sensor driver shares: open, read, parse, supervise, reconnect.
 
-Port handling follows ``reference/hardware.md`` §4:
+Port handling (docs/design.md, "Hardware"):
 
 * ports come from ``serial.serial_for_url`` (device path, pty, ``loop://``, ``socket://``) or from a
   factory callable (tests pass ``loop://`` objects and fault-injecting wrappers);

@@ -1,9 +1,8 @@
 """``touchreg demo``: one simulated registration of the demo part, printed step by step.
 
-This is what ``touchreg`` runs with no arguments until the web app lands: a human-guided
-registration (the operator's first touch within +-3 mm of the indicated point, yaw unknown over
-+-180 deg) with simulated contacts, ending with the object-in-robot transform, its 95% bounds, and
-where the demo part's validation holes are in robot coordinates.
+No browser, no hardware: a human-guided registration (the operator's first touch within +-3 mm of the
+indicated point, yaw unknown over +-180 deg) with simulated contacts, ending with the object-in-robot
+transform, its 95% bounds, and where the demo part's validation holes are in robot coordinates.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ Outputs in ``--out DIR``:
 * ``table1_trials.json``: ``{"meta": ..., "trials": [every trial record]}`` (the per-contact error
   curves that ``touchreg figure fig6`` draws).
 
-The paper-comparable count is ``measurements_to_truth`` (DESIGN.md 2.6): contacts, the first included,
+The paper-comparable count is ``measurements_to_truth`` (docs/design.md, "Stopping rule"): contacts, the first included,
 until the estimate's true errors are first within the tolerances; a trial that never gets there within
 ``--max-contacts`` counts as the cap.
 """

@@ -4,7 +4,7 @@ kill-and-resume test is in test_session.py.)
 
 Tolerance: the registration must be *declared* converged (95% rule, tolerances 1 unit / 1 deg) and its
 true errors must then be within those tolerances. The stopping rule is calibrated to be wrong in <= 5%
-of trials (DESIGN.md 2.6), so a fixed seed per object is used; the seeds were not searched for.
+of trials (docs/design.md, "Stopping rule"), so a fixed seed per object is used; the seeds were not searched for.
 """
 
 from __future__ import annotations

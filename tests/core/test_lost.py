@@ -1,4 +1,5 @@
-"""A filter that lost the true mode must not declare convergence (DESIGN.md 2.6: never confidently wrong).
+"""A filter that lost the true mode must not declare convergence (never confidently wrong:
+docs/design.md, "Stopping rule").
 
 A particle set that resampled onto a wrong mode can stay confident by explaining every contradicting
 contact with the outlier term of the measurement model. Under the model the number of such contacts is

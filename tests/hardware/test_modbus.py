@@ -64,7 +64,7 @@ def test_saturates_instead_of_wrapping() -> None:
 
 
 def test_parser_reference_scenario() -> None:
-    """hardware.md §4 loop:// run: junk, a good frame, a bad-CRC frame, a truncated frame."""
+    """A loop:// run: junk, a good frame, a bad-CRC frame, a truncated frame."""
     good = encode_stream_frames(np.array([1.0, 2.0, 3.0, 0.1, 0.2, 0.3]))
     bad = bytearray(encode_stream_frames(np.array([4.0, 5.0, 6.0, 0, 0, 0])))
     bad[5] ^= 0x40
