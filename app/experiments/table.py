@@ -21,7 +21,7 @@ Outputs in ``--out DIR``:
 same records trial by trial (a trial is a pure function of its cell and seed, one numba thread per worker
 process as locally); a worker that dies mid-trial has its trials re-run on the others.
 
-The paper-comparable count is ``measurements_to_truth`` (DESIGN.md 2.6): contacts, the first included,
+The paper-comparable count is ``measurements_to_truth`` (docs/design.md, "Stopping rule"): contacts, the first included,
 until the estimate's true errors are first within the tolerances; a trial that never gets there within
 ``--max-contacts`` counts as the cap.
 """
