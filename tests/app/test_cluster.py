@@ -185,7 +185,7 @@ def test_a_killed_table_resumes_to_the_uninterrupted_table(local_table, tmp_path
     out = tmp_path / "r"
     journal = out / "table1_trials.jsonl"
     proc = subprocess.Popen([*CLI, *TABLE, "--workers", "2", "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _wait(lambda: _lines(journal) >= 3 or proc.poll() is not None, 600, "three trials in the journal")
         proc.send_signal(signal.SIGKILL)
@@ -205,4 +205,32 @@ def test_a_killed_table_resumes_to_the_uninterrupted_table(local_table, tmp_path
     assert after.startswith(complete) and after.count(b"\n") == N_TRIALS  # kept, and only the rest appended
     cells = [json.loads(line)["cell"] + [json.loads(line)["seed"]] for line in after.splitlines()]
     assert len({tuple(c) for c in cells}) == N_TRIALS
+    assert_same_table(out, local_table)
+
+
+def _trial_tasks(dask_scheduler) -> int:
+    return sum(1 for k in dask_scheduler.tasks if str(k).startswith("trial-"))
+
+
+def test_ctrl_c_cancels_the_cluster_trials_and_resume_finishes_on_the_cluster(cluster, local_table, tmp_path):
+    address, client = cluster
+    out = tmp_path / "i"
+    journal = out / "table1_trials.jsonl"
+    # SIGINT as from a terminal (a child of a shell that ignores SIGINT would inherit that: restore the default)
+    proc = subprocess.Popen([*CLI, *TABLE, "--scheduler", address, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        _wait(lambda: _lines(journal) >= 2 or proc.poll() is not None, 600, "two trials in the journal")
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=120) != 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    k = _lines(journal)
+    assert k < N_TRIALS and not (out / "table1.json").exists()
+    # the pending trials were cancelled: the scheduler forgets every trial task
+    _wait(lambda: client.run_on_scheduler(_trial_tasks) == 0, 120, "the scheduler to drop the cancelled trials")
+    r = _table("table", "--resume", str(out), "--scheduler", address, "--quiet")
+    assert f"{k} of {N_TRIALS} trials done" in r.stderr
     assert_same_table(out, local_table)
