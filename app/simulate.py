@@ -8,6 +8,7 @@ import json
 import multiprocessing
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -179,11 +180,30 @@ def cluster_trial(exp: Experiment, seed: int, fingerprint: str) -> dict:
         return run_one(exp, seed)
 
 
-def _connect(address: str):
+def check_scheduler(address: str) -> None:
+    """A clear ClusterError now for a bad or unreachable address or a missing distributed package."""
     try:
-        from distributed import Client
+        from distributed.comm import parse_address
     except ImportError as e:  # pragma: no cover - the test extra installs it
         raise ClusterError("--scheduler needs dask's distributed package: pip install 'touchreg[cluster]'") from e
+    from distributed.comm.addressing import parse_host_port
+
+    try:
+        scheme, loc = parse_address(address)
+        host, port = parse_host_port(loc)
+    except ValueError as e:
+        raise ClusterError(f"bad --scheduler address {address!r} ({e}); expected tcp://HOST:PORT") from None
+    if scheme == "tcp":  # a plain probe first: a clear error at once rather than a client retrying for 30 s
+        try:
+            socket.create_connection((host, port), timeout=10).close()
+        except OSError as e:
+            raise ClusterError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+
+
+def _connect(address: str):
+    check_scheduler(address)
+    from distributed import Client
+
     try:
         return Client(address, timeout="30s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:

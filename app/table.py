@@ -43,6 +43,7 @@ from .simulate import (
     Experiment,
     _all_methods,
     add_scheduler_argument,
+    check_scheduler,
     default_workers,
     get_model,
     run_trials,
@@ -417,6 +418,12 @@ def main(args: argparse.Namespace) -> int:
     if problem:
         print(f"touchreg table: {problem}", file=sys.stderr)
         return 2
+    if args.scheduler:
+        try:
+            check_scheduler(args.scheduler)
+        except ClusterError as e:
+            print(f"touchreg table: {e}", file=sys.stderr)
+            return 2
     settings = settings_from_args(argparse.Namespace(**s))
     jobs = build_jobs(s["objects"], s["modes"], s["methods"], settings, s["trials"], s["seed"],
                       s["selector_options"])
@@ -440,7 +447,9 @@ def main(args: argparse.Namespace) -> int:
                          scheduler=args.scheduler, on_result=lambda j, rec: journal.append(keys[missing[j]], rec),
                          done=len(jobs) - len(missing))
     except (RunDirError, ClusterError) as e:
-        print(f"touchreg table: {e}", file=sys.stderr)
+        cluster = isinstance(e, ClusterError)
+        kept = f" ({out} keeps the finished trials: continue with --resume {out})" if cluster else ""
+        print(f"touchreg table: {e}{kept}", file=sys.stderr)
         return 2
     finally:
         journal.close()

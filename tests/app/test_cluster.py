@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -206,6 +207,20 @@ def test_a_killed_table_resumes_to_the_uninterrupted_table(local_table, tmp_path
     cells = [json.loads(line)["cell"] + [json.loads(line)["seed"]] for line in after.splitlines()]
     assert len({tuple(c) for c in cells}) == N_TRIALS
     assert_same_table(out, local_table)
+
+
+def test_a_bad_or_unreachable_scheduler_is_one_clear_line_and_writes_nothing(tmp_path, capsys):
+    from touchreg.app.cli import main
+
+    with socket.socket() as s:  # a port on loopback that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for address, says in ((f"tcp://127.0.0.1:{port}", "cannot reach the Dask scheduler"),
+                          ("tcp://127.0.0.1", "bad --scheduler address")):
+        assert main([*TABLE, "--scheduler", address, "--out", str(tmp_path / "t")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0] and address in err[0]
+        assert not (tmp_path / "t").exists()
 
 
 def _trial_tasks(dask_scheduler) -> int:
