@@ -463,6 +463,8 @@ def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=Non
             host = fake.host
             kw.update(rtde_port=fake.rtde_port, script_port=fake.script_port)
             kw.setdefault("tcp", tuple(fake.tcp_offset))
+            # the fake streams from this process: compiling the filter kernels holds the GIL for seconds
+            kw.setdefault("deadline", 5.0)
         return ur.URConfig(host, **kw)
 
     try:
@@ -488,5 +490,8 @@ def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=Non
     where = "fake controller on loopback" if fake is not None else ", ".join(sorted(hosts))
     rig.description = (f"Universal Robots ({where}): {'arm' if the_arm is not None else 'manual arm'}, "
                        f"{rig.sensor.device_name}")
+    if fake is not None:  # its stream shares this process (and the GIL): allow 0.5 s between samples, not 0.1
+        rig.guarded_config = replace(rig.guarded_config,
+                                     contact=replace(rig.guarded_config.contact, stale_timeout=0.5))
     rig.fake_device = _URCell(the_arm, fake if fake is not None else getattr(rig, "fake_device", None))
     return rig

@@ -330,7 +330,7 @@ class URConfig:
     connect_timeout: float = 2.0
     retry_interval: float = 0.5
     max_speed: float = 100.0  # mm/s: faster requests are clamped (bounded motion)
-    max_step: float = 300.0  # mm: longer single moves are refused
+    max_step: float = 1000.0  # mm: longer single moves are refused (a unit mistake; UR5e reach 850 mm)
     accel: float = 0.5  # m/s^2 for movel / stopl
     start_timeout: float = 1.0  # a sent program must show up as running within this [s]
     target_tolerance: float = 0.5  # mm: a movel that ends farther from its target was stopped

@@ -182,7 +182,7 @@ def test_tip_position_in_mm_matches_the_fake(cell):
 
 def test_motion_is_bounded(cell):
     with pytest.raises(HardwareError, match="refused"):
-        cell.arm.start_move(np.array([0.0, 0.0, 400.0]), 10.0)
+        cell.arm.start_move(np.array([0.0, 0.0, 1200.0]), 10.0)
     with pytest.raises(HardwareError, match="bad move"):
         cell.arm.start_move(np.array([0.0, np.nan, 1.0]), 10.0)
     cell.arm.start_move(np.array([0.0, 0.0, 20.0]), 5000.0)  # clamped to max_speed (100 mm/s)
@@ -430,3 +430,47 @@ def test_connect_errors_say_what_to_check():
         assert ei.value.kind is ErrorKind.TIMEOUT
     finally:
         srv.close()
+
+
+# -- the app's rig ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def demo_session_parts():
+    from touchreg.app.session import Session, SessionSettings
+
+    sess = Session(SessionSettings(object="demo", mode="auto", particles=200, seed=0, probe_radius=1.5))
+    return sess.model, sess.scenario
+
+
+def test_hardware_rig_ur_fake_shares_one_connection(demo_session_parts):
+    from touchreg.app.rig import hardware_rig
+
+    model, scenario = demo_session_parts
+    rig = hardware_rig("ur:fake", "ur:fake", realtime=True, model=model, scenario=scenario, seed=3).start()
+    try:
+        assert isinstance(rig.arm, URArm) and isinstance(rig.sensor, URForceSensor)
+        assert rig.arm.conn is rig.sensor.conn and rig.fake_device.fake.rtde_connections == 1
+        assert rig.can_move and rig.world is rig.fake_device.fake.world  # the operator's eyes
+        assert np.allclose(rig.arm.tip_position(), rig.world.arm.true_tip_position(), atol=1e-6)
+        res = rig.guarded([0.0, 0.0, -1.0], max_travel=3.0 * model.scale)
+        assert res.ok, res.message
+        assert abs(float(rig.world.true_distance(res.position)[0])) < 0.3
+        assert rig.pending is not None and rig.pending.source == "guarded"
+    finally:
+        rig.stop()
+    assert not rig.arm.conn.connected
+
+
+def test_hardware_rig_ur_spec_errors(demo_session_parts):
+    from touchreg.app.rig import hardware_rig
+
+    model, scenario = demo_session_parts
+    with pytest.raises(HardwareError, match="use it for both"):
+        hardware_rig("robotiq:fake", "ur:fake", model=model, scenario=scenario)
+    with pytest.raises(HardwareError, match="unknown option"):
+        hardware_rig("sim", "ur:10.0.0.1?speed=3", model=model, scenario=scenario)
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    with pytest.raises(HardwareError, match="connection refused"):
+        hardware_rig("ur:127.0.0.1", f"ur:127.0.0.1?rtde_port={port}", model=model, scenario=scenario)
