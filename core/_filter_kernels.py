@@ -14,7 +14,7 @@ compare against to round-off) and of the docstrings of :func:`touchreg.core.filt
 :func:`touchreg.core.filter.refine_rotations`, :func:`~touchreg.core.filter.roughen` and
 :func:`~touchreg.core.filter.move_anchors`. Geometry arguments ``geo`` are
 ``MeshModel._geometry_args()``: ``(box, child, count, tri, stack_size, prim_topo, edge_normal,
-vert_normal, feature_tol, normal_eps, radius)``.
+vert_normal, grid, feature_tol, normal_eps, radius)``.
 
 Every kernel comes as a ``parallel=True`` driver over chunks and a ``*_serial`` twin (see
 :mod:`touchreg.core._kernels` for why).
@@ -27,7 +27,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._kernels import morton_code, signed_distance_point
+from ._grid_kernels import signed_distance_point
+from ._kernels import morton_code
 
 _JIT = dict(cache=True, error_model="numpy", fastmath=False)
 LOG_2PI = math.log(2.0 * math.pi)
@@ -198,8 +199,8 @@ def first_pass_codes(anchor, rotation, state_index, disp, disp_index, lo, inv_ce
 @njit(**_JIT)
 def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, approach, approach_index,
                 passes, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size,
-                prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r,
-                out_d0, out_grad, out_noise, out_off, out_m, out_pos):
+                prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll,
+                out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos):
     st_node = np.empty(stack_size, np.int64)
     st_d = np.empty(stack_size)
     Ri = np.empty((3, 3))
@@ -235,7 +236,7 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
             mz = anchor[j, 2] + vz
             d, nx, ny, nz, k, qx, qy, qz, rad = signed_distance_point(
                 mx, my, mz, k, qx, qy, qz, rad, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
-                vert_normal, feature_tol, normal_eps, radius)
+                vert_normal, grid, feature_tol, normal_eps, radius)
             if it == 0:
                 out_d0[row] = d
             # H = n^T (-[v]x) = (v x n)^T
@@ -319,7 +320,7 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
 @njit(**_JIT, parallel=True)
 def iekf_rows(order, anchor, rotation, cov, state_index, disp, disp_index, approach, approach_index, passes, R_noise,
               log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
-              edge_normal, vert_normal, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0,
+              edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll, out_r, out_d0,
               out_grad, out_noise, out_off, out_m, out_pos):
     """Iterated EKF of one contact for every row: state ``state_index[row]`` of (anchor, rotation, cov),
     displacement ``disp[disp_index[row]]``, approach direction ``approach[approach_index[row]]`` (no facing
@@ -330,21 +331,21 @@ def iekf_rows(order, anchor, rotation, cov, state_index, disp, disp_index, appro
     for ci in prange((n_rows + CHUNK - 1) // CHUNK):
         _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, approach,
                     approach_index, passes, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child,
-                    count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+                    count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
                     out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos)
 
 
 @njit(**_JIT)
 def iekf_rows_serial(order, anchor, rotation, cov, state_index, disp, disp_index, approach, approach_index, passes,
                      R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size,
-                     prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, out_rot, out_cov, out_ll,
-                     out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos):
+                     prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, out_rot, out_cov,
+                     out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos):
     """Single-threaded twin of :func:`iekf_rows`."""
     n_rows = state_index.shape[0]
     for ci in range((n_rows + CHUNK - 1) // CHUNK):
         _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, disp_index, approach,
                     approach_index, passes, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child,
-                    count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+                    count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
                     out_rot, out_cov, out_ll, out_r, out_d0, out_grad, out_noise, out_off, out_m, out_pos)
 
 
@@ -354,7 +355,7 @@ def iekf_rows_serial(order, anchor, rotation, cov, state_index, disp, disp_index
 @njit(**_JIT)
 def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
                      P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width,
-                     box, child, count, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+                     box, child, count, tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
                      out_cov, out_noise, out_info, st_node, st_d, R, E, tmp, A, L, H, res, W):
     """Batch Gauss-Newton of one particle: ``anchor`` (3,), ``rotation`` (3, 3) and its contact planes
     ``plane_n`` (T, 3), ``plane_o`` (T,), ``lin_point`` (T, 3) are updated in place; ``out_cov`` (3, 3),
@@ -386,7 +387,7 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
             if q0 * q0 + q1 * q1 + q2 * q2 > tol2:  # moved: re-query this contact's plane
                 d, nx, ny, nz, k, _, _, _, _ = signed_distance_point(
                     x0, x1, x2, -1, 0.0, 0.0, 0.0, 0.0, box, child, count, tri, st_node, st_d, prim_topo,
-                    edge_normal, vert_normal, feature_tol, normal_eps, radius, False)
+                    edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, False)
                 plane_n[t, 0] = nx
                 plane_n[t, 1] = ny
                 plane_n[t, 2] = nz
@@ -495,7 +496,7 @@ def _gn_scratch(T, stack_size):
 @njit(**_JIT)
 def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point,
                   P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
-                  facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
+                  facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
                   feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
     J = anchor.shape[0]
     T = U.shape[0]
@@ -504,35 +505,35 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
         out_log_ev[j], out_requeried[j] = _refine_particle(
             anchor[j], rotation[j], prior_rotation[j], U, approaches, has_approach, plane_n[j], plane_o[j],
             lin_point[j], P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
-            facing_width, box, child, count, tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
+            facing_width, box, child, count, tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps,
             radius, out_cov[j], out_noise[j], out_info[j], *scratch)
 
 
 @njit(**_JIT, parallel=True)
 def refine(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
            P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box,
-           child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius,
+           child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
            out_cov, out_noise, out_info, out_log_ev, out_requeried):
     """Batch Gauss-Newton over every particle's contacts; ``rotation`` and the planes are updated in place."""
     for ci in prange((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
                       lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
-                      vert_normal, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
+                      vert_normal, grid, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
                       out_requeried)
 
 
 @njit(**_JIT)
 def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
                   P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width,
-                  box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps,
-                  radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
+                  box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol,
+                  normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
     """Single-threaded twin of :func:`refine`."""
     for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
                       lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
-                      vert_normal, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
+                      vert_normal, grid, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
                       out_requeried)
 
 
@@ -540,7 +541,7 @@ def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach,
 def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
                 has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
                 log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
-                edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
+                edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     J = anchor.shape[0]
     T = U.shape[0]
     scratch = _gn_scratch(T, stack_size)
@@ -562,7 +563,7 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
         ev, _ = _refine_particle(
             prop_anchor[j], rot, prior_rotation[j], U, approaches, has_approach, pn, po, lp, P0, P0_anchor,
             logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count,
-            tri, prim_topo, edge_normal, vert_normal, feature_tol, normal_eps, radius, c3, nz, i6, *scratch)
+            tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, c3, nz, i6, *scratch)
         if log_u[j] < ev - log_ev[j]:  # Metropolis-Hastings with the Laplace evidences
             accepted[j] = True
             anchor[j, :] = prop_anchor[j]
@@ -579,7 +580,7 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
 @njit(**_JIT, parallel=True)
 def move(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches, has_approach,
          plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
-         facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal,
+         facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
          feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     """One resample-move step for every particle: the batch Gauss-Newton of the proposal ``(prop_anchor,
     prop_rotation)`` on a copy of the particle's contact planes, then Metropolis-Hastings on the Laplace
@@ -590,20 +591,20 @@ def move(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rot
         _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
                     has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
                     log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
-                    edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
+                    edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
 
 
 @njit(**_JIT)
 def move_serial(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
                 has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
                 log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
-                edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
+                edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     """Single-threaded twin of :func:`move`."""
     for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
                     has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
                     log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
-                    edge_normal, vert_normal, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
+                    edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
 
 
 # ----------------------------------------------------------------------------------------------------------

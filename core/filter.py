@@ -263,13 +263,13 @@ def contact_update(
         else:
             raise ValueError(f"need one approach, or one per row ({n_rows}), got {len(a)}")
     if n_rows:
-        kernel = model._pick(FK.iekf_rows, FK.iekf_rows_serial, n_rows)
-        # by the Morton code of the first-pass points, as MeshModel._query_order
-        order = model._order_by_code(FK.first_pass_codes(anchor, rotation, si, displacement, ui, model.bounds[0],
-                                                         model._morton_inv_cell))
+        kernel = model.pick_kernel(FK.iekf_rows, FK.iekf_rows_serial, n_rows)
+        # by the Morton code of the first-pass points, as MeshModel.query_order
+        order = model.order_by_code(FK.first_pass_codes(anchor, rotation, si, displacement, ui, model.bounds[0],
+                                                        model.morton_inv_cell))
         kernel(order, anchor, rotation, cov, si, displacement, ui, a, ai, int(passes),
                measurement.variance, float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density,
-               measurement.facing_floor, measurement.facing_width, *model._geometry_args(), rot_new, cov_new,
+               measurement.facing_floor, measurement.facing_width, *model.kernel_args(), rot_new, cov_new,
                log_lik, r, d0, gradient, noise, offset, m, pos)
     return ContactUpdate(rot_new, cov_new, log_lik, r, d0, gradient, noise, gradient[:, :3], offset, m, pos)
 
@@ -306,7 +306,7 @@ def refine_rotations(
     info = np.empty((J, 6, 6))
     log_ev = np.empty(J)
     requeried = np.zeros(J, dtype=np.int64)
-    kernel = model._pick(FK.refine, FK.refine_serial, J * max(T, 1))
+    kernel = model.pick_kernel(FK.refine, FK.refine_serial, J * max(T, 1))
     kernel(ps.anchor, ps.rotation, ps.prior_rotation,
            *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
                           reassociate, approaches),
@@ -340,7 +340,7 @@ def _history_args(ps, displacements, prior_info_rotation, prior_info_anchor, mea
     return (U, approaches, has_approach, ps.plane_n, ps.plane_o, ps.lin_point, P0, P0_anchor,
             float(np.linalg.slogdet(P0)[1]), int(iterations), tol2, measurement.variance,
             float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density, measurement.facing_floor,
-            measurement.facing_width, *model._geometry_args())
+            measurement.facing_width, *model.kernel_args())
 
 
 def move_anchors(
@@ -377,7 +377,7 @@ def move_anchors(
     log_u = np.log(rng.random(J))
     allowed = np.ones(J, bool) if anchor_region is None else np.asarray(anchor_region(prop.anchor), bool)
     accepted = np.zeros(J, bool)
-    kernel = model._pick(FK.move, FK.move_serial, J * max(len(displacements), 1))
+    kernel = model.pick_kernel(FK.move, FK.move_serial, J * max(len(displacements), 1))
     kernel(prop.anchor, prop.rotation, allowed, log_u, ps.anchor, ps.rotation, ps.prior_rotation,
            *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
                           reassociate, approaches),

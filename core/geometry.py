@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import threading
 import time
 from dataclasses import dataclass
 
@@ -67,6 +68,7 @@ import numba
 import numpy as np
 import trimesh
 
+from . import _grid_kernels as G
 from . import _kernels as K
 
 logger = logging.getLogger(__name__)
@@ -81,6 +83,13 @@ SPLIT_MAX_EXTRA = (0.25, 100_000)  # at most max(0.25 F, 100 000) extra BVH refe
 PARALLEL_MIN_QUERIES = 256  # below this many queries, one thread (no parallel launch overhead)
 SORT_MIN_QUERIES = 512  # below this many queries, Morton ordering does not pay
 DEGENERATE_TOL = 1e-8  # |ab x ac| <= tol * (longest edge)^2: plane too ill-conditioned, use the edges
+GRID_BAND = 0.05  # narrow-band grid: cells whose centre is within this many mesh sizes (+ a cell) of the surface
+GRID_CELL_FACES = 2.0  # cell side: this many typical face sizes, clamped to [1/128, 1/64] of the largest extent
+GRID_CELL_RANGE = (1.0 / 128, 1.0 / 64)  # (fewer candidates per cell vs fewer cells; 1-2 units on the shipped parts)
+GRID_MAX_CELLS = 1 << 21  # the cell side grows until the grid has at most this many cells (8 MB of offsets)
+GRID_MAX_ENTRIES = 1 << 23  # more list rows than this (64 MB): no grid, the BVH answers everything
+GRID_GUARD_REL = 1e-9  # an answer from the grid must beat every other primitive by this relative margin ...
+GRID_GUARD_ABS = 1e-9  # ... plus (this x coordinate magnitude)^2; closer calls go to the BVH (identical results)
 
 
 class MeshError(ValueError):
@@ -137,7 +146,7 @@ def _merge_positions(vertices: np.ndarray) -> tuple[np.ndarray, int]:
     return ids, int(new.sum())
 
 
-def _pick(parallel_kernel, serial_kernel, n: int):
+def pick_kernel(parallel_kernel, serial_kernel, n: int):
     """The parallel kernel, or its single-threaded twin when one thread is asked for
     (``numba.set_num_threads(1)``, e.g. in worker processes) or the batch is too small to share out.
     The twin never enters numba's threading layer, so a worker forked from a parent that ran parallel
@@ -168,13 +177,15 @@ def _references(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.
 class MeshModel:
     """A triangle mesh as a probe-able object: exact closest-point, signed-distance and ray queries.
 
-    Build cost is paid once in the constructor (``build_time`` seconds, also logged at DEBUG).
+    Build cost is paid once in the constructor (``build_time`` seconds, also logged at DEBUG); the narrow-band
+    grid in front of the tree is built on the first query (:attr:`grid`; ``use_grid=False``: none, the tree
+    answers every query -- the same answers, used by tests and benchmarks).
     ``probe_radius`` ``r`` offsets every distance (``d = sd - r``) and turns rays into swept balls;
     :meth:`with_probe_radius` gives the same model with another ``r`` without a rebuild. The mesh arrays
     (``vertices``, ``faces``, ``face_normals``, ``face_areas``) are read-only copies.
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, probe_radius: float = 0.0):
+    def __init__(self, mesh: trimesh.Trimesh, probe_radius: float = 0.0, use_grid: bool = True):
         t_start = time.perf_counter()
         try:
             vertices = np.array(mesh.vertices, dtype=np.float64, copy=True)
@@ -245,7 +256,10 @@ class MeshModel:
         self._vert_normal = vert_normal
         self._edge_normal = edge_normal
         extent = float(np.max(self.bounds[1] - self.bounds[0]))
-        self._morton_inv_cell = 1023.0 / extent if extent > 0 else 0.0
+        self.morton_inv_cell = 1023.0 / extent if extent > 0 else 0.0
+        # the narrow-band grid: built on first use, shared by with_probe_radius copies (nearest primitives do
+        # not depend on the radius)
+        self._grid_cache = {"grid": None, "lock": threading.Lock(), "stats": None, "use": bool(use_grid)}
         self.build_time = time.perf_counter() - t_start
         logger.debug(
             "MeshModel: %d faces (%d degenerate), %d BVH references, %d nodes, built in %.3f s",
@@ -274,29 +288,100 @@ class MeshModel:
             raise ValueError(f"{name} must be finite ({bad} rows are not)")
         return flat, lead
 
-    def _query_order(self, p: np.ndarray) -> np.ndarray:
-        """Processing order of the query rows: by Morton code over the mesh bounds (consecutive queries then
-        touch the same tree nodes; ~1.5x faster for random-order particles), identity for small batches."""
-        return self._order_by_code(K.morton_codes(p, self.bounds[0], self._morton_inv_cell))
+    # --- the query contract of the fused kernels (core/filter.py and core/_filter_kernels.py) ----------------
+    # A kernel that runs its own nearest-primitive queries inside a loop takes ``kernel_args()`` as its geometry
+    # arguments, runs ``pick_kernel(parallel, serial, n)`` of its two twins, and processes its rows in the order
+    # ``order_by_code(codes)`` of their Morton codes (``_kernels.morton_code`` over ``bounds[0]`` with
+    # ``morton_inv_cell``), as :meth:`query` does.
+
+    pick_kernel = staticmethod(pick_kernel)
+
+    def query_order(self, p: np.ndarray) -> np.ndarray:
+        """Processing order of the query rows ``p`` (N, 3): by Morton code over the mesh bounds (consecutive
+        queries then touch the same tree nodes and grid cells; ~1.5x faster for random-order particles),
+        identity for small batches."""
+        return self.order_by_code(K.morton_codes(p, self.bounds[0], self.morton_inv_cell))
 
     @staticmethod
-    def _order_by_code(codes: np.ndarray) -> np.ndarray:
-        """Rows sorted by their Morton codes (identity below ``SORT_MIN_QUERIES`` rows, where it does not pay)."""
+    def order_by_code(codes: np.ndarray) -> np.ndarray:
+        """Rows sorted by their Morton codes (identity below ``SORT_MIN_QUERIES`` rows, where it does not pay).
+        Codes are ``_kernels.morton_code(x, y, z, bounds[0], morton_inv_cell)`` of each row's query point."""
         if len(codes) < SORT_MIN_QUERIES:
             return np.arange(len(codes))
         # Not a stable sort: every query row is independent, so the order of ties changes nothing but time
         # (introsort is ~5x faster than numpy's stable timsort on 16 000 codes).
         return np.argsort(codes)
 
-    def _geometry_args(self) -> tuple:
-        """The tree and tables, in the argument order of the fused filter kernels (core/_filter_kernels.py):
-        ``(box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, feature_tol,
-        normal_eps, radius)``."""
+    def kernel_args(self) -> tuple:
+        """The geometry arguments of the fused filter kernels (core/_filter_kernels.py), in their order:
+        ``(box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol,
+        normal_eps, radius)`` -- the BVH arrays (``_kernels``), the narrow-band grid tuple (``_grid_kernels``,
+        built here on first use), the feature tolerance, the normal threshold ``NORMAL_EPS * scale`` and the
+        probe radius. A kernel queries a point with ``_grid_kernels.signed_distance_point`` (or
+        ``_grid_kernels.nearest``): the same answers as the BVH alone, bit for bit."""
         return (self._box, self._child, self._count, self._tri, self._stack_size, self._prim_topo,
-                self._edge_normal, self._vert_normal, FEATURE_TOL, NORMAL_EPS * self.scale, self.probe_radius)
+                self._edge_normal, self._vert_normal, self.grid, FEATURE_TOL, NORMAL_EPS * self.scale,
+                self.probe_radius)
 
-    # parallel kernel or its serial twin, by batch size and numba's thread count (module function _pick)
-    _pick = staticmethod(_pick)
+    @property
+    def grid(self) -> tuple:
+        """The narrow-band grid (``_grid_kernels`` module docstring), built on first use (thread safe) and
+        cached for this mesh and its :meth:`with_probe_radius` copies; ``grid_stats`` says what it holds."""
+        cache = self._grid_cache
+        if cache["grid"] is None:
+            with cache["lock"]:
+                if cache["grid"] is None:
+                    cache["grid"], cache["stats"] = self._build_grid()
+        return cache["grid"]
+
+    @property
+    def grid_stats(self) -> dict:
+        """Cell size, band, cells, listed entries, bytes and build time of :attr:`grid`."""
+        self.grid  # noqa: B018 (builds it)
+        return dict(self._grid_cache["stats"])
+
+    def _build_grid(self) -> tuple[tuple, dict]:
+        t0 = time.perf_counter()
+        if not self._grid_cache["use"]:  # an empty grid: every query goes to the BVH (tests, benchmarks)
+            grid = (np.zeros(3), 1.0, 1.0, np.zeros(3, np.int64), np.empty(0, np.int32), np.empty((0, 2), np.float32),
+                    GRID_GUARD_REL, 0.0, 0.0)
+            return grid, dict(cell=0.0, band=0.0, dims=(0, 0, 0), cells=0, band_cells=0, entries=0, bytes=0,
+                              build_time=0.0)
+        extent = float(np.max(self.bounds[1] - self.bounds[0]))
+        band = GRID_BAND * self.scale
+        typical = float(np.sqrt(2.0 * np.median(self.face_areas[self.face_areas > 0])))
+        s = min(max(GRID_CELL_FACES * typical, GRID_CELL_RANGE[0] * extent), GRID_CELL_RANGE[1] * extent)
+        lo = self.bounds[0] - band - s
+        span = self.bounds[1] + band + s - lo
+        while np.prod(np.ceil(span / s)) > GRID_MAX_CELLS:  # bounded memory for thin faces on a large part
+            s *= 1.25
+        dims = np.ceil(span / s).astype(np.int64)
+        n_cells = int(np.prod(dims))
+        magnitude = float(np.max(np.abs(np.concatenate([lo, lo + dims * s])))) + 1.0
+        margin = 1e-10 * magnitude
+        cell_r = np.empty(n_cells)
+        cnt = np.zeros(n_cells, np.int64)
+        pick_kernel(G.build_counts, G.build_counts_serial, n_cells)(
+            lo, s, dims, band, self._box, self._child, self._count, self._tri, self._stack_size, cell_r, cnt)
+        # a list per band cell: a header row and its candidates; too many in all (memory bound), or primitive ids
+        # that float32 cannot hold: no grid, the BVH answers everything
+        if cnt.sum() + np.count_nonzero(cnt) > GRID_MAX_ENTRIES or len(self._tri) >= 1 << 24:
+            cnt[:] = 0
+        start = np.full(n_cells, -1, np.int64)
+        rows = np.where(cnt > 0, cnt + 1, 0)
+        start[cnt > 0] = (np.cumsum(rows) - rows)[cnt > 0]
+        cand = np.empty((int(rows.sum()), 2), np.float32)
+        pick_kernel(G.build_fill, G.build_fill_serial, n_cells)(
+            lo, s, dims, self._box, self._child, self._count, self._tri, self._stack_size, cell_r, start, margin,
+            cand)
+        start32 = start.astype(np.int32)
+        grid = (lo, 1.0 / s, s, dims, start32, cand, GRID_GUARD_REL, (GRID_GUARD_ABS * magnitude) ** 2, margin)
+        stats = dict(cell=s, band=band, dims=tuple(int(x) for x in dims), cells=n_cells,
+                     band_cells=int(np.count_nonzero(cnt)), entries=int(cnt.sum()),
+                     bytes=int(start32.nbytes + cand.nbytes),
+                     build_time=time.perf_counter() - t0)
+        logger.debug("MeshModel grid: %s", stats)
+        return grid, stats
 
     def query(self, points: np.ndarray) -> SurfaceQuery:
         """Closest point, signed offset distance ``d = sd(x) - r``, its gradient, feature and face of
@@ -309,9 +394,9 @@ class MeshModel:
         feature = np.empty(n, dtype=np.int8)
         face = np.empty(n, dtype=np.int64)
         if n:
-            _pick(K.closest_points, K.closest_points_serial, n)(
-                p, self._query_order(p), self._box, self._child, self._count, self._tri, self._stack_size,
-                self._prim_face, self._prim_topo, self._edge_normal, self._vert_normal,
+            pick_kernel(G.closest_points, G.closest_points_serial, n)(
+                p, self.query_order(p), self._box, self._child, self._count, self._tri, self._stack_size,
+                self._prim_face, self._prim_topo, self._edge_normal, self._vert_normal, self.grid,
                 FEATURE_TOL, NORMAL_EPS * self.scale, self.probe_radius,
                 dist, closest, normal, feature, face,
             )
@@ -334,8 +419,8 @@ class MeshModel:
         out = np.empty(len(p))
         if len(p):
             bound = float(max_distance)
-            order = self._query_order(p)
-            kernel = _pick(K.unsigned_distance, K.unsigned_distance_serial, len(p))
+            order = self.query_order(p)
+            kernel = pick_kernel(K.unsigned_distance, K.unsigned_distance_serial, len(p))
             kernel(p, order, self._box, self._child, self._count, self._tri, self._stack_size, bound, out)
         return out.reshape(lead)
 
@@ -371,7 +456,7 @@ class MeshModel:
         t = np.empty(n)
         k = np.empty(n, dtype=np.int64)
         if n:
-            kernel = _pick(K.first_hits, K.first_hits_serial, n)
+            kernel = pick_kernel(K.first_hits, K.first_hits_serial, n)
             kernel(o, d, tmax, r, self._box, self._child, self._count, self._tri, self._stack_size, t, k)
         hit = k >= 0
         face = np.where(hit, self._prim_face[np.maximum(k, 0)], -1)

@@ -14,7 +14,7 @@ from reference_filter import (
 from scipy.spatial.transform import Rotation
 from touchreg.app.simulate import get_model, get_scenario
 from touchreg.core import _filter_kernels as FK
-from touchreg.core import _kernels as K
+from touchreg.core import _grid_kernels as G
 from touchreg.core.filter import (
     FilterConfig,
     ParticleSchedule,
@@ -187,7 +187,7 @@ def test_certified_nearest_primitive_reuse_is_exact():
     point within that radius gets the answer of an unbounded query from one triangle test, and points
     beyond it fall back to a search. Checked against MeshModel.query on both sides of the radius."""
     model = get_model("demo")
-    geo = model._geometry_args()
+    geo = model.kernel_args()
     box, child, count, tri, stack_size = geo[:5]
     rest = geo[5:]
     rng = np.random.default_rng(2)
@@ -195,14 +195,14 @@ def test_certified_nearest_primitive_reuse_is_exact():
     st_node, st_d = np.empty(stack_size, np.int64), np.empty(stack_size)
     reused = 0
     for q in centres:
-        d, *_, k, qx, qy, qz, rad = K.signed_distance_point(q[0], q[1], q[2], -1, 0.0, 0.0, 0.0, 0.0, box, child,
+        d, *_, k, qx, qy, qz, rad = G.signed_distance_point(q[0], q[1], q[2], -1, 0.0, 0.0, 0.0, 0.0, box, child,
                                                             count, tri, st_node, st_d, *rest)
         assert (qx, qy, qz) == tuple(q) and rad >= 0
         assert d == model.query(q[None]).distance[0]
         u = rng.normal(size=3)
         for f in (0.5, 0.99, 1.5):  # inside, at the edge of, and outside the certified ball
             p = q + f * min(rad, 5.0) * u / np.linalg.norm(u)
-            d1, nx, ny, nz, k1, *cert = K.signed_distance_point(p[0], p[1], p[2], k, qx, qy, qz, rad, box, child,
+            d1, nx, ny, nz, k1, *cert = G.signed_distance_point(p[0], p[1], p[2], k, qx, qy, qz, rad, box, child,
                                                                 count, tri, st_node, st_d, *rest)
             ref = model.query(p[None])
             assert abs(d1 - ref.distance[0]) < 1e-12 and np.allclose([nx, ny, nz], ref.normal[0], atol=1e-9)
