@@ -3,8 +3,8 @@
 One app (real-time simulated sensor and arm, 1000 particles, all drawn) and one browser for the module;
 the tests run in file order and build on each other like an operator's session: the page renders the
 part, the force readout follows the probe pressing the part, a real mouse click on the mesh indicates
-the first touch and Start starts there, Confirm adds a contact and the suggestion moves, and a second
-tab cannot command.
+the first touch and Start starts there, Confirm adds a contact and the suggestion moves, a suggestion
+on the far side gets a pointer, and a second tab cannot command.
 
 If Playwright or Chromium is missing the tests are skipped, unless ``TOUCHREG_REQUIRE_BROWSER=1`` or
 ``CI`` is set: then they fail (CI must not silently skip them).
@@ -219,6 +219,27 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
         .traverse(o => { if (o.isInstancedMesh) n += o.count; }); return n; }""")
     assert count == 1000  # the browser holds all the drawn particles ...
     assert changed_after(page, particles) > 0.0005, "the particles were not rendered"  # ... and draws them
+
+
+def test_a_suggestion_on_the_far_side_gets_a_pointer(env):
+    page, app, server = env["page"], env["app"], env["server"]
+    client = next(iter(server.get_clients().values()))
+    sug, stage = app.session.view.suggestion, app.stage
+    n = sug.normal / np.linalg.norm(sug.normal)
+    has = "window.__viserMutable.nodeRefFromName['/pointer'] !== undefined"
+    assert not page.evaluate(has)
+    client.camera.position = tuple(sug.point - 2.0 * stage.unit * n)  # the part between camera and suggestion
+    client.camera.look_at = tuple(stage.model.reference_point)
+    wait_for(lambda: page.evaluate(has), 15, "the pointer in the browser", app)
+    layer = app._pointers[client.client_id][1]
+    assert changed_after(page, lambda visible: setattr(layer.arrow, "visible", visible)) > 0.0005, \
+        "the pointer was not rendered"
+    client.camera.position = tuple(sug.point + stage.unit * n)  # facing the suggestion
+    client.camera.look_at = tuple(sug.point)
+    wait_for(lambda: not page.evaluate(has), 15, "the pointer to go once the suggestion is in view", app)
+    cam = server.initial_camera
+    client.camera.position = tuple(cam.position)
+    client.camera.look_at = tuple(cam.look_at)
 
 
 def test_a_second_tab_watches_and_cannot_command(env):
