@@ -20,7 +20,9 @@ Safety defaults: listens on 127.0.0.1 unless ``--host`` says otherwise; a ``--po
 (not silently another port); viser's public share tunnel is disabled for real (its request handler is
 removed, not only the button hidden); one browser tab, the operator, commands (the first to connect, or
 whoever presses "Take control"); other tabs watch and are told so, and their edits are reverted;
-simulated hardware unless ``--ft``/``--arm`` say otherwise.
+numbers and choices from the browser are checked on the server; the browser names export files (in
+the folder of ``--export`` or of the log) and meshes (shipped objects, or files in ``--mesh-dir``), it
+never gives paths; simulated hardware unless ``--ft``/``--arm`` say otherwise.
 
 Modules, after viser's own split of its API: :mod:`.server` (the command line, the locked-down server),
 :mod:`.app` (``WebApp``: panels + layers, routing), :mod:`.commands` (the operator actions, the worker

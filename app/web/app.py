@@ -75,14 +75,16 @@ class WebApp:
 
     def __init__(self, server: viser.ViserServer, session: Session, rig: Rig, *, n_draw: int = 1000,
                  auto_confirm: bool = False, steady_seconds: float = 0.5, export_path: str | Path | None = None,
-                 rig_factory=None, threads: bool = True, tick_hz: float = 30.0, speculate: bool = True) -> None:
+                 mesh_dir: str | Path | None = None, rig_factory=None, threads: bool = True, tick_hz: float = 30.0,
+                 speculate: bool = True) -> None:
         from ..simulate import _all_methods
 
         self.server, self.session = server, session
         self.clients = Clients(server)
         self.gate = Gate(self.clients)
         self.commands = Commands(session, rig, self.clients, self, rig_factory=rig_factory,
-                                 steady_seconds=steady_seconds, export_path=export_path, speculate=speculate)
+                                 steady_seconds=steady_seconds, export_path=export_path, mesh_dir=mesh_dir,
+                                 speculate=speculate)
         self.last_error: str | None = None
         self._pointers: dict[int, tuple[viser.ClientHandle, PointerLayer]] = {}
         self._pointer_lock = threading.Lock()
@@ -99,7 +101,8 @@ class WebApp:
             ModePanel(gui, session.view, methods=tuple(_all_methods()), can_move=rig.can_move),
             DisplayPanel(gui, n_draw=n_draw),
             SessionPanel(gui, mesh=str(session.mesh_spec or ""), export=self.commands.export_default(),
-                         log=session.log.path if session.log is not None else None))
+                         log=session.log.path if session.log is not None else None,
+                         mesh_dir=self.commands.mesh_dir))
         self._route()
         self.stage: Stage | None = None
         self.layers: Layers | None = None

@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ...core.objects import OBJECTS
 from ...hardware.errors import HardwareError
 from ...hardware.wrench import SensorState
 from ..meshes import MeshLoadError
@@ -25,6 +26,41 @@ from ..rig import Rig, RigState
 from ..session import Session, SessionError, View
 from .clients import Clients
 from .text import FAULT_STATES, fmt
+
+SHIPPED = tuple(OBJECTS)  # the object names every session may load
+
+
+def _plain_name(name: str) -> bool:
+    return bool(name) and name not in (".", "..") and "\x00" not in name and "/" not in name and "\\" not in name
+
+
+def export_target(folder: Path, name: str) -> Path:
+    """Where an export named ``name`` goes: ``folder/name``, a plain ``.json`` file name (".json" added
+    when it has no suffix), never a path: the browser names the file, the command line the folder."""
+    name = (name or "").strip()
+    if not _plain_name(name):
+        raise ValueError(f"give a file name only, not a path ({name!r}): exports are written in {folder}.")
+    if not Path(name).suffix:
+        name += ".json"
+    if Path(name).suffix.lower() != ".json":
+        raise ValueError(f"{name!r}: an export is a .json file.")
+    return folder / name
+
+
+def mesh_source(spec: str, mesh_dir: Path | None) -> str:
+    """What the browser may load: a shipped object by name, or the name of a file in ``mesh_dir``
+    (``touchreg serve --mesh-dir``); ValueError saying which otherwise."""
+    spec = (spec or "").strip()
+    if spec.lower() in {n.lower() for n in SHIPPED}:
+        return spec
+    shipped = ", ".join(SHIPPED)
+    if mesh_dir is None:
+        raise ValueError(f"{spec!r} is not a shipped object ({shipped}). To load your own meshes from the browser, "
+                         "start touchreg serve with --mesh-dir DIR and type a file name in DIR.")
+    if not _plain_name(spec):
+        raise ValueError(f"type a shipped object ({shipped}) or the name of a file in {mesh_dir}, not a path "
+                         f"({spec!r}).")
+    return str(mesh_dir / spec)
 
 
 class Display(Protocol):
@@ -76,11 +112,13 @@ class Commands:
 
     def __init__(self, session: Session, rig: Rig, clients: Clients, display: Display, *,
                  rig_factory: Callable[..., Rig] | None = None, steady_seconds: float = 0.5,
-                 export_path: str | Path | None = None, speculate: bool = True) -> None:
+                 export_path: str | Path | None = None, mesh_dir: str | Path | None = None,
+                 speculate: bool = True) -> None:
         self.session, self.rig, self.rig_factory = session, rig, rig_factory
         self.clients, self.display = clients, display
         self.steady_seconds = steady_seconds
-        self.export_path = Path(export_path) if export_path else None
+        self.export_path = Path(export_path).expanduser().resolve() if export_path else None
+        self.mesh_dir = Path(mesh_dir).expanduser().resolve() if mesh_dir else None
         self.speculate = speculate
         self.worker = ThreadPoolExecutor(1, thread_name_prefix="touchreg-filter")
         self.busy: str | None = None  # the running session call, shown in the panel
@@ -242,15 +280,23 @@ class Commands:
 
     # -- session -------------------------------------------------------------------------------------------------
     def export_default(self) -> Path:
+        """``--export``, else ``<log>-registration.json`` next to the log; its folder is where exports go."""
         if self.export_path is not None:
             return self.export_path
         if self.session.log is not None:
-            p = self.session.log.path
+            p = self.session.log.path.resolve()
             return p.with_name(p.stem + "-registration.json")
         return Path("registration.json").resolve()
 
-    def export(self, client_id, path: str | None = None) -> Future:
-        target = Path(path).expanduser() if path else self.export_default()
+    def export(self, client_id, name: str | None = None) -> Future | None:
+        """Export the registration as ``name`` (a file name; default: :meth:`export_default`'s) in the
+        export folder."""
+        default = self.export_default()
+        try:
+            target = export_target(default.parent, name or default.name)
+        except ValueError as exc:
+            self.clients.notify(client_id, "Export refused", str(exc), "orange")
+            return None
 
         def done(p):
             if p is not None:
@@ -261,14 +307,20 @@ class Commands:
     def load_mesh(self, client_id, spec: str) -> Future | None:
         spec = (spec or "").strip()
         if not spec:
-            self.clients.notify(client_id, "No mesh given", "Type A, B, C, demo or the path of a mesh file.", "orange")
+            where = f" or the name of a file in {self.mesh_dir}" if self.mesh_dir is not None else ""
+            self.clients.notify(client_id, "No mesh given", f"Type {', '.join(SHIPPED)}{where}.", "orange")
+            return None
+        try:
+            source = mesh_source(spec, self.mesh_dir)
+        except ValueError as exc:
+            self.clients.notify(client_id, "Mesh refused", str(exc), "orange")
             return None
         if self.motion_busy():
             self.clients.notify(client_id, "Busy", "Stop the running motion first.", "orange")
             return None
 
         def load():
-            self.session.load_mesh(spec)
+            self.session.load_mesh(source)
             return spec
 
         def done(out):

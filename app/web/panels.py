@@ -171,15 +171,20 @@ class DisplayPanel:
 
 
 class SessionPanel:
-    """Session: load another mesh, export the registration, where the log is."""
+    """Session: load another mesh (a shipped object, or a file in ``--mesh-dir``), export the registration
+    (a file name, written in the folder of ``--export`` or of the log), where the log is."""
 
-    def __init__(self, gui: viser.GuiApi, *, mesh: str, export: Path, log: Path | None) -> None:
+    def __init__(self, gui: viser.GuiApi, *, mesh: str, export: Path, log: Path | None,
+                 mesh_dir: Path | None) -> None:
         with gui.add_folder("Session", expand_by_default=False):
-            self.mesh = gui.add_text("Mesh (A, B, C, demo or a file)", mesh)
+            self.mesh = gui.add_text("Mesh (A, B, C, demo" + (" or a file name" if mesh_dir else "") + ")", mesh)
             self.load = gui.add_button("Load mesh", icon=viser.Icon.FILE_IMPORT)
-            self.export_to = gui.add_text("Export to", str(export))
+            self.export_to = gui.add_text("Export as (file name)", export.name)
             self.export = gui.add_button("Export registration (JSON)", icon=viser.Icon.DOWNLOAD)
-            self.log = gui.add_markdown(f"Log: `{log if log is not None else '(none)'}`")
+            lines = [f"Log: `{log if log is not None else '(none)'}`", f"Exports go to `{export.parent}`"]
+            if mesh_dir is not None:
+                lines.append(f"Meshes from `{mesh_dir}`")
+            self.info = gui.add_markdown("  \n".join(lines))
 
     def render(self, view: View, rig_state: RigState | None = None) -> None:
         """Nothing follows the session here."""

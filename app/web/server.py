@@ -83,7 +83,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
     p.add_argument("--log", type=Path, default=None, help="session log (JSON lines; default under ~/.local/state)")
     p.add_argument("--resume", type=Path, default=None, metavar="LOG", help="continue the session of this log")
-    p.add_argument("--export", type=Path, default=None, help="where Export writes (default next to the log)")
+    p.add_argument("--export", type=Path, default=None,
+                   help="the export file (default next to the log); the browser names files in its folder only")
+    p.add_argument("--mesh-dir", type=Path, default=None, metavar="DIR",
+                   help="the browser may load mesh files from DIR (by name); without it only A, B, C, demo")
     p.add_argument("--auto-confirm", action="store_true", help="confirm a contact once the force is steady")
     p.add_argument("--scripted-operator", action="store_true", help="a simulated operator registers live (demo)")
     p.add_argument("--miss-distance", type=float, default=1.0, help="scripted operator: landing error radius")
@@ -119,6 +122,8 @@ def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserSe
     method = args.method
     if method not in _all_methods():
         raise SystemExit(f"touchreg serve: unknown method {method!r}; choose from {', '.join(_all_methods())}")
+    if args.mesh_dir is not None and not Path(args.mesh_dir).expanduser().is_dir():
+        raise SystemExit(f"touchreg serve: --mesh-dir {args.mesh_dir} is not a directory")
     server = open_server(args.host, args.port)  # first: a taken port leaves no session log behind
     try:
         session = _session(args, method)
@@ -138,7 +143,7 @@ def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserSe
         def factory(model, scenario, seed):
             return simulated_rig(model, scenario, seed, realtime=True)
     app = WebApp(server, session, rig, n_draw=args.draw, auto_confirm=args.auto_confirm, export_path=args.export,
-                 rig_factory=factory, threads=threads)
+                 mesh_dir=args.mesh_dir, rig_factory=factory, threads=threads)
     return server, app
 
 

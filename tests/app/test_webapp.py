@@ -30,7 +30,7 @@ def make_app(tmp_path):
                                        probe_radius=1.0), log=tmp_path / f"{obj}-{mode}.jsonl")
         rig = simulated_rig(sess.model, sess.scenario, seed=seed, realtime=False).start()
         server = webserver.open_server("127.0.0.1", 0)
-        app = WebApp(server, sess, rig, n_draw=n_draw, threads=False,
+        app = WebApp(server, sess, rig, n_draw=n_draw, threads=False, mesh_dir=tmp_path,
                      rig_factory=lambda m, sc, sd: simulated_rig(m, sc, sd, realtime=False))
         notes = []
         app.clients.notify = lambda cid, title, body, color="red", seconds=8.0: notes.append((cid, title, body))
@@ -138,7 +138,7 @@ def test_bad_input_gets_a_clear_notification_and_loses_nothing(make_app, tmp_pat
     # a mesh that fails to load
     bad = tmp_path / "broken.stl"
     bad.write_bytes(b"\x00" * 10)
-    app.load_mesh(None, str(bad)).result()
+    app.load_mesh(None, "broken.stl").result()  # a file in --mesh-dir
     assert notes[-1][1] == "Loading mesh failed" and "broken.stl" in notes[-1][2]
     assert app.session.mesh_spec == "demo" and len(app.session.contacts) == n
     app.load_mesh(None, "")
@@ -217,8 +217,8 @@ def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
     sug = app.session.view.suggestion
     op.touch_surface(sug.point, sug.normal)
     app.confirm(None).result()
-    out = tmp_path / "reg.json"
-    app.export(None, str(out)).result()
+    out = tmp_path / "reg.json"  # next to the log
+    app.export(None, "reg.json").result()
     assert json.loads(out.read_text())["contacts"][1]["id"] == app.session.contacts[1].id
     log = app.session.log.path
     ids = [c.id for c in app.session.contacts]
@@ -415,3 +415,33 @@ def test_a_taken_port_is_an_error_not_another_port(tmp_path, capsys):
         assert server.get_port() == port
     finally:
         server.stop()
+
+
+def test_the_browser_names_files_it_does_not_choose_paths(make_app, tmp_path):
+    """Exports go to the session folder by name only; meshes come from the shipped objects or --mesh-dir."""
+    app = make_app()
+    notes = app.notes
+    first_touch(app)
+    outside = tmp_path.parent / "outside.json"
+    for name in ("../outside.json", str(outside), "sub/x.json", "..", "x.jsonl", "a\\b.json"):
+        assert app.export(None, name) is None
+        assert notes[-1][1] == "Export refused", name
+    assert not outside.exists() and not (tmp_path / "x.jsonl").exists()
+    assert "exports are written in" in notes[-6][2] and str(tmp_path) in notes[-6][2]
+    app.export(None, "named").result()  # ".json" added
+    assert json.loads((tmp_path / "named.json").read_text())["contacts"]
+    app.export(None, None).result()  # the default: next to the log
+    assert (tmp_path / "demo-human-registration.json").is_file()
+    elsewhere = tmp_path.parent / "elsewhere.stl"
+    elsewhere.write_bytes(b"solid x\nendsolid x\n")
+    n = len(app.session.contacts)
+    for spec in ("../elsewhere.stl", str(elsewhere), "/etc/passwd", "sub/../../elsewhere.stl"):
+        assert app.load_mesh(None, spec) is None
+        assert notes[-1][1] == "Mesh refused" and "not a path" in notes[-1][2], spec
+    assert app.session.mesh_spec == "demo" and len(app.session.contacts) == n
+    app.load_mesh(None, "missing.stl").result()  # a name in --mesh-dir: looked up there only
+    assert notes[-1][1] == "Loading mesh failed" and str(tmp_path / "missing.stl") in notes[-1][2]
+    app.commands.mesh_dir = None  # no --mesh-dir: shipped objects only
+    assert app.load_mesh(None, "broken.stl") is None and "--mesh-dir" in notes[-1][2]
+    app.load_mesh(None, "a").result()  # shipped, any case
+    assert app.session.mesh_spec == "a" and app.session.model.n_faces == 320
