@@ -180,17 +180,12 @@ class WebApp:
             setattr(target, k, v)
         target.update(self.session.view)
 
-    def _on_gizmo(self, ev) -> None:
-        probe = self.layers.probe if self.layers is not None else None
-        if probe is None:
-            return
-        if not self.clients.may_command(ev.client_id, tell=ev.phase == "start"):
-            probe.put_back()  # a watcher's drag: the gizmo goes back on the probe, on every screen
-            return
+    def _on_drag(self, client_id, ev) -> None:
+        probe = self.layers.probe
         probe.dragging = ev.phase != "end"
         target = probe.tip_target(self.session.view, self.rig.truth_T, ev.target.position)
         if target is not None:
-            self.commands.drag_to(ev.client_id, target)
+            self.commands.drag_to(client_id, target)
 
     # -- tabs ------------------------------------------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
@@ -236,12 +231,13 @@ class WebApp:
             indicated=IndicatedLayer(stage, sc.prior_halfwidth if sc is not None else 3.0),
             holes=HolesLayer(stage, self.session),
             probe=ProbeLayer(stage, self.rig.can_move))
-        if self.layers.probe.gizmo is not None:
-            self.layers.probe.gizmo.on_update(self._on_gizmo)
+        probe = self.layers.probe
+        if probe.gizmo is not None:
+            self.gate.on_drag(probe.gizmo, self._on_drag, probe.put_back)
         with self._pointer_lock:
-            for cid, (client, old) in list(self._pointers.items()):
+            for _, old in self._pointers.values():
                 old.clear()
-                self._pointers[cid] = (client, PointerLayer(stage, client.scene))
+            self._pointers = {cid: (c, PointerLayer(stage, c.scene)) for cid, c in self.server.get_clients().items()}
 
     # -- Display (what the commands call) ----------------------------------------------------------------------
     def refresh(self) -> None:
@@ -250,10 +246,9 @@ class WebApp:
         v = self.session.view
         if self.layers is not None:
             L = self.layers
-            L.particles.update(v)
-            L.contacts.update(v)
+            for layer in (L.object, L.particles, L.contacts, L.holes):
+                layer.update(v)
             L.indicated.update(v, self.commands.indicated)
-            L.holes.update(v)
         self.refresh_panels()
 
     def refresh_suggestion(self) -> None:
@@ -269,6 +264,8 @@ class WebApp:
         p.registration.render(v, busy=c.busy, indicated=c.indicated, can_move=self.rig.can_move,
                               holes=self.session.holes_in_robot() if v.converged else [])
         p.mode.render(v, gate=self.gate)
+        p.display.render(v)
+        p.session.render(v)
 
     def rebuild(self) -> None:
         if self.layers is not None:

@@ -137,7 +137,8 @@ def _same(a: Any, b: Any) -> bool:
 class Gate:
     """Routes every input to its action through :meth:`Clients.may_command` (see the module docstring).
 
-    ``on_click(button, fn)``: ``fn(client_id)``. ``on_choice(group, {option: fn})``. ``on_value(input,
+    ``on_click(button, fn)``: ``fn(client_id)``. ``on_choice(group, {option: fn})``. ``on_drag(gizmo,
+    apply, put_back)``. ``on_value(input,
     apply, bounds)``: ``apply(client_id, value)`` with the checked value; it returns False to refuse (the
     input then shows the previous value again). :meth:`value` is the last accepted value (what actions
     read, never the raw handle: that may hold a watcher's edit until it is reverted); :meth:`show` sets an
@@ -148,9 +149,6 @@ class Gate:
         self.clients = clients
         self.lock = threading.RLock()
         self._accepted: dict[int, Any] = {}
-
-    def allows(self, client_id: int | None) -> bool:
-        return self.clients.may_command(client_id)
 
     def run(self, client_id: int | None, fn: Callable, *args, **kw):
         """``fn(client_id, *args, **kw)`` if that tab may command, else None."""
@@ -171,6 +169,19 @@ class Gate:
             self.run(ev.client_id, fn)
 
         group.on_click(clicked)
+
+    def on_drag(self, gizmo: viser.TransformControlsHandle, apply: Callable[[int | None, Any], Any],
+                put_back: Callable[[], None]) -> None:
+        """``apply(client_id, event)`` for each phase of the operator's drag; a watcher's drag is put back
+        (``put_back()``), and the watcher told once per drag, not once per update."""
+
+        def dragged(ev) -> None:
+            if not self.clients.may_command(ev.client_id, tell=ev.phase == "start"):
+                put_back()
+                return
+            apply(ev.client_id, ev)
+
+        gizmo.on_update(dragged)
 
     def on_value(self, handle, apply: Callable[[int | None, Any], Any], bounds: Bounds | None = None) -> None:
         key = id(handle)
