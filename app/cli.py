@@ -14,7 +14,8 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import bench, demo, figures, meshes, replay, sensor_cli, simulate, table
+    from . import meshes, replay, sensor_cli
+    from .experiments import bench, demo, figures, simulate, table
     from .web import server
 
     server.add_parser(sub)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from ..catalogue import METHODS
 from ..rig import Rig
 from ..session import Session
 from .clients import Clients, Gate
@@ -77,8 +78,6 @@ class WebApp:
                  auto_confirm: bool = False, steady_seconds: float = 0.5, export_path: str | Path | None = None,
                  mesh_dir: str | Path | None = None, rig_factory=None, threads: bool = True, tick_hz: float = 30.0,
                  speculate: bool = True) -> None:
-        from ..simulate import _all_methods
-
         self.server, self.session = server, session
         self.clients = Clients(server)
         self.gate = Gate(self.clients)
@@ -98,7 +97,7 @@ class WebApp:
             RegistrationPanel(gui, auto_confirm=auto_confirm),
             ForcePanel(gui),
             ProbePanel(gui, can_move=rig.can_move, simulated=rig.simulated, step=step),
-            ModePanel(gui, session.view, methods=tuple(_all_methods()), can_move=rig.can_move),
+            ModePanel(gui, session.view, methods=METHODS, can_move=rig.can_move),
             DisplayPanel(gui, n_draw=n_draw),
             SessionPanel(gui, mesh=str(session.mesh_spec or ""), export=self.commands.export_default(),
                          log=session.log.path if session.log is not None else None,

@@ -12,8 +12,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ...core.selection import DEFAULT_METHOD, METHODS
+from ...core.selection import DEFAULT_METHOD
 from ...hardware.errors import HardwareError
+from ..catalogue import METHODS
 from ..meshes import MeshLoadError
 from ..rig import hardware_rig, simulated_rig
 from ..session import Session, SessionError, SessionSettings
@@ -70,7 +71,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
     p.add_argument("--mode", choices=("human", "auto"), default="human")
     p.add_argument("--method", default=DEFAULT_METHOD,
-                   help=f"touch selection: random or one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
+                   help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
     p.add_argument("--ft", default="sim", help="F/T sensor: sim | robotiq:URL | ascii:URL (default sim)")
     p.add_argument("--arm", default="sim", help="arm: sim | manual (default sim)")
     p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1: this machine only)")
@@ -116,12 +117,11 @@ def _session(args: argparse.Namespace, method: str) -> Session:
 def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserServer, WebApp]:
     """(server, app) from parsed ``serve`` arguments; raises SystemExit with a message on bad input (and
     then leaves nothing running)."""
-    from ..simulate import _all_methods
     from .app import WebApp
 
     method = args.method
-    if method not in _all_methods():
-        raise SystemExit(f"touchreg serve: unknown method {method!r}; choose from {', '.join(_all_methods())}")
+    if method not in METHODS:
+        raise SystemExit(f"touchreg serve: unknown method {method!r}; choose from {', '.join(METHODS)}")
     if args.mesh_dir is not None and not Path(args.mesh_dir).expanduser().is_dir():
         raise SystemExit(f"touchreg serve: --mesh-dir {args.mesh_dir} is not a directory")
     server = open_server(args.host, args.port)  # first: a taken port leaves no session log behind

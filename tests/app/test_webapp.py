@@ -249,7 +249,7 @@ def test_geometry_helpers():
     q = wxyz_z_to(d)
     np.testing.assert_allclose(Rotation.from_quat(np.column_stack([q[:, 1:], q[:, :1]])).apply([0, 0, 1.0]), d,
                                atol=1e-12)
-    from touchreg.app.simulate import get_model
+    from touchreg.app.catalogue import get_model
 
     model = get_model("demo", 0.0)
     point, normal = np.array([40.0, 30.0, 30.0]), np.array([0.0, 0.0, 1.0])  # on the demo block's top

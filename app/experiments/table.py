@@ -1,6 +1,6 @@
 """``touchreg table``: the paper's Table I (contacts to convergence per object, mode and method).
 
-Every (object, mode, method, seed) trial is one job of :func:`touchreg.app.simulate.run_trials`, all in
+Every (object, mode, method, seed) trial is one job of :func:`touchreg.app.experiments.simulate.run_trials`, all in
 one process pool behind one progress bar. Every cell uses the same trial seeds (the same hidden poses
 and priors), so differences between methods are paired.
 
@@ -27,17 +27,10 @@ import sys
 import time
 from pathlib import Path
 
-from ..core.filter import ParticleSchedule
-from ..core.simulation import summarize
-from .simulate import (
-    Experiment,
-    _all_methods,
-    default_workers,
-    get_model,
-    run_trials,
-    settings_from_args,
-    trial_seeds,
-)
+from ...core.filter import ParticleSchedule
+from ...core.simulation import summarize
+from ..catalogue import METHODS, get_model
+from .simulate import Experiment, default_workers, run_trials, settings_from_args, trial_seeds
 
 # Paper Table I a (automatic) and b (human-guided), simulations, N = 100: (mean, s.e.).
 PAPER_TABLE1: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
@@ -201,9 +194,9 @@ def write_outputs(out: Path, rows: list[dict], records: list[dict], meta: dict) 
 
 
 def main(args: argparse.Namespace) -> int:
-    from .meshes import MeshLoadError
+    from ..meshes import MeshLoadError
 
-    known = _all_methods()
+    known = METHODS
     bad = [m for m in args.methods if m not in known]
     if bad:
         print(f"touchreg table: unknown method(s) {', '.join(bad)}; choose from {', '.join(known)}", file=sys.stderr)
@@ -224,7 +217,7 @@ def main(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     options = dict(args.selector_option)
     if options:
-        from ..core.selection import EntropySelector
+        from ...core.selection import EntropySelector
 
         try:
             EntropySelector(**options)

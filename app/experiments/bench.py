@@ -37,9 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.filter import FilterConfig, ParticleSchedule
-from ..core.prior import initialize
-from ..core.simulation import Scenario, draw_world
+from ...core.filter import FilterConfig, ParticleSchedule
+from ...core.prior import initialize
+from ...core.simulation import Scenario, draw_world
+from ..catalogue import METHODS, get_model, get_scenario
 
 DEFAULT_OBJECTS = ("A", "B", "C", "demo")
 DEFAULT_PARTICLE_SCALING = (800, 3200, 12800)
@@ -51,15 +52,9 @@ A_CELLS = 10  # object A: a 10 x 10 grid of cells (core.objects.make_object_a)
 
 
 def _paper_methods() -> tuple[str, ...]:
-    from ..core.selection import PAPER_METHODS
+    from ...core.selection import PAPER_METHODS
 
     return tuple(PAPER_METHODS)
-
-
-def _all_methods() -> tuple[str, ...]:
-    from ..core.selection import METHODS
-
-    return tuple(METHODS)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -115,7 +110,7 @@ def hypothetical_rows(filt, scenario: Scenario, res) -> np.ndarray:
     """The points the first IEKF pass of a selection's hypothetical updates queries: for every hit draw
     ``(m, c)`` and every particle ``k`` of ``Y``, ``p0_k + R_k u_mc`` (``core.selection.hypothetical_entropies``
     with the displacements of ``core.selection.expected_displacements``), (B*K, 3)."""
-    from ..core.selection import expected_displacements
+    from ...core.selection import expected_displacements
 
     u, hit, _ = expected_displacements(filt, scenario, res.candidates, res.draws)
     ps = filt.particles
@@ -158,7 +153,7 @@ def _contained_kernel(filt, scenario: Scenario, res, out: CaseResult) -> None:
 def run_case(model, scenario: Scenario, method: str, J: int, touches: int, seed: int, name: str = "",
              kernel: bool = True, tick=None) -> CaseResult:
     """The timed loop of one case (module docstring). ``tick()`` is called after every touch."""
-    from ..core.selection import PAPER_METHODS, make_selector
+    from ...core.selection import PAPER_METHODS, make_selector
 
     rng = np.random.default_rng(seed)
     world, prior, c0 = draw_world(model, scenario, rng)
@@ -250,8 +245,7 @@ def resampled_a(faces: int):
     exactly A's and only the face count changes."""
     import trimesh
 
-    from ..core import objects
-    from .simulate import get_model
+    from ...core import objects
 
     a = get_model("A")
     cells = A_CELLS * max(1, int(round((-12 + np.sqrt(144 + 8 * faces)) / 4 / A_CELLS)))
@@ -278,7 +272,7 @@ def resampled_a(faces: int):
 
 def scenario_for_mesh(model, mesh, mode: str = "auto") -> Scenario:
     """Object A's scenario (prior centre, accessible faces from the mesh) for a resampled A."""
-    from ..core import objects
+    from ...core import objects
 
     spec = objects.OBJECTS["A"]
     return Scenario.for_model(model, mode, center_xy=spec.prior_centre,
@@ -330,7 +324,7 @@ def machine_info() -> dict:
 
 
 def _selector_shape(J: int) -> dict:
-    from ..core.selection import make_selector
+    from ...core.selection import make_selector
 
     s = make_selector("kde")
     return {"M": s.M, "C": s.C, "K": int(min(J, max(s.K_min, round(s.K_fraction * J))))}
@@ -338,8 +332,7 @@ def _selector_shape(J: int) -> dict:
 
 def run_bench(opts: BenchOptions, log=None) -> dict:
     """All figures of the bench (the JSON document ``--json`` writes); progress to ``log`` (stderr)."""
-    from .progress import Progress
-    from .simulate import get_model, get_scenario
+    from tqdm import tqdm
 
     log = log if log is not None else sys.stderr
     kde_for_obj = "kde" if "kde" in opts.methods else opts.methods[0]
@@ -353,9 +346,13 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
     objects: dict[str, dict] = {}
     kernels: dict[str, dict] = {}
     ref_rows: dict[tuple[str, str], np.ndarray] = {}
-    with Progress(total, "touchreg bench", stream=log) as bar:
+    with tqdm(total=total, desc="touchreg bench", file=log, unit="touch", mininterval=0.1) as bar:
         def ticker(label: str):
-            return lambda: bar.advance(suffix=label + "   ")
+            def tick() -> None:
+                bar.set_postfix_str(label, refresh=False)
+                bar.update()
+
+            return tick
 
         for obj in opts.objects:
             model = get_model(obj)
@@ -396,7 +393,7 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
 
         # --- scaling in faces (object A resampled, auto, kde) ----------------------------------------------
         f_rows = []
-        from ..core.geometry import MeshModel
+        from ...core.geometry import MeshModel
 
         for F in opts.face_scaling:
             mesh = resampled_a(F)
@@ -544,9 +541,8 @@ def _error(msg: str) -> int:
 
 def options_from_args(args) -> BenchOptions | str:
     """Validated options, or a one-line error message."""
-    from ..core import objects as known
-    from .meshes import MeshLoadError, resolve_mesh_path
-    from .simulate import get_model
+    from ...core import objects as known
+    from ..meshes import MeshLoadError, resolve_mesh_path
 
     objs = _csv(args.objects)
     if not objs:
@@ -563,9 +559,10 @@ def options_from_args(args) -> BenchOptions | str:
     if bad or not modes:
         return f"unknown mode {bad[0] if bad else ''!r}; choose from auto, human"
     methods = _csv(args.methods)
-    bad = [m for m in methods if m not in _all_methods()]
+    timed = [m for m in METHODS if m != "random"]  # the timed loop needs Algorithm 1's scores
+    bad = [m for m in methods if m not in timed]
     if bad or not methods:
-        return f"unknown method {bad[0] if bad else ''!r}; choose from {', '.join(_all_methods())}"
+        return f"unknown method {bad[0] if bad else ''!r}; choose from {', '.join(timed)}"
     touches = args.touches if args.touches is not None else (QUICK_TOUCHES if args.quick else 12)
     try:
         js = _ints(args.scale_particles) if args.scale_particles is not None else (
