@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from ..rig import RigState
-from ..session import View
+from ..session import LIMITS, View
 from . import text
 from .clients import Bounds, Gate
 
@@ -134,8 +134,9 @@ class ProbePanel:
 class ModePanel:
     """Mode: human / automatic, the touch selection method, the tolerances, Run automatic registration."""
 
-    TOL_T = Bounds("Tolerance (mesh units)", 0.01, 1e6)
-    TOL_R = Bounds("Tolerance (deg)", 0.01, 180.0)
+    # the session's own ranges (it checks them again)
+    TOL_T = Bounds("Tolerance (mesh units)", LIMITS["tol_translation"].lo, LIMITS["tol_translation"].hi)
+    TOL_R = Bounds("Tolerance (deg)", LIMITS["tol_rotation_deg"].lo, LIMITS["tol_rotation_deg"].hi)
 
     def __init__(self, gui: viser.GuiApi, view: View, *, methods: tuple[str, ...], can_move: bool) -> None:
         s = view.settings
@@ -145,7 +146,7 @@ class ModePanel:
             self.method = gui.add_dropdown("Touch selection", methods,
                                            initial_value=s.method if s.method in methods else methods[0])
             self.tol_translation = gui.add_number(self.TOL_T.name, float(s.tol_translation), min=self.TOL_T.lo,
-                                                  step=0.1)
+                                                  max=self.TOL_T.hi, step=0.1)
             self.tol_rotation = gui.add_number(self.TOL_R.name, float(s.tol_rotation_deg), min=self.TOL_R.lo,
                                                max=self.TOL_R.hi, step=0.1)
             self.run_auto = gui.add_button("Run automatic registration", icon=viser.Icon.ROBOT, disabled=not can_move)

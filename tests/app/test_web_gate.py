@@ -117,8 +117,8 @@ def test_numbers_and_choices_are_checked_on_the_server(running):
     cases = [
         (step, 1e9, "Jog step must be a number between 0.01 and 50 (got 1000000000.0)"),
         (step, -1.0, "Jog step must be a number between 0.01 and 50"),
-        (p.mode.tol_rotation, math.nan, "Tolerance (deg) must be a number between 0.01 and 180 (got nan)"),
-        (p.mode.tol_translation, math.inf, "Tolerance (mesh units) must be a number between 0.01 and 1e+06"),
+        (p.mode.tol_rotation, math.nan, "Tolerance (deg) must be a number between 0.05 and 45 (got nan)"),
+        (p.mode.tol_translation, math.inf, "Tolerance (mesh units) must be a number between 0.05 and 50 (got inf)"),
         (p.display.draw, 10**7, "Particles drawn (top by weight) must be a whole number between 0 and 20000"),
         (p.registration.reject_id, -3, "Contact # to reject must be a whole number between 0 and 1e+09"),
         (p.mode.method, "no-such-method", "Touch selection: 'no-such-method' is not one of"),
