@@ -182,9 +182,12 @@ class WebApp:
     def _on_drag(self, client_id, ev) -> None:
         probe = self.layers.probe
         probe.dragging = ev.phase != "end"
+        if ev.phase != "update":  # start and end come at the pose of the grab / of the last update
+            return
         target = probe.tip_target(self.session.view, self.rig.truth_T, ev.target.position)
-        if target is not None:
-            self.commands.drag_to(client_id, target)
+        if target is not None and not self.commands.drag_to(client_id, target):
+            probe.dragging = False
+            probe.put_back()
 
     # -- tabs ------------------------------------------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:

@@ -47,6 +47,15 @@ def export_target(folder: Path, name: str) -> Path:
     return folder / name
 
 
+def _vector3(v) -> np.ndarray | None:
+    """``v`` as a finite 3-vector, or None (a browser can send anything)."""
+    try:
+        a = np.asarray(v, float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.shape == (3,) and np.all(np.isfinite(a)) else None
+
+
 def mesh_source(spec: str, mesh_dir: Path | None) -> str:
     """What the browser may load: a shipped object by name, or the name of a file in ``mesh_dir``
     (``touchreg serve --mesh-dir``); ValueError saying which otherwise."""
@@ -186,10 +195,11 @@ class Commands:
         """A click in the 3D view: before the start, it indicates where the first touch was."""
         if not self.clickable():
             return None
-        o = np.asarray(ray_origin, float)[None]
-        d = np.asarray(ray_direction, float)[None]
-        hit = self.session.model.with_probe_radius(0.0).raycast(o, d)
-        if not hit.hit[0]:
+        o, d = _vector3(ray_origin), _vector3(ray_direction)
+        hit = None
+        if o is not None and d is not None and np.linalg.norm(d) > 0:
+            hit = self.session.model.with_probe_radius(0.0).raycast(o[None], d[None])
+        if hit is None or not hit.hit[0]:
             self.clients.notify(client_id, "Missed the part", "That click was not on the part: click on the part's "
                                 "surface where the probe touched.", "orange")
             return None
@@ -411,8 +421,25 @@ class Commands:
         except HardwareError as exc:
             self.clients.notify(client_id, "Jog", str(exc), "orange")
 
-    def drag_to(self, client_id, target: np.ndarray) -> None:
-        """The gizmo was dragged: move the tip toward ``target`` (robot frame), unless a motion runs."""
+    def drag_to(self, client_id, target: np.ndarray) -> bool:
+        """The gizmo was dragged: move the tip toward ``target`` (robot frame), unless a motion runs.
+        False (and the operator told) when ``target`` is not a finite point within one part size of the
+        part, as the estimate (or the simulation) places it: a drag cannot send the arm away."""
+        target = _vector3(target)
+        est = self.session.view.estimate
+        T = self.rig.truth_T
+        model = self.session.model
+        if target is not None and model is not None and (est is not None or T is not None):
+            p = est.to_object(target) if est is not None else (target - T[:3, 3]) @ T[:3, :3]
+            lo, hi = model.bounds
+            if np.all(p >= lo - model.scale) and np.all(p <= hi + model.scale):
+                self._jog_to(client_id, target)
+                return True
+        self.clients.notify(client_id, "Drag refused", "the gizmo was dragged outside the working volume (one part "
+                            "size around the part); the probe stays where it is.", "orange")
+        return False
+
+    def _jog_to(self, client_id, target: np.ndarray) -> None:
         st = self.rig.state()
         if st.tip is None or st.busy is not None:
             return

@@ -98,6 +98,11 @@ def test_a_watchers_click_on_the_part_indicates_nothing(make_app):  # noqa: F811
         watcher.click(top, [0.0, 0.0, -1.0])
         wait_for(lambda: refusals(app, wid) == 1, what="the refusal of the click")
         assert app.indicated is None
+        for origin, direction in [((math.nan, 0.0, 0.0), (0.0, 0.0, -1.0)), (top, (0.0, 0.0, 0.0))]:
+            k = len(app.notes)
+            op.click(origin, direction)  # a ray no click makes
+            wait_for(lambda k=k: len(app.notes) > k, what="the answer to a forged click")
+            assert app.notes[-1][:2] == (op_id, "Missed the part") and app.indicated is None
         op.click(top, [0.0, 0.0, -1.0])
         wait_for(lambda: app.indicated is not None, what="the operator's click")
     finally:
@@ -141,5 +146,19 @@ def test_numbers_and_choices_are_checked_on_the_server(running):
     assert app.session.settings.to_dict() == settings and app.gate.value(step) == before
     assert len(app.layers.particles.segments.batched_positions) == app.layers.particles.n_draw
     assert not app.rig.arm.is_moving()
+    gizmo = app.layers.probe.gizmo
+    grip = np.asarray(gizmo.position, float).copy()
+    tip = app.rig.world.arm.true_tip_position().copy()
+    for far in (grip + np.array([0.0, 0.0, 1e6]), np.array([math.nan, 0.0, 0.0])):
+        k = len(app.notes)
+        op.drag("/gizmo", far)
+        wait_for(lambda k=k: any(t == "Drag refused" for _, t, _ in app.notes[k:]), what="the refusal of the drag")
+        wait_for(lambda: np.allclose(op.last_position("/gizmo") or np.zeros(3), grip), what="the gizmo put back")
+    app.commands.worker.submit(lambda: None).result()
+    assert not app.rig.arm.is_moving()
+    np.testing.assert_array_equal(app.rig.world.arm.true_tip_position(), tip)
+    op.drag("/gizmo", grip + np.array([5.0, 0.0, 0.0]))  # within reach: the arm goes
+    wait_for(lambda: app.rig.arm.is_moving(), what="the dragged probe to move")
+    app.halt(None)
     op.set_value(step, 2.5)  # in range: taken, and a jog moves by it
     wait_for(lambda: app.gate.value(step) == 2.5, what="the new jog step")
