@@ -3,8 +3,12 @@
 ``--ft sim --arm sim`` (the default) builds a :class:`touchreg.hardware.sim.SimulatedWorld` with a hidden
 true pose of the object drawn as in the paper's simulations (``core.simulation.draw_world``: the
 human-guided prior, yaw anywhere in +-180 deg, or the automatic one); its arm starts above the part.
-``--ft robotiq:URL|ascii:URL --arm manual`` is the human-guided set-up with real hardware: the operator
-jogs the robot with its teach pendant and types the tip position.
+``--ft robotiq:URL|ascii:URL|netft:HOST --arm manual`` is the human-guided set-up with real hardware: the
+operator jogs the robot with its teach pendant and types the tip position.
+
+Frames: the sensor is always wrapped in :class:`touchreg.hardware.frames.RobotFrameSensor` (:func:`frame_sensor`),
+so every wrench the rig, its detector and the guarded moves see is in robot axes: the arm's
+``tcp_rotation()`` (identity for the manual arm) times the mount rotation (``ft_mount``, ``--ft-mount``).
 
 A monitor thread (``realtime``) polls the contact detector every 5 ms. The detector works on the force
 magnitude (in the human-guided mode the approach direction is whatever the operator chose). At an onset it
@@ -28,7 +32,8 @@ import numpy as np
 
 from ..hardware.arm import GuardedMoveConfig, GuardedMoveResult, ManualArm, guarded_move
 from ..hardware.contact import ContactConfig, ContactDetector, ContactEventKind, DetectorState
-from ..hardware.errors import HardwareError
+from ..hardware.errors import ErrorKind, HardwareError
+from ..hardware.frames import RobotFrameSensor, ToolLoad, parse_rotation
 from ..hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld
 from ..hardware.wrench import SensorState
 
@@ -354,6 +359,17 @@ class Rig:
 
 
 # -- factories -------------------------------------------------------------------------------------------------
+def frame_sensor(sensor, arm, mount: str | np.ndarray | None = None, tool: ToolLoad | None = None) -> RobotFrameSensor:
+    """The sensor with its wrenches in robot axes (``f_robot = R_robot_flange · R_flange_sensor · f_sensor``).
+
+    ``mount`` is the ``--ft-mount`` text (``rz=90``, ``A,B,C`` degrees, ``rotvec=X,Y,Z``) or a (3,3) matrix."""
+    try:
+        R = parse_rotation(mount) if mount is None or isinstance(mount, str) else np.asarray(mount, float)
+        return RobotFrameSensor.for_arm(sensor, arm, R, tool)
+    except ValueError as exc:
+        raise HardwareError(f"--ft-mount: {exc}", ErrorKind.OTHER) from exc
+
+
 def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_noise: float = 0.01,
                   sensor: SimSensorConfig | None = None, clearance: float | None = None,
                   guarded: GuardedMoveConfig = APP_GUARDED) -> Rig:
@@ -381,16 +397,21 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
     arm_cfg = SimArmConfig(position_noise=arm_noise, protective_stop_force=45.0)
     world = SimulatedWorld(model, T, sensor=sensor or SimSensorConfig(), arm=arm_cfg,
                            start_position=start, seed=int(seed) & 0xFFFFFFFF, realtime=realtime)
-    return Rig(world.sensor, world.arm, world, realtime=realtime, guarded=guarded,
-               jog_speed=max(5.0, 0.05 * model.scale),
+    cfg = world.sensor_config
+    tool = ToolLoad(cfg.tool_mass_kg, cfg.tool_com_m) if cfg.tool_mass_kg else None
+    return Rig(frame_sensor(world.sensor, world.arm, cfg.mount(), tool), world.arm, world, realtime=realtime,
+               guarded=guarded, jog_speed=max(5.0, 0.05 * model.scale),
                description=f"simulated F/T sensor and arm ({scenario.mode} prior)")
 
 
 def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
-                 baud: int | None = None) -> Rig:
-    """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.web.server.add_parser`)."""
+                 baud: int | None = None, ft_mount: str | None = None, tool: ToolLoad | None = None) -> Rig:
+    """Build the rig from the ``--ft`` / ``--arm`` / ``--ft-mount`` flags (see
+    :func:`touchreg.app.web.server.add_parser`)."""
     ft = (ft or "sim").strip()
     arm = (arm or "sim").strip().lower()
+    if arm.startswith("ur:") or ft.lower().startswith("ur:"):
+        return ur_rig(ft, arm, realtime=realtime, model=model, scenario=scenario, seed=seed, baud=baud)
     if ft == "sim" or arm == "sim":
         if not (ft == "sim" and arm == "sim"):
             raise HardwareError("the simulated sensor needs the simulated arm (--ft sim --arm sim); with a real "
@@ -398,7 +419,7 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
         return simulated_rig(model, scenario, seed, realtime)
     if arm != "manual":
         raise HardwareError(f"unknown arm {arm!r}: use --arm sim or --arm manual")
-    from ..hardware.fake_ft300 import start_fake
+    from ..hardware.fakes import start_fake
     from .sensor_cli import parse_spec
 
     kind, url = parse_spec(ft)
@@ -406,7 +427,14 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
     if url == "fake":  # a built-in fake device on a pty (touchreg sensor robotiq:fake does the same)
         fake = start_fake(kind)
         url = fake.url
-    if kind == "robotiq":
+    if kind == "netft":
+        from ..hardware.netft import NetFT
+
+        try:
+            sensor = NetFT.from_spec(url)
+        except ValueError as exc:
+            raise HardwareError(f"--ft netft:{url}: {exc}", ErrorKind.BAD_URL) from exc
+    elif kind == "robotiq":
         from ..hardware.robotiq import FT300_BAUD, RobotiqFT300
 
         sensor = RobotiqFT300(url, baudrate=baud or FT300_BAUD)
@@ -414,7 +442,77 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
         from ..hardware.ascii_sensor import AsciiLineSensor
 
         sensor = AsciiLineSensor(url, baudrate=baud or 115200)
-    rig = Rig(sensor, ManualArm(), None, realtime=realtime,
+    manual = ManualArm()
+    rig = Rig(frame_sensor(sensor, manual, ft_mount, tool), manual, None, realtime=realtime,
               description=f"{sensor.device_name} on {url}, manual arm (type the tip position)")
     rig.fake_device = fake  # kept alive with the rig
+    return rig
+
+
+class _URCell:
+    """What a UR rig must close with it: the arm's connection and, for ``ur:fake``, the fake controller."""
+
+    def __init__(self, arm, fake) -> None:
+        self.arm, self.fake = arm, fake
+
+    def stop(self) -> None:
+        if self.arm is not None:
+            self.arm.close()
+        if self.fake is not None:
+            self.fake.stop()
+
+
+def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
+           baud: int | None = None) -> Rig:
+    """``--arm ur:HOST`` and/or ``--ft ur:HOST`` (hardware/README.md, Universal Robots cell). On one host the
+    arm and the wrist sensor share one RTDE connection. ``ur:fake`` (for both) starts a fake controller on
+    loopback around a simulated part placed as with ``--arm sim``, so the scripted operator can run."""
+    from ..hardware import ur
+    from ..hardware.fake_ur import FakeURController
+
+    arm_spec = arm if arm.startswith("ur:") else None
+    ft_spec = ft if ft.lower().startswith("ur:") else None
+    parsed = {spec: ur.parse_ur_spec(spec) for spec in (arm_spec, ft_spec) if spec}
+    hosts = {host for host, _ in parsed.values()}
+    fake = world = None
+    if "fake" in hosts:
+        if not (arm_spec and ft_spec and hosts == {"fake"}):
+            raise HardwareError("ur:fake is one simulated robot cell: use it for both --arm and --ft (its forces "
+                                "come from its simulated part)")
+        world = simulated_rig(model, scenario, seed, realtime=True).world  # the hidden pose, as --arm sim
+        fake = FakeURController(world, seed=seed).start()
+
+    def config(spec: str, **extra) -> ur.URConfig:
+        host, kw = parsed[spec]
+        kw = {**extra, **kw}  # the spec's own options win (the arm's tcp over the sensor's)
+        if host == "fake":
+            host = fake.host
+            kw.update(rtde_port=fake.rtde_port, script_port=fake.script_port)
+            kw.setdefault("tcp", tuple(fake.tcp_offset))
+        return ur.URConfig(host, **kw)
+
+    try:
+        if arm_spec and ft_spec and parsed[arm_spec][0] == parsed[ft_spec][0]:
+            conn = ur.URConnection(config(arm_spec, **parsed[ft_spec][1]))  # one stream for both
+            the_arm, sensor = ur.URArm(conn), ur.URForceSensor(conn)
+        else:
+            the_arm = ur.URArm(config(arm_spec)) if arm_spec else None
+            sensor = ur.URForceSensor(config(ft_spec)) if ft_spec else None
+        if the_arm is not None:
+            the_arm.start()  # connect now: a wrong address fails here, with its message
+    except BaseException:
+        if fake is not None:
+            fake.stop()
+        raise
+    if sensor is None:  # a UR arm with a serial sensor
+        rig = hardware_rig(ft, "manual", realtime=realtime, baud=baud)
+        rig.arm = the_arm
+    else:
+        if the_arm is None and arm != "manual":
+            raise HardwareError(f"unknown arm {arm!r} with --ft {ft}: use --arm ur:HOST or --arm manual")
+        rig = Rig(sensor, the_arm if the_arm is not None else ManualArm(), world, realtime=realtime)
+    where = "fake controller on loopback" if fake is not None else ", ".join(sorted(hosts))
+    rig.description = (f"Universal Robots ({where}): {'arm' if the_arm is not None else 'manual arm'}, "
+                       f"{rig.sensor.device_name}")
+    rig.fake_device = _URCell(the_arm, fake if fake is not None else getattr(rig, "fake_device", None))
     return rig
