@@ -37,6 +37,84 @@ from ..hardware.wrench import SensorState
 # contact then lies ~0.06 inside the surface (hardware/README.md). At 3 units/s that bias was ~0.12 and
 # a declared convergence on object B came out 1.06 deg off (tolerance 1 deg).
 APP_GUARDED = GuardedMoveConfig(coarse_speed=20.0, fine_speed=1.0, retract=1.0, max_travel=60.0, back_off=0.5)
+DEFAULT_MAX_SPEED = 100.0  # length units (mm) per second: every motion the app commands is clamped to this
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """An axis-aligned box in robot coordinates that no commanded motion leaves (see :class:`Rig`)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def parse(cls, text: str) -> Workspace:
+        """``xmin,xmax,ymin,ymax,zmin,zmax`` (the ``--workspace`` flag)."""
+        try:
+            v = [float(x) for x in str(text).replace(" ", "").split(",")]
+        except ValueError:
+            v = []
+        if len(v) != 6 or not np.all(np.isfinite(v)) or v[0] >= v[1] or v[2] >= v[3] or v[4] >= v[5]:
+            raise HardwareError(f"--workspace {text!r}: give xmin,xmax,ymin,ymax,zmin,zmax (robot frame, mesh "
+                                "units) with each min below its max, e.g. -150,150,-150,150,0,200")
+        return cls(np.array(v[0::2]), np.array(v[1::2]))
+
+    def contains(self, p, tol: float = 1e-9) -> bool:
+        p = np.asarray(p, float)
+        return bool(np.all(p >= self.lo - tol) and np.all(p <= self.hi + tol))
+
+    def reach(self, p, delta) -> float:
+        """Largest t in [0, 1] with ``p + t delta`` inside the box (0 if ``p`` is outside)."""
+        p, d = np.asarray(p, float), np.asarray(delta, float)
+        if not self.contains(p):
+            return 0.0
+        t = 1.0
+        for k in range(3):
+            if d[k] > 0:
+                t = min(t, (self.hi[k] - p[k]) / d[k])
+            elif d[k] < 0:
+                t = min(t, (self.lo[k] - p[k]) / d[k])
+        return max(0.0, t)
+
+    def describe(self) -> str:
+        return ", ".join(f"{a} in [{lo:.1f}, {hi:.1f}]" for a, lo, hi in zip("xyz", self.lo, self.hi, strict=True))
+
+    def text(self) -> str:
+        return ",".join(f"{v:g}" for pair in zip(self.lo, self.hi, strict=True) for v in pair)
+
+
+class _LimitedArm:
+    """The arm as a guarded move sees it: every move clipped to the workspace and the speed limit, and
+    refused once Stop was pressed (the rig's motion generation changed) — so Stop ends a guarded move in
+    any phase (approach, retract, fine approach, back-off), not only its current segment."""
+
+    def __init__(self, rig: Rig, generation: int) -> None:
+        self._rig, self._gen, self.clipped = rig, generation, False
+
+    def __getattr__(self, name):
+        return getattr(self._rig.arm, name)
+
+    def _check(self) -> None:
+        if self._rig._generation != self._gen:
+            raise HardwareError("stopped by the operator (Stop motion)")
+
+    def _limit(self, delta, speed) -> tuple[np.ndarray, float]:
+        self._check()
+        delta = np.asarray(delta, float)
+        ws = self._rig.workspace
+        if ws is not None:
+            t = ws.reach(self._rig.arm.tip_position(), delta)
+            if t < 1.0:
+                self.clipped = True
+                delta = delta * t
+        return delta, min(float(speed), self._rig.max_speed)
+
+    def start_move(self, delta, speed) -> None:
+        self._rig.arm.start_move(*self._limit(delta, speed))
+
+    def move_relative(self, delta, speed) -> None:
+        self._rig.arm.move_relative(*self._limit(delta, speed))
+        self._check()
 
 
 @dataclass(frozen=True)
@@ -74,8 +152,12 @@ class Rig:
 
     def __init__(self, sensor, arm, world: SimulatedWorld | None = None, *, realtime: bool = True,
                  detector: ContactConfig | None = None, guarded: GuardedMoveConfig = APP_GUARDED,
-                 jog_speed: float = 10.0, pending_radius: float = 2.0, description: str = "") -> None:
+                 jog_speed: float = 10.0, pending_radius: float = 2.0, description: str = "",
+                 workspace: Workspace | None = None, max_speed: float = DEFAULT_MAX_SPEED) -> None:
         self.sensor = sensor
+        self.workspace = workspace
+        self.max_speed = float(max_speed)
+        self._generation = 0  # bumped by halt(): a running guarded move sees it and stops
         self.arm = arm
         self.world = world
         self.realtime = realtime
@@ -303,38 +385,64 @@ class Rig:
         if self._busy is not None:
             raise HardwareError(f"the arm is busy ({self._busy}): wait for it or press Stop")
 
+    def _check_target(self, target: np.ndarray, what: str) -> None:
+        if not np.all(np.isfinite(target)):
+            raise HardwareError(f"{what} refused: the target {target} is not finite")
+        if self.workspace is not None and not self.workspace.contains(target):
+            raise HardwareError(f"{what} refused: the target ({', '.join(f'{v:.1f}' for v in target)}) is outside the "
+                                f"workspace ({self.workspace.describe()}); the arm did not move")
+
     def jog(self, delta, speed: float | None = None) -> None:
-        """Start a relative move (robot frame); it stops by itself at a detected contact."""
+        """Start a relative move (robot frame); it stops by itself at a detected contact. A jog whose target
+        lies outside the workspace is refused (HardwareError) before anything moves."""
         with self.lock:
             self._require_motion()
+            delta = np.asarray(delta, float).reshape(3)
+            tip = self._tip()
+            if tip is None:
+                raise HardwareError("jog refused: the arm does not report its position")
+            self._check_target(tip + delta, "jog")
             self._jogging = True
-            self.arm.start_move(np.asarray(delta, float), speed or self.jog_speed)
+            self.arm.start_move(delta, min(float(speed or self.jog_speed), self.max_speed))
 
     def move_to(self, target, speed: float = 60.0) -> None:
-        """Free move to ``target`` (blocking). Use only through free space."""
+        """Free move to ``target`` (blocking). Use only through free space. Refused outside the workspace."""
         self._require_motion()
+        target = np.asarray(target, float).reshape(3)
+        self._check_target(target, "move")
+        gen = self._generation
         self._jogging = False
-        self.arm.move_to(np.asarray(target, float), speed)
+        self.arm.move_to(target, min(float(speed), self.max_speed))
+        if self._generation != gen:
+            raise HardwareError("stopped by the operator (Stop motion)")
 
     def halt(self) -> None:
+        """Stop now, and make any running guarded move or free move give up (it sees the new generation)."""
+        self._generation += 1
         if self.can_move:
             self.arm.stop()
 
     def guarded(self, direction, max_travel: float | None = None, name: str = "guarded move") -> GuardedMoveResult:
         """A two-speed guarded move along ``direction`` from where the tip is (blocking). On contact the
-        fine-phase position becomes the pending contact."""
+        fine-phase position becomes the pending contact. Every segment is clipped at the workspace boundary
+        (an approach that would leave it stops there and reports no contact) and to ``max_speed``; Stop
+        (:meth:`halt`) ends it in any phase with a HardwareError."""
         with self.lock:
             self._require_motion()
             self._busy = name
             self._jogging = False
+            arm = _LimitedArm(self, self._generation)
         try:
             cfg = self.guarded_config if max_travel is None else replace(self.guarded_config, max_travel=max_travel)
-            res = guarded_move(self.arm, self.sensor, np.asarray(direction, float), cfg)
+            res = guarded_move(arm, self.sensor, np.asarray(direction, float), cfg)
         finally:
             with self.lock:
                 self._busy = None
                 # the guarded move's own detector saw this contact; the monitor's must not re-report it
                 self.detector.skip_to(self.sensor.last_seq)
+        if arm.clipped and res.reason == "no_contact" and self.workspace is not None:
+            res = replace(res, message="stopped at the workspace boundary without contact "
+                                       f"({self.workspace.describe()})")
         if res.ok:
             with self.lock:
                 wr = res.onset.wrench if res.onset is not None else np.zeros(6)
@@ -354,9 +462,20 @@ class Rig:
 
 
 # -- factories -------------------------------------------------------------------------------------------------
+def default_workspace(model, T_robot_object: np.ndarray, start, margin: float | None = None) -> Workspace:
+    """The part's box in robot coordinates (where the prior puts it) plus ``margin`` (default max(20, 35% of the
+    part's size): the standoffs and start heights of the touches), and the start position."""
+    m = max(20.0, 0.35 * model.scale) if margin is None else float(margin)
+    v = model.vertices @ T_robot_object[:3, :3].T + T_robot_object[:3, 3]
+    lo = np.minimum(v.min(axis=0), start) - m
+    hi = np.maximum(v.max(axis=0), start) + m
+    return Workspace(lo, hi)
+
+
 def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_noise: float = 0.01,
                   sensor: SimSensorConfig | None = None, clearance: float | None = None,
-                  guarded: GuardedMoveConfig = APP_GUARDED) -> Rig:
+                  guarded: GuardedMoveConfig = APP_GUARDED, workspace: Workspace | None = None,
+                  max_speed: float = DEFAULT_MAX_SPEED) -> Rig:
     """A simulated sensor + arm around a hidden pose drawn like the paper's trials (``draw_world``).
 
     The tip starts ``clearance`` (default 5% of the part's diagonal, >= 5) above the part: in the
@@ -383,13 +502,15 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
     arm_cfg = SimArmConfig(position_noise=arm_noise, protective_stop_force=45.0)
     world = SimulatedWorld(model, T, sensor=sensor or SimSensorConfig(), arm=arm_cfg,
                            start_position=start, seed=int(seed) & 0xFFFFFFFF, realtime=realtime)
+    ws = workspace if workspace is not None else default_workspace(model, T, start)
     return Rig(world.sensor, world.arm, world, realtime=realtime, guarded=guarded,
-               jog_speed=max(5.0, 0.05 * model.scale),
+               jog_speed=max(5.0, 0.05 * model.scale), workspace=ws, max_speed=max_speed,
                description=f"simulated F/T sensor and arm ({scenario.mode} prior)")
 
 
 def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
-                 baud: int | None = None) -> Rig:
+                 baud: int | None = None, workspace: Workspace | None = None,
+                 max_speed: float = DEFAULT_MAX_SPEED) -> Rig:
     """Build the rig from the ``--ft`` / ``--arm`` flags (see :func:`touchreg.app.webapp.add_parser`)."""
     ft = (ft or "sim").strip()
     arm = (arm or "sim").strip().lower()
@@ -397,7 +518,7 @@ def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenar
         if not (ft == "sim" and arm == "sim"):
             raise HardwareError("the simulated sensor needs the simulated arm (--ft sim --arm sim); with a real "
                                 "sensor use --arm manual")
-        return simulated_rig(model, scenario, seed, realtime)
+        return simulated_rig(model, scenario, seed, realtime, workspace=workspace, max_speed=max_speed)
     if arm != "manual":
         raise HardwareError(f"unknown arm {arm!r}: use --arm sim or --arm manual")
     from .sensor_cli import _start_fake, parse_spec

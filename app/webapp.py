@@ -36,8 +36,9 @@ import numpy as np
 from ..core.selection import DEFAULT_METHOD, METHODS
 from ..hardware.errors import HardwareError
 from ..hardware.wrench import SensorState
+from . import security
 from .meshes import MeshLoadError
-from .rig import Rig, hardware_rig, simulated_rig
+from .rig import Rig, Workspace, hardware_rig, simulated_rig
 from .session import Session, SessionError, SessionSettings, View
 
 FAULT_STATES = (SensorState.DISCONNECTED, SensorState.STALLED, SensorState.ERROR)
@@ -201,6 +202,8 @@ class WebApp:
         self._prepared_serial = -1
         self._motion: threading.Thread | None = None
         self._motion_stop = threading.Event()
+        self._motion_client: int | None = None  # security (sec): the tab whose motion runs; its disconnect stops it
+        self._jog_client: int | None = None
         self._last_plot = 0.0
         self._gizmo_drag = False
         self._gizmo_last = np.zeros(3)
@@ -767,6 +770,7 @@ class WebApp:
                                     color="yellow")
 
     def _on_disconnect(self, client) -> None:
+        self._stop_motion_of(client.client_id)
         with self.lock:
             self._roles.pop(client.client_id, None)
             if self.operator_id == client.client_id:
@@ -778,6 +782,17 @@ class WebApp:
                     c.add_notification("You are the operator", "The operator's tab closed; this tab now commands.",
                                        auto_close_seconds=8.0, color="blue")
         self._update_roles()
+
+    def _stop_motion_of(self, client_id: int) -> None:
+        """security (sec): a tab that closes (or loses its connection) mid-motion stops the motion it commanded."""
+        mine = self._motion_busy() and self._motion_client == client_id
+        jogging = self._jog_client == client_id and self.rig.can_move and self.rig.state().moving
+        if mine or jogging:
+            self._motion_stop.set()
+            self.rig.halt()
+            self._note_all("Motion stopped", "The tab that commanded the motion disconnected; the arm was stopped.",
+                           "orange")
+            self.session_note("safety", event="commanding tab disconnected: motion stopped", client=client_id)
 
     def _update_roles(self) -> None:
         for cid, (role, take, _) in list(self._roles.items()):
@@ -1055,6 +1070,7 @@ class WebApp:
                         "press Stop motion.", "orange")
             return None
         self._motion_stop.clear()
+        self._motion_client = client_id
 
         def run():
             try:
@@ -1069,6 +1085,7 @@ class WebApp:
     def jog_step(self, client_id, delta) -> None:
         if not self.may_command(client_id):
             return
+        self._jog_client = client_id
         try:
             self.rig.jog(delta)
         except HardwareError as exc:
@@ -1089,6 +1106,7 @@ class WebApp:
         st = self.rig.state()
         if st.tip is None or st.busy is not None:
             return
+        self._jog_client = ev.client_id
         try:
             self.rig.jog(target_r - st.tip, speed=2.0 * self.rig.jog_speed)
         except HardwareError as exc:
@@ -1202,14 +1220,28 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scripted-operator", action="store_true", help="a simulated operator registers live (demo)")
     p.add_argument("--miss-distance", type=float, default=1.0, help="scripted operator: landing error radius")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (tests, CI)")
+    # -- security (sec): see touchreg.app.security and README "Security"
+    g = p.add_argument_group("access and motion limits")
+    g.add_argument("--token", default=None, help="access token (default: $TOUCHREG_TOKEN, else a new random one; "
+                   "printed in the URL)")
+    g.add_argument("--token-file", default=None, metavar="FILE", help="read the access token from FILE (kiosks)")
+    g.add_argument("--no-token", action="store_true", help="no access token (only with a loopback --host)")
+    g.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="also accept this browser origin, e.g. https://robot.example.com behind a reverse proxy")
+    g.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also accept this name in the Host header (a DNS name of this machine)")
+    g.add_argument("--workspace", default=None, metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
+                   help="box in robot coordinates no commanded motion leaves (default: the simulated part's box "
+                   "plus a margin)")
+    g.add_argument("--max-speed", type=float, default=None, help="speed limit of every commanded motion, mesh "
+                   "units/s (default 100)")
     p.set_defaults(func=main)
     return p
 
 
 def build(args: argparse.Namespace, threads: bool = True):
-    """(server, app) from parsed ``serve`` arguments; raises SystemExit(2) with a message on bad input."""
-    import viser
-
+    """(server, app) from parsed ``serve`` arguments; raises SystemExit(2) with a message on bad input.
+    ``app.url`` is the URL to open (with the token), ``app.security`` the :class:`SecurityPolicy`."""
     from .simulate import _all_methods
 
     method = args.method
@@ -1232,9 +1264,21 @@ def build(args: argparse.Namespace, threads: bool = True):
         except MeshLoadError as exc:
             raise SystemExit(f"touchreg serve: {exc}") from exc
     s = session.settings
+    # -- security (sec): token and Origin/Host policy first (a bad flag must not start anything)
+    try:
+        token = security.resolve_token(token=getattr(args, "token", None), token_file=getattr(args, "token_file", None),
+                                       no_token=getattr(args, "no_token", False), host=args.host)
+        policy = security.SecurityPolicy.for_bind(args.host, token, getattr(args, "allow_origin", ()),
+                                                  getattr(args, "allow_host", ()))
+        limits = {"max_speed": args.max_speed} if getattr(args, "max_speed", None) else {}
+        if getattr(args, "workspace", None):
+            limits["workspace"] = Workspace.parse(args.workspace)
+    except (security.SecurityError, HardwareError) as exc:
+        session.close()
+        raise SystemExit(f"touchreg serve: {exc}") from exc
     try:
         rig = hardware_rig(args.ft, args.arm, realtime=True, model=session.model, scenario=session.scenario,
-                           seed=s.seed)
+                           seed=s.seed, **limits)
         rig.start()
     except (HardwareError, ValueError) as exc:
         session.close()
@@ -1242,10 +1286,15 @@ def build(args: argparse.Namespace, threads: bool = True):
     factory = None
     if rig.simulated:
         def factory(model, scenario, seed):
-            return simulated_rig(model, scenario, seed, realtime=True)
-    server = viser.ViserServer(host=args.host, port=args.port, label="touchreg", verbose=False)
+            # a new part (mesh or mode): a new default box unless --workspace set one
+            return simulated_rig(model, scenario, seed, realtime=True, **limits)
+    server = security.create_server(policy, host=args.host, port=args.port, label="touchreg", verbose=False)
     app = WebApp(server, session, rig, n_draw=args.draw, auto_confirm=args.auto_confirm, export_path=args.export,
                  rig_factory=factory, threads=threads)
+    app.security = policy
+    app.url = security.token_url(server, policy)
+    policy.on_refused = lambda r: app._note_all("Connection refused", r.describe()[0].upper() + r.describe()[1:],
+                                                "red", 10.0)
     return server, app
 
 
@@ -1264,15 +1313,22 @@ def main(args: argparse.Namespace | list[str] | None = None) -> int:
             return 2
         raise
     s, rig = app.session.settings, app.rig
-    url = f"http://{server.get_host()}:{server.get_port()}"
+    url = app.url  # security (sec): carries the token
     print(f"touchreg serve: '{s.object}' ({app.session.model.n_faces} faces), {s.mode} mode, selection {s.method}, "
           f"{s.particles} particles, seed {s.seed}")
     print(f"  hardware: {rig.description}")
     if app.session.view.n_contacts:
         print(f"  resumed {app.session.view.n_contacts} contacts from {app.session.log.path}")
     print(f"  session log: {app.session.log.path}")
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"  WARNING: listening on {args.host}: anyone who can reach this port can drive the registration")
+    if rig.can_move and rig.workspace is not None:
+        print(f"  workspace (robot frame): {rig.workspace.describe()}; speed limit {rig.max_speed:g}/s")
+    if app.security.token is None:
+        print("  no access token (--no-token): any program on this machine can drive the arm")
+    if not security.is_loopback(args.host):
+        import socket
+
+        other = f"http://{socket.gethostname()}:{server.get_port()}/?token={app.security.token}"
+        print(f"  listening on {args.host}: from another device open {other} (or this machine's IP address)")
     print(f"\n  open {url} in a browser\n", flush=True)
     if args.scripted_operator:
         if not rig.simulated:
@@ -1288,6 +1344,7 @@ def main(args: argparse.Namespace | list[str] | None = None) -> int:
     finally:
         app.close()
         server.stop()
+        security.gate_of(server).close()
     return 0
 
 
