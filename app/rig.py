@@ -94,12 +94,25 @@ class _LimitedArm:
     def __getattr__(self, name):
         return getattr(self._rig.arm, name)
 
+    @property
+    def clock(self) -> _LimitedArm:
+        return self  # guarded_move waits through this clock: every wait sees Stop (e.g. the rest-bias wait)
+
+    def now(self) -> float:
+        c = getattr(self._rig.arm, "clock", None)
+        return c.now() if c is not None else time.monotonic()
+
+    def sleep(self, dt: float) -> None:
+        self._check()
+        c = getattr(self._rig.arm, "clock", None)
+        c.sleep(dt) if c is not None else time.sleep(dt)
+        self._check()
+
     def _check(self) -> None:
         if self._rig._generation != self._gen:
             raise HardwareError("stopped by the operator (Stop motion)")
 
     def _limit(self, delta, speed) -> tuple[np.ndarray, float]:
-        self._check()
         delta = np.asarray(delta, float)
         ws = self._rig.workspace
         if ws is not None:
@@ -110,10 +123,16 @@ class _LimitedArm:
         return delta, min(float(speed), self._rig.max_speed)
 
     def start_move(self, delta, speed) -> None:
-        self._rig.arm.start_move(*self._limit(delta, speed))
+        d, v = self._limit(delta, speed)
+        with self._rig._motion_lock:
+            self._check()
+            self._rig.arm.start_move(d, v)
 
     def move_relative(self, delta, speed) -> None:
-        self._rig.arm.move_relative(*self._limit(delta, speed))
+        self.start_move(delta, speed)
+        arm = self._rig.arm
+        while arm.is_moving():
+            self.sleep(0.002)
         self._check()
 
 
@@ -158,6 +177,7 @@ class Rig:
         self.workspace = workspace
         self.max_speed = float(max_speed)
         self._generation = 0  # bumped by halt(): a running guarded move sees it and stops
+        self._motion_lock = threading.Lock()  # a move starts either before halt() (and is stopped) or is refused
         self.arm = arm
         self.world = world
         self.realtime = realtime
@@ -207,6 +227,7 @@ class Rig:
         return self
 
     def stop(self) -> None:
+        self.halt()  # a guarded move still running on this rig ends (its clock may stop with the world)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(2.0)
@@ -418,9 +439,10 @@ class Rig:
 
     def halt(self) -> None:
         """Stop now, and make any running guarded move or free move give up (it sees the new generation)."""
-        self._generation += 1
-        if self.can_move:
-            self.arm.stop()
+        with self._motion_lock:
+            self._generation += 1
+            if self.can_move:
+                self.arm.stop()
 
     def guarded(self, direction, max_travel: float | None = None, name: str = "guarded move") -> GuardedMoveResult:
         """A two-speed guarded move along ``direction`` from where the tip is (blocking). On contact the

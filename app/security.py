@@ -136,6 +136,8 @@ class SecurityPolicy:
     # -- checks (pure: used by the gate and by the tests) ----------------------------------------------------
     def host_ok(self, host_header: str | None) -> bool:
         name = _host_name(host_header)
+        if name == "":
+            return False
         if name is None:
             return False
         if name in self.allowed_hosts:
@@ -277,9 +279,9 @@ class Gate:
     # -- HTTP / handshake ---------------------------------------------------------------------------------------
     def process_request(self, connection, request):
         headers = request.headers
-        host = headers.get("Host")
-        origin = headers.get("Origin")
-        is_ws = "websocket" in headers.get("Upgrade", "").lower()
+        host = _one(headers, "Host")
+        origin = _one(headers, "Origin")
+        is_ws = "websocket" in (_one(headers, "Upgrade") or "").lower()
         url = urlsplit(request.path)
         peer = _peer(connection)
         if not self.policy.host_ok(host):
@@ -428,14 +430,15 @@ class Gate:
                                     self.policy.max_messages_per_second)
                     await bucket.take()
                     raw = await recv(*args, **kwargs)
-                    if _acceptable(raw):
+                    if _acceptable(raw, self._gui_handle):
                         return raw
                     self.dropped_messages += 1
                     bad += 1
                     if bad > self.policy.max_bad_messages:
                         log.warning("client %s sent %d malformed messages: disconnected", _peer(connection), bad)
                         await connection.close(1008, "malformed messages")
-                        return await recv(*args, **kwargs)  # raises ConnectionClosed: viser tears down
+                        while True:  # drain what was buffered until recv raises ConnectionClosed
+                            await recv(*args, **kwargs)
 
             connection.recv = limited_recv
             return await handler(connection)
@@ -445,9 +448,40 @@ class Gate:
     def close(self) -> None:
         self._notes.shutdown(wait=False)
 
+    def _gui_handle(self, uuid):
+        server = getattr(self, "server", None)
+        if server is None:
+            return None
+        return server.gui._gui_input_handle_from_uuid.get(uuid)  # viser 1.1.1 internals (pinned)
 
-def _acceptable(raw) -> bool:
-    """A message viser can decode, and a GuiUpdateMessage that only sets ``value`` (what viser's client sends)."""
+
+def _value_ok(handle, value) -> bool:
+    """A value the control could have produced: the type of its current value, finite, within min/max, one of
+    its options; nothing for a disabled control. viser casts and stores whatever arrives (an int of 1e300
+    then cannot be serialized: every client's connection breaks on the broadcast)."""
+    if getattr(handle, "disabled", False):
+        return False
+    cur = handle._impl.value
+    if isinstance(cur, bool):
+        return isinstance(value, bool)
+    if isinstance(cur, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) < 1e15:
+            return False  # also NaN
+        lo, hi = getattr(handle, "min", None), getattr(handle, "max", None)
+        return (lo is None or value >= lo) and (hi is None or value <= hi)
+    if isinstance(cur, str):
+        options = getattr(handle, "options", None)
+        return isinstance(value, str) and len(value) <= 10_000 and (options is None or value in options)
+    if isinstance(cur, tuple):
+        return (isinstance(value, (list, tuple)) and len(value) == len(cur)
+                and all(isinstance(v, type(c)) or (isinstance(c, float) and isinstance(v, int)) for v, c in
+                        zip(value, cur, strict=True)))
+    return True
+
+
+def _acceptable(raw, gui_handle=lambda uuid: None) -> bool:
+    """A message viser can decode, and a GuiUpdateMessage that only sets ``value`` (what viser's client sends)
+    to a value the control could have produced (:func:`_value_ok`)."""
     if not isinstance(raw, (bytes, bytearray)):
         return False
     try:
@@ -461,10 +495,19 @@ def _acceptable(raw) -> bool:
             upd = m.get("updates")
             if not isinstance(upd, dict) or set(upd) != {"value"}:
                 return False
+            handle = gui_handle(m.get("uuid"))
+            if handle is not None and not _value_ok(handle, upd["value"]):
+                return False
         Message.deserialize(raw)
         return True
     except Exception:  # noqa: BLE001 - anything viser could not decode is dropped here, not in its consumer
         return False
+
+
+def _one(headers, name: str) -> str | None:
+    """A header that must appear at most once (a repeated Host or Origin is refused: "" never matches)."""
+    values = headers.get_all(name)
+    return None if not values else values[0] if len(values) == 1 else ""
 
 
 def _safe(fn, *args) -> None:
@@ -587,6 +630,7 @@ def create_server(policy: SecurityPolicy, **viser_kwargs):
         raise RuntimeError("viser did not open its server through websockets.asyncio.server.serve: the "
                            "transport gate (Origin/Host/token checks) is NOT installed; refusing to serve")
     gate.port = server.get_port()
+    gate.server = server
     server.touchreg_gate = gate
     return server
 

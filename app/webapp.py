@@ -792,7 +792,7 @@ class WebApp:
             self.rig.halt()
             self._note_all("Motion stopped", "The tab that commanded the motion disconnected; the arm was stopped.",
                            "orange")
-            self.session_note("safety", event="commanding tab disconnected: motion stopped", client=client_id)
+            self.session_note("safety", what="commanding tab disconnected: motion stopped", client=client_id)
 
     def _update_roles(self) -> None:
         for cid, (role, take, _) in list(self._roles.items()):
