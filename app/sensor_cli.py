@@ -131,8 +131,9 @@ def _live(sensor: SerialStreamSensor, args: argparse.Namespace, out: TextIO) -> 
     last_err: str | None = None
     last_print = 0.0
     end = None if args.duration is None else time.monotonic() + args.duration
+    stop = getattr(args, "stop_event", None)  # tests end the live view on a condition, not a wall-clock guess
     out.write(f"{sensor.device_name} on {sensor.url} — keep the probe still for the bias; Ctrl-C to quit\n")
-    while end is None or time.monotonic() < end:
+    while (end is None or time.monotonic() < end) and not (stop is not None and stop.is_set()):
         time.sleep(0.1)
         h = sensor.health()
         for ev in det.poll(sensor):

@@ -44,7 +44,14 @@ def _require_browser():
         pytest.skip(missing)
 
 
+# Generous limits: these tests share two cores with software WebGL and, in CI, other jobs (load 4+). Every
+# wait is on a condition; the numbers only bound how long a broken app can hang the run.
+SLOW = float(os.environ.get("TOUCHREG_TEST_SLOW", "3"))
+ACTION_MS = 120_000  # Playwright's per-action limit (default 30 s: clicks timed out under load)
+
+
 def wait_for(pred, timeout=20.0, what="condition", app=None):
+    timeout *= SLOW
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if pred():
@@ -71,15 +78,23 @@ def env(tmp_path_factory):
     app.notes = notes  # shown when a wait times out
     pw = sync_playwright().start()
     browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-    page = browser.new_page(viewport={"width": 1100, "height": 760})
-    page.goto(f"http://127.0.0.1:{server.get_port()}")
-    page.wait_for_selector(CANVAS, timeout=30000)
+    context = browser.new_context(viewport={"width": 1100, "height": 760})
+    context.set_default_timeout(ACTION_MS)
+    # every CSP violation of the page, recorded from before its first script runs
+    context.add_init_script("""window.__csp = []; document.addEventListener('securitypolicyviolation', e =>
+        window.__csp.push([e.violatedDirective, e.blockedURI, e.sourceFile, e.lineNumber]));""")
+    page = context.new_page()
+    first = page.goto(app.url)  # the URL `touchreg serve` prints: it carries the token
+    page.wait_for_selector(CANVAS, timeout=ACTION_MS)
     wait_for(lambda: len(server.get_clients()) == 1, what="the tab to connect")
-    yield {"app": app, "server": server, "page": page, "browser": browser}
+    state = {"stopped": False}
+    yield {"app": app, "server": server, "page": page, "browser": browser, "context": context, "first": first,
+           "state": state}
     browser.close()
     pw.stop()
     app.close()
-    server.stop()
+    if not state["stopped"]:
+        server.stop()
 
 
 def shot(page) -> np.ndarray:
@@ -107,10 +122,17 @@ def changed_after(page, toggle, settle=0.8) -> float:
     raise AssertionError(f"the canvas keeps changing size ({before.shape} vs {after.shape})")
 
 
+def camera_applied(client, t0: float) -> None:
+    """The browser applied a camera the server set: it reports its camera back after ``t0``; then one more
+    moment for the frame to be drawn."""
+    wait_for(lambda: client.camera.update_timestamp > t0, 20, "the browser to apply the camera")
+    time.sleep(0.5)
+
+
 def press(page, name: str) -> None:
     """A real mouse click on a panel button (``force``: no actionability polling, which costs seconds
     per click when software WebGL keeps the page busy)."""
-    page.get_by_role("button", name=name, exact=True).click(force=True)
+    page.get_by_role("button", name=name, exact=True).click(force=True, timeout=ACTION_MS)
 
 
 def text_of(page, needle: str) -> str:
@@ -152,8 +174,10 @@ def test_force_readout_follows_the_probe_pressing_the_part(env):
     wait_for(lambda: force() > f_free + 12.0, 10, "the force readout to rise")  # ~20 N per unit pressed
     for _ in range(2):  # back to where the first jog stopped (still touching), then free
         wait_for(lambda: not app.rig.state().moving, 5, "the jog to end")
+        z0 = app.rig.arm.true_tip_position()[2]
         press(page, "+Z")
-        time.sleep(0.3)
+        wait_for(lambda z0=z0: app.rig.arm.true_tip_position()[2] > z0 + 0.9 and not app.rig.state().moving, 10,
+                 "the 1-unit jog up", app)
     wait_for(lambda: force() < f_free + 1.0, 10, "the force readout to drop after releasing")
 
 
@@ -164,9 +188,10 @@ def test_mouse_click_on_the_mesh_starts_there(env):
     wait_for(lambda: app.rig.state().pending is not None and not app.rig.state().moving, 10, "a detected contact", app)
     p = app.rig.world.to_object(app.rig.state().pending.position)[0]
     client = next(iter(server.get_clients().values()))
+    t0 = time.time()
     client.camera.position = tuple(p + np.array([30.0, -60.0, 90.0]))
     client.camera.look_at = tuple(p)  # after the position: setting the position moves look_at along
-    time.sleep(1.0)
+    camera_applied(client, t0)
     box = page.locator(CANVAS).bounding_box()
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     wait_for(lambda: app.indicated is not None, 10, "the click to reach the server")
@@ -196,8 +221,10 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
                  or len(app.notes) > k, 30, "the touch", app)
         if app.rig.state().pending is not None:
             break
+        old = before
         press(page, "New suggestion")
-        time.sleep(1.0)
+        wait_for(lambda o=old: np.linalg.norm(np.array(page.evaluate(get_pos)) - o) > 1e-3, 20,
+                 "the new suggestion in the browser", app)
         before = np.array(page.evaluate(get_pos))
     press(page, "Confirm contact")
     wait_for(lambda: len(app.session.contacts) == 2, 20, "the contact to be added")
@@ -208,9 +235,10 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
     # after two contacts the particles spread over the part: back to the overview, hide them, compare
     client = next(iter(env["server"].get_clients().values()))
     cam = env["server"].initial_camera
+    t0 = time.time()
     client.camera.position = tuple(cam.position)
     client.camera.look_at = tuple(cam.look_at)
-    time.sleep(1.0)
+    camera_applied(client, t0)
 
     def particles(visible):
         app.h["particles"].visible = visible
@@ -222,14 +250,15 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
 
 
 def test_a_second_tab_watches_and_cannot_command(env):
-    page, app, browser = env["page"], env["app"], env["browser"]
+    page, app = env["page"], env["app"]
     n = len(app.session.contacts)
     assert page.get_by_text("This tab is the operator").count() > 0
     page.set_viewport_size({"width": 480, "height": 360})  # two software-rendered tabs share 2 cores
     t0 = time.monotonic()
-    page2 = browser.new_page(viewport={"width": 900, "height": 640})
+    page2 = env["context"].new_page()  # same browser profile: it has the cookie
+    page2.set_viewport_size({"width": 900, "height": 640})
     page2.goto(page.url)
-    page2.wait_for_selector(CANVAS, timeout=30000)
+    page2.wait_for_selector(CANVAS, timeout=ACTION_MS)
     wait_for(lambda: page2.get_by_text("Watching").count() > 0, 15, "the second tab to be told it watches")
     print(f"second tab up after {time.monotonic() - t0:.1f} s")
     press(page2, "Confirm contact")
@@ -238,3 +267,65 @@ def test_a_second_tab_watches_and_cannot_command(env):
     wait_for(lambda: sum("watching" in str(a).lower() for a in app.notes) >= 2, 10, "the second refusal")
     assert len(app.session.contacts) == n
     page2.close()
+
+
+# -- security (sec): the token flow, the headers and the CSP in a real browser -----------------------------------
+def test_the_token_url_signs_in_and_reload_works_without_it(env):
+    page, app, server = env["page"], env["app"], env["server"]
+    assert "token=" in app.url and "token=" not in page.url  # traded for the cookie, gone from the address bar
+    cookies = {c["name"]: c for c in env["context"].cookies()}
+    c = cookies[f"touchreg_token_{server.get_port()}"]
+    assert c["httpOnly"] and c["sameSite"] == "Strict" and c["value"] == app.security.token
+    assert page.evaluate("document.cookie") == ""  # HttpOnly: page scripts cannot read it
+    page.reload()
+    page.wait_for_selector(CANVAS, timeout=ACTION_MS)
+    wait_for(lambda: len(server.get_clients()) == 1 and page.get_by_text("This tab is the operator").count() > 0,
+             30, "the reloaded tab to connect and command", app)
+
+
+def test_a_browser_without_the_cookie_is_refused(env):
+    server = env["server"]
+    other = env["browser"].new_context()  # a fresh profile: no cookie
+    try:
+        p = other.new_page()
+        r = p.goto(f"http://127.0.0.1:{server.get_port()}/")
+        assert r.status == 403 and "needs the access token" in p.content()
+        r = p.goto(f"http://127.0.0.1:{server.get_port()}/?token=not-the-token-123")
+        assert r.status == 403
+        assert p.locator(CANVAS).count() == 0
+    finally:
+        other.close()
+
+
+def test_frame_and_csp_headers_are_sent_and_the_app_runs_under_them(env):
+    page, first = env["page"], env["first"]
+    h = page.request.get(page.url).headers  # the page itself (same cookie jar)
+    assert h["x-frame-options"] == "DENY" and "frame-ancestors 'none'" in h["content-security-policy"]
+    assert h["x-content-type-options"] == "nosniff" and h["referrer-policy"] == "no-referrer"
+    assert first.headers["x-frame-options"] == "DENY"  # the sign-in response too
+    # the app rendered and worked above (clicks, WebGL, the WebSocket); no violation but one: the Emscripten
+    # bindings of viser's Gaussian-splat sorter worker build functions from strings ('unsafe-eval', which the
+    # policy withholds); touchreg draws no splats
+    violations = page.evaluate("window.__csp")
+    other = [v for v in violations if not (v[0] == "script-src" and v[1] == "eval")]
+    assert not other, other
+    # a frame of the app inside another page is refused by the browser
+    framer = env["browser"].new_page()
+    try:
+        framer.set_content(f'<iframe id="f" src="{page.url}"></iframe>')
+        framer.wait_for_timeout(1000)
+        frame = framer.frame_locator("#f")
+        assert frame.locator(CANVAS).count() == 0
+    finally:
+        framer.close()
+
+
+def test_the_page_says_when_the_server_is_gone(env):
+    page, app, server = env["page"], env["app"], env["server"]
+    banner = page.locator("#touchreg-connection-banner")
+    assert banner.count() == 1 and not banner.is_visible()
+    app.close()
+    server.stop()
+    env["state"]["stopped"] = True
+    banner.wait_for(state="visible", timeout=ACTION_MS)
+    assert "Connection to the touchreg server lost" in banner.inner_text()

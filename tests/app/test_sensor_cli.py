@@ -55,35 +55,69 @@ def test_builtin_fake_device(capsys) -> None:
     assert len(cap.out.strip().splitlines()) == 6 and "fake robotiq device" in cap.err
 
 
+def _live_until(args, out, predicate, what, timeout=120.0) -> int:
+    """Run the live view in a thread until ``predicate(text)`` holds (generous deadline; the machine may be
+    loaded), then stop it. Returns its exit code."""
+    import threading
+    import time
+
+    args.stop_event = threading.Event()
+    rc = {}
+    t = threading.Thread(target=lambda: rc.setdefault("rc", args.func(args, out=out, err=io.StringIO())))
+    t.start()
+    end = time.monotonic() + timeout
+    try:
+        while not predicate(out.getvalue()):
+            assert time.monotonic() < end and t.is_alive(), f"no {what} in the live view:\n{out.getvalue()}"
+            time.sleep(0.05)
+    finally:
+        args.stop_event.set()
+        t.join(60)
+    return rc["rc"]
+
+
 def test_live_mode_shows_state_and_contact(tmp_path) -> None:
     dev = FakeFT300(PtyTransport(str(tmp_path / "tty")), seed=3).start()  # demo signal: a press every 4 s
-    out, err = io.StringIO(), io.StringIO()
+    out = io.StringIO()
     parser = argparse.ArgumentParser()
     sensor_cli.add_parser(parser.add_subparsers())
-    args = parser.parse_args(["sensor", f"robotiq:{dev.url}", "--duration", "3.6", "--direction=-z"])
+    args = parser.parse_args(["sensor", f"robotiq:{dev.url}", "--duration", "600", "--direction=-z"])
     try:
-        rc = args.func(args, out=out, err=err)
+        rc = _live_until(args, out, lambda t: "armed (F_on" in t and "CONTACT" in t, "contact")
     finally:
         dev.stop()
     text = out.getvalue()
     assert rc == 0
     assert "streaming" in text and "Hz" in text and "crc 0" in text
-    assert "armed (F_on" in text and "CONTACT" in text  # the demo press at t = 2..3 s
+    assert "armed (F_on" in text and "CONTACT" in text  # the demo press at t = 2..3 s (of every 4 s)
 
 
 def test_live_mode_reports_an_unplugged_cable(tmp_path) -> None:
-    import threading
     dev = FakeFT300(PtyTransport(str(tmp_path / "tty")), seed=4).start()
     out = io.StringIO()
     parser = argparse.ArgumentParser()
     sensor_cli.add_parser(parser.add_subparsers())
-    args = parser.parse_args(["sensor", f"robotiq:{dev.url}", "--duration", "1.5"])
-    threading.Timer(0.6, dev.unplug).start()
+    args = parser.parse_args(["sensor", f"robotiq:{dev.url}", "--duration", "600"])
+    import threading
+
+    # unplug once the live view shows the stream (not at a fixed time: the open may take longer than that)
+    def unplug_when_streaming():
+        import time
+
+        end = time.monotonic() + 120
+        while "streaming" not in out.getvalue() and time.monotonic() < end:
+            time.sleep(0.05)
+        dev.unplug()
+
+    threading.Thread(target=unplug_when_streaming, daemon=True).start()
     try:
-        assert args.func(args, out=out, err=io.StringIO()) == 0
+        assert _live_until(args, out, lambda t: "[disconnected]" in t, "disconnect report") == 0
     finally:
         dev.stop()
-    assert "[disconnected]" in out.getvalue() and "check the USB cable" in out.getvalue()
+    # the read that fails says "check the USB cable"; a moment later the reconnect attempts say "no such device
+    # — check the cable": the live view (10 Hz) shows whichever is current, both name the cable
+    text = out.getvalue()
+    assert "[disconnected]" in text and ("check the USB cable" in text or "check the cable" in text), text
 
 
 def test_ctrl_c_exits_cleanly(tmp_path, monkeypatch) -> None:
