@@ -199,6 +199,7 @@ class WebApp:
         self._update_pointer(client.client_id)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        self.commands.stop_motion_of(client.client_id)
         with self._pointer_lock:
             self._pointers.pop(client.client_id, None)
         self.clients.disconnect(client)

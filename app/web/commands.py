@@ -135,6 +135,8 @@ class Commands:
         self.latencies: list[float] = []  # confirm -> suggestion sent, seconds
         self.motion_stop = threading.Event()
         self._motion: threading.Thread | None = None
+        self._motion_client: int | None = None  # the tab whose motion runs: its disconnect stops it
+        self._jog_client: int | None = None  # the tab that jogged last
         self._prepared_serial = -1
         self._sensor_state: SensorState | None = None
 
@@ -174,6 +176,7 @@ class Commands:
                                 "wait or press Stop motion.", "orange")
             return None
         self.motion_stop.clear()
+        self._motion_client = client_id
 
         def run():
             try:
@@ -416,6 +419,7 @@ class Commands:
 
     # -- motion (simulated / motion-capable arms) ----------------------------------------------------------------
     def jog_step(self, client_id, delta) -> None:
+        self._jog_client = client_id
         try:
             self.rig.jog(delta)
         except HardwareError as exc:
@@ -443,10 +447,22 @@ class Commands:
         st = self.rig.state()
         if st.tip is None or st.busy is not None:
             return
+        self._jog_client = client_id
         try:
             self.rig.jog(target - st.tip, speed=2.0 * self.rig.jog_speed)
         except HardwareError as exc:
             self.clients.notify(client_id, "Jog", str(exc), "orange")
+
+    def stop_motion_of(self, client_id: int) -> None:
+        """A tab that closes (or loses its connection) mid-motion stops the motion it commanded."""
+        mine = self.motion_busy() and self._motion_client == client_id
+        jogging = self._jog_client == client_id and self.rig.can_move and self.rig.state().moving
+        if mine or jogging:
+            self.motion_stop.set()
+            self.rig.halt()
+            self.clients.notify_all("Motion stopped", "The tab that commanded the motion disconnected; the arm was "
+                                    "stopped.", "orange")
+            self.log_note("safety", event="commanding tab disconnected: motion stopped", client=client_id)
 
     def halt(self, client_id) -> None:
         self.motion_stop.set()
