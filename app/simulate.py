@@ -139,8 +139,14 @@ class ClusterError(RuntimeError):
     """The Dask cluster cannot run the trials (unreachable, missing package, workers with other code)."""
 
 
-_TRIAL_MODULES = ("touchreg.app.meshes", __name__)  # besides touchreg.core and the shipped meshes
 _FINGERPRINT: list[str] = []
+
+
+def _trial_modules() -> list[str]:
+    """The app modules a trial runs through besides touchreg.core: mesh loading, this runner, and wherever the
+    model, scenario and selector factories live."""
+    names = ["touchreg.app.meshes", __name__] + [f.__module__ for f in (get_model, get_scenario, make_selector)]
+    return list(dict.fromkeys(names))
 
 
 def trial_fingerprint() -> str:
@@ -157,7 +163,7 @@ def trial_fingerprint() -> str:
     h = hashlib.sha256()
     files = [f for pkg in (core, static) for f in sorted(Path(pkg.__file__).parent.iterdir())
              if f.suffix in (".py", ".stl", ".json")]
-    files += [Path(importlib.import_module(m).__file__) for m in _TRIAL_MODULES]
+    files += [Path(importlib.import_module(m).__file__) for m in _trial_modules()]
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     for dist in ("numpy", "scipy", "numba", "trimesh"):
