@@ -37,6 +37,7 @@ __all__ = [
     "SensorHealth",
     "ForceSensor",
     "BufferedSensor",
+    "wrenches_to_array",
 ]
 
 
@@ -91,6 +92,16 @@ class Wrench:
     @classmethod
     def from_vector(cls, t: float, seq: int, v: Sequence[float]) -> Wrench:
         return cls(float(t), int(seq), *(float(x) for x in v[:6]))
+
+
+def wrenches_to_array(samples: Sequence[Wrench]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (N,), seq (N,), values (N,6)) from a list of wrenches (the frame conversion works on arrays)."""
+    if not samples:
+        return np.empty(0), np.empty(0, dtype=np.int64), np.empty((0, 6))
+    t = np.fromiter((w.t for w in samples), float, len(samples))
+    seq = np.fromiter((w.seq for w in samples), np.int64, len(samples))
+    vals = np.array([(w.fx, w.fy, w.fz, w.tx, w.ty, w.tz) for w in samples], dtype=float)
+    return t, seq, vals
 
 
 class SensorState(enum.Enum):
