@@ -654,8 +654,9 @@ class FakeURController:
         if "timestamp" in names:  # the controller's clock ticks evenly, whatever this thread's jitter
             vals[names.index("timestamp")] = c.next_t - self.t0
         pkg = pack_package(PackageType.DATA_PACKAGE, bytes([rid]) + encode_values(types, vals))
-        # no bursts after a stall of this thread: the next package is one period from now at the latest
-        c.next_t = c.next_t + c.period if now - c.next_t < 5 * c.period else now + c.period
+        # the controller's clock does not stall with this thread: catch up on short stalls (the client sees a
+        # burst with the right timestamps, as after a network hiccup); skip ahead after long ones
+        c.next_t = c.next_t + c.period if now - c.next_t < 50 * c.period else now + c.period
         if now < self._hold_until:
             if c.held is None:
                 c.held = []

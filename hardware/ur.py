@@ -773,6 +773,7 @@ class _Command:
     target: np.ndarray | None  # ball centre, mm (moves)
     started: bool = False
     done: bool = False
+    reported: bool = False  # its fault was raised to the caller
 
 
 class URArm:
@@ -982,8 +983,19 @@ class URArm:
             self.conn.wait_for(lambda: False, 0.005)
 
     def is_moving(self) -> bool:
-        """Whether the last command still runs (raises the fault if the arm stopped for one)."""
-        st = self._check()
+        """Whether the last command still runs.  A fault that ends our running move (safety stop, program
+        stopped, connection lost) is raised once, to whoever waits on that move (a guarded move, a
+        ``move_relative``); after that, and when no move of ours runs, a faulted arm is simply not moving
+        (the app's status panel polls this too) and :attr:`state` tells why."""
+        try:
+            st = self._check()
+        except HardwareError:
+            with self._lock:
+                c = self._cmd
+                if c is not None and c.kind == "move" and not c.reported:
+                    c.done = c.reported = True
+                    raise
+            return False
         with self._lock:
             c = self._cmd
             if c is not None and not c.done and not c.started:
@@ -998,6 +1010,7 @@ class URArm:
                                     f"the controller did not run the motion program within "
                                     f"{self.config.start_timeout:g} s — (e-Series) is the robot in remote "
                                     f"control mode?{' Controller says: ' + msgs if msgs else ''}")
+                        c.reported = True
                         raise self._fault[1]  # type: ignore[index]
             if c is not None and not c.done:
                 return True

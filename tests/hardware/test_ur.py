@@ -40,9 +40,10 @@ from touchreg.hardware.ur import (
 from touchreg.hardware.wrench import ForceSensor, SensorState
 
 DEADLINE = 30.0  # s: every wait for a condition (loaded machine)
-# The guarded moves' detector: stale after 0.5 s without a sample instead of 0.1 s. The fake, the adapter and
-# the test share one Python process on a machine at load ~20, where a thread can wait >0.1 s for its turn.
-GUARD = GuardedMoveConfig(coarse_speed=10.0, contact=ContactConfig(stale_timeout=0.5))
+# The guarded moves' detector: stale after 2 s without a sample instead of 0.1 s. The fake, the adapter and
+# the test share one Python process on a machine seen at load 20-40, where a thread waited >0.5 s for its turn.
+STALE = 2.0
+GUARD = GuardedMoveConfig(coarse_speed=10.0, contact=ContactConfig(stale_timeout=STALE))
 TCP = (0.0, 0.0, 0.12)  # ball centre 120 mm along the tool z axis (the fake's tool)
 T_PART = np.eye(4)
 T_PART[:3, 3] = [400.0, -50.0, 5.0]
@@ -296,6 +297,9 @@ def test_emergency_stop(cell):
     with pytest.raises(HardwareError, match="emergency stop") as ei:
         cell.arm.is_moving()
     assert ei.value.kind is ErrorKind.ARM
+    # raised once, to the waiter of the interrupted move; then the arm is just not moving (status panels poll)
+    assert cell.arm.is_moving() is False and cell.arm.state is ArmState.EMERGENCY_STOP
+    assert "emergency stop" in cell.arm.last_error
     n = len(cell.fake.programs)
     with pytest.raises(HardwareError, match="emergency stop"):
         cell.arm.start_move(np.array([1.0, 0.0, 0.0]), 5.0)
@@ -363,7 +367,15 @@ def test_packet_delay_beyond_the_deadline_is_a_lost_connection(cell):
     assert wait(lambda: cell.arm.state is ArmState.READY)
 
 
-def test_short_packet_delay_keeps_the_controllers_sample_spacing(cell):
+def test_short_packet_delay_keeps_the_controllers_sample_spacing(model):
+    c = Cell(model, deadline=3.0)  # the 0.3 s hold must not count as lost on a loaded machine
+    try:
+        _spacing(c)
+    finally:
+        c.close()
+
+
+def _spacing(cell: Cell) -> None:
     assert wait(lambda: cell.sensor.last_seq > 10)
     seq = cell.sensor.last_seq
     cell.fake.delay_packets(0.3)  # below the 1 s deadline: held, then delivered in one burst
@@ -451,6 +463,8 @@ def test_hardware_rig_ur_fake_shares_one_connection(demo_session_parts):
         assert rig.arm.conn is rig.sensor.conn and rig.fake_device.fake.rtde_connections == 1
         assert rig.can_move and rig.world is rig.fake_device.fake.world  # the operator's eyes
         assert np.allclose(rig.arm.tip_position(), rig.world.arm.true_tip_position(), atol=1e-6)
+        cfg = rig.guarded_config
+        rig.guarded_config = dataclasses.replace(cfg, contact=dataclasses.replace(cfg.contact, stale_timeout=STALE))
         res = rig.guarded([0.0, 0.0, -1.0], max_travel=3.0 * model.scale)
         assert res.ok, res.message
         assert abs(float(rig.world.true_distance(res.position)[0])) < 0.3
