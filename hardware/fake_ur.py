@@ -431,12 +431,28 @@ class FakeURController:
                 print(f"FakeURController physics: {exc!r}", file=sys.stderr)
 
     def _check_force(self) -> None:
+        t_prev, self._force_checked = getattr(self, "_force_checked", self.world.time), self.world.time
         if self.protective_stop_force is None or not self.world.arm.is_moving():
             return
-        if float(np.linalg.norm(self.contact_force())) > self.protective_stop_force:
-            self._log("protective_stop (force limit)")
-            self.safety_mode = SafetyMode.PROTECTIVE_STOP
-            self._halt()
+        limit = self.protective_stop_force
+        if float(np.linalg.norm(self.contact_force())) <= limit:
+            return
+        # A controller checks every 2 ms in real time; this thread may run late on a loaded machine. Put the
+        # arm where the limit was crossed (bisection on the known trajectory), as the controller would stop it.
+        arm, w = self.world.arm, self.world
+        lo, hi = t_prev, w.time
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            p = arm.positions_at(np.array([mid]))
+            if float(np.linalg.norm(w.contact_force(p, arm.velocities_at(np.array([mid])))[0])) > limit:
+                hi = mid
+            else:
+                lo = mid
+        p_stop = arm.positions_at(np.array(hi))
+        self._log("protective_stop (force limit)")
+        self.safety_mode = SafetyMode.PROTECTIVE_STOP
+        self._halt()
+        arm.teleport(p_stop)
 
     def _run_program(self) -> None:
         now = time.monotonic()

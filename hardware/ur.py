@@ -910,26 +910,26 @@ class URArm:
         self._fault = (state, HardwareError(f"{message} ({self.config.host})", ErrorKind.ARM, self.config.host))
 
     def _send(self, kind: str, program: str, target: np.ndarray | None) -> None:
-        with self._lock:
+        with self._lock:  # one lock for both: the command tracked is the last one the controller got
             # a stop is followed on the stream alone (moving = speed); a move from its program's run
             self._cmd = _Command(kind, time.monotonic(), self.conn.seq, target, done=kind == "stop")
-        self.conn.send_script(program)
+            self.conn.send_script(program)
 
     def _wait_idle(self) -> None:
         """Before a new motion program: let the previous one end (stopping our own move first), so that
         the next ``PLAYING`` on the stream is the new program's."""
         st = self.conn.state
         c = self._cmd
-        if not ((st is not None and st.runtime_state == RuntimeState.PLAYING) or (c is not None and not c.done)):
+        if not ((st is not None and st.runtime_state != RuntimeState.STOPPED) or (c is not None and not c.done)):
             return
         if c is not None and c.kind == "move" and not c.done:
             self.stop()
 
         since = time.monotonic()
 
-        def idle() -> bool:  # a package received after now that shows no program running
+        def idle() -> bool:  # a package received after now that shows no program running (nor paused)
             s = self.conn.state
-            return s is not None and s.t > since and s.runtime_state != RuntimeState.PLAYING
+            return s is not None and s.t > since and s.runtime_state == RuntimeState.STOPPED
 
         if not self.conn.wait_for(idle, self.config.start_timeout + self.config.deadline):
             raise HardwareError(f"a program is running on the robot ({self.config.host}) — stop it on the teach "
@@ -972,6 +972,7 @@ class URArm:
     def move_relative(self, delta: np.ndarray, speed: float) -> None:
         """:meth:`start_move`, then wait until the motion is done (raises on a fault or a timeout)."""
         self.start_move(delta, speed)
+        cmd = self._cmd
         dist = float(np.linalg.norm(delta))
         v = min(float(speed), self.config.max_speed)
         deadline = time.monotonic() + 3.0 * dist / v + 2.0 * self.config.start_timeout + 2.0
@@ -981,6 +982,13 @@ class URArm:
                 raise HardwareError(f"a {dist:.1f} mm move did not finish in time — check the robot "
                                     f"(speed slider on the pendant?)", ErrorKind.TIMEOUT, self.config.host)
             self.conn.wait_for(lambda: False, 0.005)
+        if cmd is None or cmd.kind != "move" or cmd.target is None:
+            return  # nothing was sent (a zero move)
+        miss = float(np.linalg.norm(self.tip_position() - cmd.target))
+        if miss > self.config.target_tolerance:  # e.g. stop() from another thread (a contact monitor)
+            raise HardwareError(f"the move stopped {miss:.1f} mm short of its target — it was stopped "
+                                f"({self.state.value}); check the robot and the sensor, then retry", ErrorKind.ARM,
+                                self.config.host)
 
     def is_moving(self) -> bool:
         """Whether the last command still runs.  A fault that ends our running move (safety stop, program

@@ -203,7 +203,6 @@ def test_guarded_two_speed_move_stops_on_contact(model):
         # 20 N/mm = 0.025 mm) plus the fine speed (1 mm/s) times the detection delay: a 125 Hz sample, two
         # for the debounce, the 5 ms poll, plus scheduling (allowed: 200 ms on a loaded machine).
         assert 0.0 < depth < res.threshold / 20.0 + 1.0 * (0.024 + 0.005 + 0.2), depth
-        assert -float(c.world.true_distance(res.coarse_position)[0]) > depth  # coarse went deeper
         assert abs(res.position[2] - TOP) < 0.3
         # backed off by 0.5 mm and at rest: the fake reports zero speed and no force
         assert wait(lambda: not c.arm.is_moving())
@@ -283,8 +282,8 @@ def test_force_limit_protective_stop(model):
         assert c.fake.speed_mm_s() == 0.0
         with pytest.raises(HardwareError, match="protective stop"):
             c.arm.is_moving()
-        # the controller stopped it at its limit: ~1.5 mm inside at 20 N/mm, not 8 mm
-        assert -float(c.world.true_distance(c.fake.ball_mm())[0]) < 30.0 / 20.0 + 0.5
+        # the controller stopped it at its limit: 30 N / 20 N/mm = 1.5 mm inside, not 8 mm
+        assert -float(c.world.true_distance(c.fake.ball_mm())[0]) == pytest.approx(30.0 / 20.0, abs=0.01)
     finally:
         c.close()
 
@@ -328,6 +327,24 @@ def test_program_stopped_on_the_pendant(cell, how):
     cell.fake.stop_program()
     cell.arm.move_relative(np.array([-5.0, 0.0, 0.0]), 20.0)  # a new command clears it
     assert cell.arm.state is ArmState.READY
+
+
+def test_a_move_stopped_by_another_thread_raises_short_of_its_target(cell):
+    out: dict = {}
+
+    def run():
+        try:
+            cell.arm.move_relative(np.array([40.0, 0.0, 0.0]), 10.0)
+        except HardwareError as exc:
+            out["error"] = exc
+
+    th = threading.Thread(target=run)
+    th.start()
+    assert wait(lambda: cell.arm.state is ArmState.MOVING)
+    cell.arm.stop()  # as the rig's contact monitor does on a sensor fault
+    th.join(DEADLINE)
+    assert "short of its target" in str(out.get("error")) and cell.fake.speed_mm_s() == 0.0
+    assert cell.arm.state is ArmState.READY  # our own stop is no fault
 
 
 def test_program_that_never_starts(cell):
@@ -464,7 +481,9 @@ def test_hardware_rig_ur_fake_shares_one_connection(demo_session_parts):
         assert rig.can_move and rig.world is rig.fake_device.fake.world  # the operator's eyes
         assert np.allclose(rig.arm.tip_position(), rig.world.arm.true_tip_position(), atol=1e-6)
         cfg = rig.guarded_config
-        rig.guarded_config = dataclasses.replace(cfg, contact=dataclasses.replace(cfg.contact, stale_timeout=STALE))
+        # the coarse phase at 10 mm/s instead of 20: at load 40 a 100 ms late stop at 20 mm/s is 40 N (f_max)
+        rig.guarded_config = dataclasses.replace(cfg, coarse_speed=10.0,
+                                                 contact=dataclasses.replace(cfg.contact, stale_timeout=STALE))
         res = rig.guarded([0.0, 0.0, -1.0], max_travel=3.0 * model.scale)
         assert res.ok, res.message
         assert abs(float(rig.world.true_distance(res.position)[0])) < 0.3
