@@ -490,8 +490,12 @@ def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=Non
     where = "fake controller on loopback" if fake is not None else ", ".join(sorted(hosts))
     rig.description = (f"Universal Robots ({where}): {'arm' if the_arm is not None else 'manual arm'}, "
                        f"{rig.sensor.device_name}")
-    if fake is not None:  # its stream shares this process (and the GIL): allow 0.5 s between samples, not 0.1
+    if fake is not None:
+        # The fake streams from this process: while the filter's compiled kernels hold the GIL its samples
+        # pause (seen: >0.3 s at load 40). Allow 2 s between samples before calling the data stale.
         rig.guarded_config = replace(rig.guarded_config,
-                                     contact=replace(rig.guarded_config.contact, stale_timeout=0.5))
+                                     contact=replace(rig.guarded_config.contact, stale_timeout=2.0))
+        rig.detector_config = replace(rig.detector_config, stale_timeout=2.0)
+        rig.detector = ContactDetector(rig.detector_config)
     rig.fake_device = _URCell(the_arm, fake if fake is not None else getattr(rig, "fake_device", None))
     return rig
