@@ -30,10 +30,18 @@ Structure: a bounding-volume hierarchy (BVH) over the triangles
   node boxes grown by ``r``. Accuracy: rounding only; measured ``|query(points).distance| <= 4e-14``
   (~3e-16 of the mesh size) at the touch points, and agreement with sphere tracing to its tolerance.
 
-Why a BVH and not a uniform grid with per-cell candidate lists: a grid is only faster when its cell
-matches the query distance, needs a fallback structure for far points to stay exact, and its memory grows
-with (object size / smallest feature)^3 or needs hashing; the BVH adapts to any mesh, is exact without a
-fallback, and a near-surface query already costs ~0.5-1 us on one core (~70-100x trimesh.proximity).
+Narrow-band grid in front of the tree (``_grid_kernels.py``, built on the first query, cached per mesh)
+---------------------------------------------------------------------------------------------------------
+Cells of 1-2.5 units (2 typical face sizes, clamped to 1/128-1/64 of the largest extent) within
+``GRID_BAND`` = 5% of the mesh size of the surface each list the primitives that can be nearest (and usually
+second-nearest) to a point of the cell, sorted by distance from the centre. Every nearest-primitive query
+(``query``, the filter kernels' ``signed_distance_point``) looks there first and takes the grid's answer only
+when it beats every other primitive by a guard far above rounding; ties (shared edges and vertices, split
+slivers) and points outside the band go to the BVH. The answers are therefore the BVH's, bit for bit
+(``tests/core/test_grid.py``). Memory: 7-15 MB for the shipped objects (A 7.0, B 12.4, C 15.4, demo
+13.8 MB), at most ``GRID_MAX_CELLS`` x 4 bytes + ``GRID_MAX_ENTRIES`` x 8 bytes (72 MB) for any mesh; past
+that the grid is left empty and the BVH answers everything. Build 1.1-2.8 s for the shipped objects (one
+thread, measured on the shared machine at load ~15).
 
 Threads: each query kernel is ``parallel=True`` (``prange`` over chunks of 64 queries) and follows
 ``numba.set_num_threads``; with one thread, or fewer than ``PARALLEL_MIN_QUERIES`` queries, a serial twin
