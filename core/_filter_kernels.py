@@ -13,7 +13,7 @@ The equations are those of the numpy reference (``tests/core/reference_filter.py
 compare against to round-off) and of the docstrings of :func:`touchreg.core.filter.contact_update`,
 :func:`touchreg.core.filter.refine_rotations`, :func:`~touchreg.core.filter.roughen` and
 :func:`~touchreg.core.filter.move_anchors`. Geometry arguments ``geo`` are
-``MeshModel._geometry_args()``: ``(box, child, count, tri, stack_size, prim_topo, edge_normal,
+``MeshModel.kernel_args()``: ``(box, child, count, tri, stack_size, prim_topo, edge_normal,
 vert_normal, grid, feature_tol, normal_eps, radius)``.
 
 Every kernel comes as a ``parallel=True`` driver over chunks and a ``*_serial`` twin (see
