@@ -26,7 +26,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 from touchreg.app.catalogue import get_model
-from touchreg.core import _kernels as K
+from touchreg.core import _kernels as _kern
 
 _J = dict(cache=False, error_model="numpy")
 
@@ -41,7 +41,7 @@ def _within(px, py, pz, R2, box, child, count, tri, stack, out_k, out_d, n):
         if cnt > 0:
             s = child[node]
             for k in range(s, s + cnt):
-                d2 = K.point_triangle(px, py, pz, tri, k)[0]
+                d2 = _kern.point_triangle(px, py, pz, tri, k)[0]
                 if d2 <= R2:
                     out_k[n] = k
                     out_d[n] = math.sqrt(d2)
@@ -49,13 +49,13 @@ def _within(px, py, pz, R2, box, child, count, tri, stack, out_k, out_d, n):
         else:
             lft = node + 1
             rgt = child[node]
-            if K._box_d2(box, lft, px, py, pz) <= R2:
-                if K._box_d2(box, rgt, px, py, pz) <= R2:
+            if _kern._box_d2(box, lft, px, py, pz) <= R2:
+                if _kern._box_d2(box, rgt, px, py, pz) <= R2:
                     stack[sp] = rgt
                     sp += 1
                 node = lft
                 continue
-            if K._box_d2(box, rgt, px, py, pz) <= R2:
+            if _kern._box_d2(box, rgt, px, py, pz) <= R2:
                 node = rgt
                 continue
         if sp == 0:
@@ -85,7 +85,7 @@ def build_counts(lo, s, dims, band, box, child, count, tri, stack_size, P, Dc, c
         td = np.empty(P)
         for c in range(ci * 256, min(n_cells, (ci + 1) * 256)):
             px, py, pz = _centre(c, lo, s, ny, nz)
-            d2 = K._nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, False)[1]
+            d2 = _kern._nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, False)[1]
             Dc[c] = math.sqrt(d2)
             if Dc[c] > band + h:
                 cnt[c] = 0
@@ -148,14 +148,14 @@ def grid_query(pts, lo, s, dims, offs, cand_k, cand_d, tri, box, child, count, s
                         lb = cand_d[m] - r
                         if lb > 0 and lb * lb >= best:
                             break
-                        d2 = K.point_triangle(px, py, pz, tri, cand_k[m])[0]
+                        d2 = _kern.point_triangle(px, py, pz, tri, cand_k[m])[0]
                         if d2 < best:
                             best = d2
                             bk = cand_k[m]
                     out_k[i] = bk
                     out_d2[i] = best
             if not done:
-                r = K._nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, False)
+                r = _kern._nearest(px, py, pz, box, child, count, tri, st_node, st_d, np.inf, False)
                 out_k[i] = r[0]
                 out_d2[i] = r[1]
 
@@ -167,7 +167,7 @@ def bvh_query(pts, tri, box, child, count, stack_size, out_k, out_d2):
         st_node = np.empty(stack_size, np.int64)
         st_d = np.empty(stack_size)
         for i in range(ci * 64, min(n, (ci + 1) * 64)):
-            r = K._nearest(pts[i, 0], pts[i, 1], pts[i, 2], box, child, count, tri, st_node, st_d, np.inf, False)
+            r = _kern._nearest(pts[i, 0], pts[i, 1], pts[i, 2], box, child, count, tri, st_node, st_d, np.inf, False)
             out_k[i] = r[0]
             out_d2[i] = r[1]
 

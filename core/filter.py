@@ -1,4 +1,4 @@
-"""The Rao-Blackwellized particle filter for touch registration (DESIGN.md 2.1-2.3, anchor form).
+"""The Rao-Blackwellized particle filter for touch registration (docs/design.md, Estimator: anchor form).
 
 State. The unknown is the rigid map object-from-robot, ``x_O = R x_R + b``. A particle ``j`` holds
 
@@ -49,7 +49,7 @@ LOG_2PI = float(np.log(2.0 * np.pi))
 
 @dataclass(frozen=True)
 class MeasurementModel:
-    """Contact measurement model (DESIGN.md 2.2).
+    """Contact measurement model (docs/design.md, Estimator).
 
     ``sigma_f`` is the Gaussian position uncertainty of the mesh features, ``sigma_z`` the contact
     measurement noise; ``outlier_prob`` is the mixture weight ``eps`` of the outlier term, spread

@@ -1,6 +1,6 @@
 """Object model and geometry kernel: exact closest points, signed distance, rays and swept probe balls.
 
-This is the hot loop of the estimator (DESIGN.md 2.2, 2.5): every contact update asks for the signed
+This is the hot loop of the estimator (docs/design.md: Estimator, Selection): every contact update asks for the signed
 distance of 10^4-10^5 particle positions, all within a few units of the surface, and motion selection
 casts batches of candidate rays. :class:`MeshModel` builds one acceleration structure per mesh and
 answers all of these exactly, for any query point, near or far.
@@ -77,7 +77,7 @@ import numpy as np
 import trimesh
 
 from . import _grid_kernels as G
-from . import _kernels as K
+from . import _kernels as _kern
 
 logger = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ class MeshError(ValueError):
 class SurfaceQuery:
     """Result of :meth:`MeshModel.query`; leading shape of the query points is kept.
 
-    distance: signed distance offset by the probe radius, ``d = sd(x) - r`` (DESIGN.md 2.2), so ``d = 0``
+    distance: signed distance offset by the probe radius, ``d = sd(x) - r`` (docs/design.md, Estimator), so ``d = 0``
               is the locus of probe-ball centres touching the surface; ``sd`` is positive outside.
     closest:  closest point ``c`` on the mesh surface (not offset).
     normal:   unit gradient of ``d``: ``sign (x - c) / |x - c|``, or the pseudonormal at ``c`` when
@@ -166,7 +166,7 @@ def pick_kernel(parallel_kernel, serial_kernel, n: int):
 
 def _references(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                 face_areas: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """BVH primitives: one box per face, several for long diagonal slivers (``K.split_references``),
+    """BVH primitives: one box per face, several for long diagonal slivers (``_kern.split_references``),
     bisected down to ``SPLIT_LENGTH`` typical face sizes (sqrt of twice the median face area); the
     length doubles while that would add more than ``SPLIT_MAX_EXTRA`` references (bounded build time and
     memory for huge meshes)."""
@@ -175,7 +175,7 @@ def _references(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.
         typical = float(np.median((hi - lo).max(axis=1)))
     target = SPLIT_LENGTH * typical
     while True:
-        ref_face, ref_lo, ref_hi = K.split_references(vertices, faces, lo, hi, target, SPLIT_BAD)
+        ref_face, ref_lo, ref_hi = _kern.split_references(vertices, faces, lo, hi, target, SPLIT_BAD)
         extra = len(ref_face) - len(faces)
         if extra <= max(SPLIT_MAX_EXTRA[0] * len(faces), SPLIT_MAX_EXTRA[1]) or not target > 0:
             return ref_face, ref_lo, ref_hi
@@ -212,7 +212,7 @@ class MeshModel:
         if not np.all(np.isfinite(vertices)):
             raise MeshError(f"mesh has {int(np.sum(~np.isfinite(vertices).all(axis=1)))} non-finite vertices")
 
-        normals, dbl_area, lo_b, hi_b, angle = K.face_tables(vertices, faces, DEGENERATE_TOL)
+        normals, dbl_area, lo_b, hi_b, angle = _kern.face_tables(vertices, faces, DEGENERATE_TOL)
         face_areas = 0.5 * dbl_area
         area = float(face_areas.sum())
         if not area > 0:
@@ -234,28 +234,28 @@ class MeshModel:
 
         # --- BVH -----------------------------------------------------------------------------------------
         ref_face, ref_lo, ref_hi = _references(vertices, faces, lo_b, hi_b, face_areas)
-        order, box, child, count, depth = K.build_bvh(ref_lo, ref_hi, 0.5 * (ref_lo + ref_hi), LEAF_SIZE)
+        order, box, child, count, depth = _kern.build_bvh(ref_lo, ref_hi, 0.5 * (ref_lo + ref_hi), LEAF_SIZE)
         prim_face = ref_face[order]
         self._prim_face = prim_face  # primitive (leaf order) -> face id
-        self._tri = K.pack_triangles(vertices, faces, prim_face, normals)
+        self._tri = _kern.pack_triangles(vertices, faces, prim_face, normals)
         self._box = box
         self._child = child
         self._count = count
         self._tree_depth = depth
-        self._stack_size = max(K.STACK_SIZE, depth + 2)  # >= depth + 2: room for the depth-first fallback
+        self._stack_size = max(_kern.STACK_SIZE, depth + 2)  # >= depth + 2: room for the depth-first fallback
 
         # --- pseudonormals (Baerentzen & Aanaes), topology from positions ------------------------------
         # Vertices are identified by position and numbered by first use in leaf order, edges by their
         # (sorted) vertex pair: the normals a query reads then lie near each other in memory.
         vid, n_vid = _merge_positions(vertices)
-        pv, n_used = K.first_use_ids(vid[faces[prim_face]], n_vid)  # (P, 3) vertex ids of each primitive
+        pv, n_used = _kern.first_use_ids(vid[faces[prim_face]], n_vid)  # (P, 3) vertex ids of each primitive
         pv_next = pv[:, [1, 2, 0]]  # edge e of a face joins corners e and (e + 1) % 3
         edge_key = np.minimum(pv, pv_next) * n_used + np.maximum(pv, pv_next)
         uniq, pe = np.unique(edge_key.ravel(), return_inverse=True)
         pe = pe.reshape(-1, 3)
         first_ref = np.zeros(len(prim_face), dtype=bool)
         first_ref[np.unique(prim_face, return_index=True)[1]] = True
-        vert_normal, edge_normal, edge_count = K.pseudonormals(
+        vert_normal, edge_normal, edge_count = _kern.pseudonormals(
             normals[prim_face], angle[prim_face], pv, n_used, pe, len(uniq), first_ref
         )
         self.watertight = bool(np.all(edge_count == 2))
@@ -308,7 +308,7 @@ class MeshModel:
         """Processing order of the query rows ``p`` (N, 3): by Morton code over the mesh bounds (consecutive
         queries then touch the same tree nodes and grid cells; ~1.5x faster for random-order particles),
         identity for small batches."""
-        return self.order_by_code(K.morton_codes(p, self.bounds[0], self.morton_inv_cell))
+        return self.order_by_code(_kern.morton_codes(p, self.bounds[0], self.morton_inv_cell))
 
     @staticmethod
     def order_by_code(codes: np.ndarray) -> np.ndarray:
@@ -417,7 +417,7 @@ class MeshModel:
         )
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """``query(points).distance``: ``d = sd(x) - r`` (DESIGN.md 2.2)."""
+        """``query(points).distance``: ``d = sd(x) - r`` (docs/design.md, Estimator)."""
         return self.query(points).distance
 
     def unsigned_distance(self, points: np.ndarray, max_distance: float = np.inf) -> np.ndarray:
@@ -428,7 +428,7 @@ class MeshModel:
         if len(p):
             bound = float(max_distance)
             order = self.query_order(p)
-            kernel = pick_kernel(K.unsigned_distance, K.unsigned_distance_serial, len(p))
+            kernel = pick_kernel(_kern.unsigned_distance, _kern.unsigned_distance_serial, len(p))
             kernel(p, order, self._box, self._child, self._count, self._tri, self._stack_size, bound, out)
         return out.reshape(lead)
 
@@ -464,7 +464,7 @@ class MeshModel:
         t = np.empty(n)
         k = np.empty(n, dtype=np.int64)
         if n:
-            kernel = pick_kernel(K.first_hits, K.first_hits_serial, n)
+            kernel = pick_kernel(_kern.first_hits, _kern.first_hits_serial, n)
             kernel(o, d, tmax, r, self._box, self._child, self._count, self._tri, self._stack_size, t, k)
         hit = k >= 0
         face = np.where(hit, self._prim_face[np.maximum(k, 0)], -1)

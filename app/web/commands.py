@@ -167,6 +167,26 @@ class Commands:
 
         return self.worker.submit(job)
 
+    def warm_up(self, methods: tuple[str, ...]) -> Future:
+        """Compile the filter and selection kernels (:func:`touchreg.core.warmup.warmup`) in the worker, before
+        the operator's first action: a Start or a confirm pressed meanwhile queues behind it, and the panel says
+        "compiling kernels: <stage>" instead of the app stalling on numba's compiler (seconds when its cache
+        is warm, tens of seconds on a fresh install)."""
+        from ...core.warmup import warmup
+
+        def stage(label: str) -> None:
+            self.busy = f"compiling kernels: {label}"
+            self.display.refresh_panels()
+
+        def job():
+            try:
+                return warmup(methods=methods, progress=stage)
+            finally:
+                self.busy = None
+                self.display.refresh_panels()
+
+        return self.worker.submit(job)
+
     def motion_busy(self) -> bool:
         return self._motion is not None and self._motion.is_alive()
 

@@ -44,11 +44,14 @@ def lock_down(server: viser.ViserServer) -> None:
     server.gui.configure_theme(show_share_button=False)  # the web app's theme keeps it hidden
 
 
-def open_server(host: str, port: int, policy: security.SecurityPolicy) -> viser.ViserServer:
+def open_server(host: str, port: int, policy: security.SecurityPolicy | None = None) -> viser.ViserServer:
     """A locked-down viser server on ``host:port`` (port 0: a free one) behind the transport gate of
     ``policy`` (Host/Origin checks, the access token, frame and content headers; :mod:`.security`). viser
     moves on to the next port when the one asked for is taken; a port given explicitly is a promise to
-    whoever connects to it, so that is refused with SystemExit (the message says which port and what to do)."""
+    whoever connects to it, so that is refused with SystemExit (the message says which port and what to do).
+    Without ``policy`` (tests on loopback): Host and Origin are checked, no token is asked for."""
+    if policy is None:
+        policy = security.SecurityPolicy.for_bind(host, None)
     try:
         server = security.create_server(policy, host=host, port=port, label="touchreg", verbose=False)
     except RuntimeError as exc:
@@ -124,9 +127,12 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         except (MeshLoadError, SessionError, ValueError, KeyError) as exc:
             raise SystemExit(f"touchreg serve: cannot resume {args.resume}: {exc}") from exc
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
-    settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
-                               seed=seed, tol_translation=args.tol_translation, tol_rotation_deg=args.tol_rotation,
-                               probe_radius=args.probe_radius)
+    try:
+        settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
+                                   seed=seed, tol_translation=args.tol_translation,
+                                   tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius)
+    except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
+        raise SystemExit(f"touchreg serve: {exc}") from exc
     try:
         return Session(settings, log=args.log or default_log_path())
     except MeshLoadError as exc:
@@ -212,6 +218,7 @@ def main(args: argparse.Namespace | list[str] | None = None) -> int:
         other = f"http://{socket.gethostname()}:{server.get_port()}/?token={app.security.token}"
         print(f"  listening on {args.host}: from another device open {other} (or this machine's IP address)")
     print(f"\n  open {url} in a browser\n", flush=True)
+    app.commands.warm_up((s.method,))  # in the worker, first: the operator's first Start does not wait for numba
     if args.scripted_operator:
         if not rig.simulated:
             print("touchreg serve: --scripted-operator needs the simulated hardware", file=sys.stderr)

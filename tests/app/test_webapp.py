@@ -445,3 +445,20 @@ def test_the_browser_names_files_it_does_not_choose_paths(make_app, tmp_path):
     assert app.load_mesh(None, "broken.stl") is None and "--mesh-dir" in notes[-1][2]
     app.load_mesh(None, "a").result()  # shipped, any case
     assert app.session.mesh_spec == "a" and app.session.model.n_faces == 320
+
+
+def test_the_kernels_compile_in_the_worker_before_the_first_start(make_app):
+    """``touchreg serve`` warms numba up in the worker at start: the panel says so while it runs, and a Start
+    pressed meanwhile queues behind it and then works."""
+    app = make_app(method="kde")
+    stages = []
+    real = app.refresh_panels
+    app.refresh_panels = lambda: (stages.append(app.commands.busy), real())
+    warm = app.commands.warm_up(("kde",))
+    first_touch(app)  # queued behind the warm-up in the one worker
+    times = warm.result(timeout=900)
+    assert times and all(t >= 0 for t in times.values())
+    assert any(s and s.startswith("compiling kernels: ") for s in stages), stages
+    assert app.commands.busy is None
+    app.commands.worker.submit(lambda: None).result(timeout=900)
+    assert app.session.view.n_contacts == 1

@@ -12,7 +12,7 @@ import trimesh
 from numba import njit
 from touchreg.app.simulate import get_model, get_scenario
 from touchreg.core import _grid_kernels as G
-from touchreg.core import _kernels as K
+from touchreg.core import _kernels as _kern
 from touchreg.core.filter import FilterConfig, MeasurementModel, contact_update, refine_rotations
 from touchreg.core.geometry import MeshModel
 from touchreg.core.prior import initialize
@@ -26,7 +26,7 @@ def _both(pts, grid, box, child, count, tri, stack_size, want_second):
     st_node = np.empty(stack_size, np.int64)
     st_d = np.empty(stack_size)
     for i in range(pts.shape[0]):
-        a = K._nearest(pts[i, 0], pts[i, 1], pts[i, 2], box, child, count, tri, st_node, st_d, np.inf, want_second)
+        a = _kern._nearest(pts[i, 0], pts[i, 1], pts[i, 2], box, child, count, tri, st_node, st_d, np.inf, want_second)
         b = G.nearest(pts[i, 0], pts[i, 1], pts[i, 2], grid, box, child, count, tri, st_node, st_d, want_second)
         out[i, 0, 0], out[i, 0, 1], out[i, 0, 2], out[i, 0, 3], out[i, 0, 4], out[i, 0, 5] = a
         out[i, 1, 0], out[i, 1, 1], out[i, 1, 2], out[i, 1, 3], out[i, 1, 4], out[i, 1, 5] = b
