@@ -507,3 +507,31 @@ def test_hardware_rig_ur_spec_errors(demo_session_parts):
     s.close()
     with pytest.raises(HardwareError, match="connection refused"):
         hardware_rig("ur:127.0.0.1", f"ur:127.0.0.1?rtde_port={port}", model=model, scenario=scenario)
+
+
+def test_automatic_registration_end_to_end_on_the_fake_cell(tmp_path):
+    """The app's path without the browser: hardware_rig("ur:fake") + the scripted operator, automatic mode, demo
+    part, until the filter declares convergence; the true errors must then be within the tolerances."""
+    from touchreg.app.operator import register
+    from touchreg.app.rig import hardware_rig
+    from touchreg.app.session import Session, SessionSettings
+    from touchreg.core.estimate import true_errors
+
+    sess = Session(SessionSettings(object="demo", mode="auto", particles=3200, seed=0, probe_radius=1.5),
+                   log=tmp_path / "s.jsonl")
+    spec = "ur:fake?max_speed=250"
+    rig = hardware_rig(spec, spec, realtime=True, model=sess.model, scenario=sess.scenario, seed=0).start()
+    # coarse 10 mm/s: at load 40 the coarse stop came >0.4 s late at 20 mm/s (over 150 N: protective stop)
+    rig.guarded_config = dataclasses.replace(rig.guarded_config, coarse_speed=10.0)
+    try:
+        view, op = register(sess, rig, max_contacts=40)
+        assert view.converged, f"not converged after {view.n_contacts} contacts"
+        T = rig.world.T_robot_object
+        R = T[:3, :3].T
+        et, er = true_errors(view.estimate, R, -R @ T[:3, 3], sess.model.reference_point)
+        assert et <= 1.0 and er <= 1.0, (et, er)
+        d = rig.world.true_distance(np.array([c.position for c in view.contacts]))
+        assert np.all(np.abs(d) < 0.5), d
+        assert rig.fake_device.fake.errors == []
+    finally:
+        rig.stop()
