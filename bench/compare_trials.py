@@ -33,8 +33,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("old")
     ap.add_argument("new")
     ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--common", action="store_true",
+                    help="pair only the trials both runs hold (e.g. a --trials 4 run against a --trials 30 run with "
+                         "the same --seed: its seeds are the first 4 of the 30)")
     args = ap.parse_args(argv)
     old, new = load(args.old), load(args.new)
+    if args.common:
+        keep = old.keys() & new.keys()
+        old, new = {k: old[k] for k in keep}, {k: new[k] for k in keep}
     if old.keys() != new.keys():
         print(f"the runs hold different trials ({len(old)} vs {len(new)}; {len(old.keys() ^ new.keys())} unpaired)")
         return 1
