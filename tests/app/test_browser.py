@@ -48,6 +48,7 @@ def _require_browser():
 # wait is on a condition; the numbers only bound how long a broken app can hang the run.
 SLOW = float(os.environ.get("TOUCHREG_TEST_SLOW", "3"))
 ACTION_MS = 120_000  # Playwright's per-action limit (default 30 s: clicks timed out under load)
+LOAD_MS = 300_000  # the first load unpacks and compiles 2.6 MB of viser's client under software WebGL
 
 
 def wait_for(pred, timeout=20.0, what="condition", app=None):
@@ -84,8 +85,8 @@ def env(tmp_path_factory):
     context.add_init_script("""window.__csp = []; document.addEventListener('securitypolicyviolation', e =>
         window.__csp.push([e.violatedDirective, e.blockedURI, e.sourceFile, e.lineNumber]));""")
     page = context.new_page()
-    first = page.goto(app.url)  # the URL `touchreg serve` prints: it carries the token
-    page.wait_for_selector(CANVAS, timeout=ACTION_MS)
+    first = page.goto(app.url, timeout=LOAD_MS)  # the URL `touchreg serve` prints: it carries the token
+    page.wait_for_selector(CANVAS, timeout=LOAD_MS)
     wait_for(lambda: len(server.get_clients()) == 1, what="the tab to connect")
     state = {"stopped": False}
     yield {"app": app, "server": server, "page": page, "browser": browser, "context": context, "first": first,
@@ -257,8 +258,8 @@ def test_a_second_tab_watches_and_cannot_command(env):
     t0 = time.monotonic()
     page2 = env["context"].new_page()  # same browser profile: it has the cookie
     page2.set_viewport_size({"width": 900, "height": 640})
-    page2.goto(page.url)
-    page2.wait_for_selector(CANVAS, timeout=ACTION_MS)
+    page2.goto(page.url, timeout=LOAD_MS)
+    page2.wait_for_selector(CANVAS, timeout=LOAD_MS)
     wait_for(lambda: page2.get_by_text("Watching").count() > 0, 15, "the second tab to be told it watches")
     print(f"second tab up after {time.monotonic() - t0:.1f} s")
     press(page2, "Confirm contact")
@@ -277,8 +278,8 @@ def test_the_token_url_signs_in_and_reload_works_without_it(env):
     c = cookies[f"touchreg_token_{server.get_port()}"]
     assert c["httpOnly"] and c["sameSite"] == "Strict" and c["value"] == app.security.token
     assert page.evaluate("document.cookie") == ""  # HttpOnly: page scripts cannot read it
-    page.reload()
-    page.wait_for_selector(CANVAS, timeout=ACTION_MS)
+    page.reload(timeout=LOAD_MS)
+    page.wait_for_selector(CANVAS, timeout=LOAD_MS)
     wait_for(lambda: len(server.get_clients()) == 1 and page.get_by_text("This tab is the operator").count() > 0,
              30, "the reloaded tab to connect and command", app)
 
