@@ -133,7 +133,7 @@ def camera_applied(client, t0: float) -> None:
 def press(page, name: str) -> None:
     """A real mouse click on a panel button (``force``: no actionability polling, which costs seconds
     per click when software WebGL keeps the page busy)."""
-    page.get_by_role("button", name=name, exact=True).click(force=True, timeout=ACTION_MS)
+    page.get_by_role("button", name=name, exact=True).click(force=True, timeout=ACTION_MS, no_wait_after=True)
 
 
 def text_of(page, needle: str) -> str:
