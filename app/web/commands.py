@@ -482,7 +482,7 @@ class Commands:
             self.rig.halt()
             self.clients.notify_all("Motion stopped", "The tab that commanded the motion disconnected; the arm was "
                                     "stopped.", "orange")
-            self.log_note("safety", event="commanding tab disconnected: motion stopped", client=client_id)
+            self.log_note("safety", what="commanding tab disconnected: motion stopped", client=client_id)
 
     def halt(self, client_id) -> None:
         self.motion_stop.set()
