@@ -465,6 +465,7 @@ def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=Non
             kw.setdefault("tcp", tuple(fake.tcp_offset))
             # the fake streams from this process: compiling the filter kernels holds the GIL for seconds
             kw.setdefault("deadline", 5.0)
+            kw.setdefault("start_timeout", 5.0)
         return ur.URConfig(host, **kw)
 
     try:
