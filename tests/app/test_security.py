@@ -1,4 +1,4 @@
-"""The transport gate (app/security.py) against real HTTP and WebSocket clients on loopback, and the motion
+"""The transport gate (app/web/security.py) against real HTTP and WebSocket clients on loopback, and the motion
 limits (app/rig.py) the browser cannot exceed. Real-browser checks of the token flow and the CSP are in
 test_browser.py."""
 

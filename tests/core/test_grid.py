@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 from numba import njit
-from touchreg.app.simulate import get_model, get_scenario
+from touchreg.app.catalogue import get_model, get_scenario
 from touchreg.core import _grid_kernels as G
 from touchreg.core import _kernels as _kern
 from touchreg.core.filter import FilterConfig, MeasurementModel, contact_update, refine_rotations
