@@ -95,6 +95,7 @@ GRID_BAND = 0.05  # narrow-band grid: cells whose centre is within this many mes
 GRID_CELL_FACES = 2.0  # cell side: this many typical face sizes, clamped to [1/128, 1/64] of the largest extent
 GRID_CELL_RANGE = (1.0 / 128, 1.0 / 64)  # (fewer candidates per cell vs fewer cells; 1-2 units on the shipped parts)
 GRID_MAX_CELLS = 1 << 21  # the cell side grows until the grid has at most this many cells (8 MB of offsets)
+GRID_MAX_FACES = 50_000  # above this no grid (the 99 440-face A overflowed GRID_MAX_ENTRIES after a 270 s count)
 GRID_MAX_ENTRIES = 1 << 23  # more list rows than this (64 MB): no grid, the BVH answers everything
 GRID_GUARD_REL = 1e-9  # an answer from the grid must beat every other primitive by this relative margin ...
 GRID_GUARD_ABS = 1e-9  # ... plus (this x coordinate magnitude)^2; closer calls go to the BVH (identical results)
@@ -350,7 +351,7 @@ class MeshModel:
 
     def _build_grid(self) -> tuple[tuple, dict]:
         t0 = time.perf_counter()
-        if not self._grid_cache["use"]:  # an empty grid: every query goes to the BVH (tests, benchmarks)
+        if not self._grid_cache["use"] or self.n_faces > GRID_MAX_FACES:  # empty grid: the BVH answers everything
             grid = (np.zeros(3), 1.0, 1.0, np.zeros(3, np.int64), np.empty(0, np.int32), np.empty((0, 2), np.float32),
                     GRID_GUARD_REL, 0.0, 0.0)
             return grid, dict(cell=0.0, band=0.0, dims=(0, 0, 0), cells=0, band_cells=0, entries=0, bytes=0,
