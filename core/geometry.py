@@ -40,8 +40,8 @@ when it beats every other primitive by a guard far above rounding; ties (shared 
 slivers) and points outside the band go to the BVH. The answers are therefore the BVH's, bit for bit
 (``tests/core/test_grid.py``). Memory: 7-15 MB for the shipped objects (A 7.0, B 12.4, C 15.4, demo
 13.8 MB), at most ``GRID_MAX_CELLS`` x 4 bytes + ``GRID_MAX_ENTRIES`` x 8 bytes (72 MB) for any mesh; past
-that the grid is left empty and the BVH answers everything. Build 1.1-2.8 s for the shipped objects (one
-thread, measured on the shared machine at load ~15).
+that (and above ``GRID_MAX_FACES`` = 50 000 faces) the grid is left empty and the BVH answers everything.
+Build 1.1-2.8 s for the shipped objects (one thread, measured on the shared machine at load ~15).
 
 Threads: each query kernel is ``parallel=True`` (``prange`` over chunks of 64 queries) and follows
 ``numba.set_num_threads``; with one thread, or fewer than ``PARALLEL_MIN_QUERIES`` queries, a serial twin
