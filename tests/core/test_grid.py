@@ -107,12 +107,16 @@ def test_query_with_and_without_grid_identical_and_matches_trimesh(name, model):
     a, b = model.query(pts), bare.query(pts)
     for field in ("distance", "closest", "normal", "feature", "face"):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
-    if name == "degenerate":  # trimesh is off by ~1e-5 near the needle; test_geometry.py checks these by brute force
+    if name == "degenerate":  # trimesh's triangle routine is not defined on the zero-area faces (test_geometry.py)
         return
+    # brute force over every triangle (trimesh.triangles.closest_point): trimesh.proximity.closest_point itself is
+    # off by up to ~6e-6 on demo's points within 1e-3 of the surface
     mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
-    sub = pts[rng.choice(len(pts), 400, replace=False)]
-    _, dist, _ = trimesh.proximity.closest_point(mesh, sub)
-    assert np.max(np.abs(np.abs(model.query(sub).distance + model.probe_radius) - dist)) < 1e-9 * model.scale
+    sub = pts[rng.choice(len(pts), 200, replace=False)]
+    brute = np.array([np.linalg.norm(trimesh.triangles.closest_point(mesh.triangles, np.repeat(p[None], len(mesh.faces),
+                                                                                                0)) - p, axis=1).min()
+                      for p in sub])
+    assert np.max(np.abs(np.abs(model.query(sub).distance + model.probe_radius) - brute)) < 1e-9 * model.scale
 
 
 def test_grid_is_built_once_and_shared_by_probe_radius_copies():
