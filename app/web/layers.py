@@ -330,6 +330,7 @@ class _Drawn:
     tip: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
     R: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     grip: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
+    shown: tuple = ()  # (visible, label) last sent
 
 
 class ProbeLayer:
@@ -356,12 +357,21 @@ class ProbeLayer:
         self.dragging = False  # the operator holds the gizmo: do not move it under the mouse
         self._drawn = _Drawn()
 
+    def _show(self, visible: bool, label: str | None = None) -> None:
+        """Visibility and label, sent only when they change (this runs at the UI frame rate)."""
+        if (visible, label) == self._drawn.shown:
+            return
+        self._drawn.shown = (visible, label)
+        self.frame.visible = visible
+        if label is not None:
+            self.label.text = label
+        if self.gizmo is not None:
+            self.gizmo.visible = visible
+
     def update(self, view: View, tip: np.ndarray | None = None, truth_T: np.ndarray | None = None) -> None:
         pose = display_pose(view, truth_T)
         if pose is None or tip is None:
-            self.frame.visible = False
-            if self.gizmo is not None:
-                self.gizmo.visible = False
+            self._show(False, None)
             return
         R, b, from_est = pose
         tip_o = R @ tip + b
@@ -372,10 +382,8 @@ class ProbeLayer:
             d.tip, d.R = tip_o, R
             self.frame.position = tuple(tip_o)
             self.frame.wxyz = tuple(wxyz_from_matrix(R))
-        self.frame.visible = True
-        self.label.text = "probe" if from_est else "probe (simulation, until the first touch)"
+        self._show(True, "probe" if from_est else "probe (simulation, until the first touch)")
         if self.gizmo is not None:
-            self.gizmo.visible = True
             grip = tip_o + self.grip * R[:, 2]  # on top of the shaft: the touched spot stays clickable
             if not self.dragging and np.linalg.norm(grip - d.grip) > 1e-3 * unit:
                 self.gizmo.position = tuple(grip)
