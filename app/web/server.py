@@ -72,7 +72,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("human", "auto"), default="human")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
-    p.add_argument("--ft", default="sim", help="F/T sensor: sim | robotiq:URL | ascii:URL | netft:HOST (default sim)")
+    p.add_argument("--ft", default="sim", help="F/T sensor: sim | robotiq:URL | ascii:URL (default sim)")
     p.add_argument("--arm", default="sim", help="arm: sim | manual (default sim)")
     p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=0, help="port (default 0: a free one); a port in use is an error")
