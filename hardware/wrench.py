@@ -95,7 +95,7 @@ class Wrench:
 
 
 def wrenches_to_array(samples: Sequence[Wrench]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t (N,), seq (N,), values (N,6)) from a list of wrenches."""
+    """(t (N,), seq (N,), values (N,6)) from a list of wrenches (the frame conversion works on arrays)."""
     if not samples:
         return np.empty(0), np.empty(0, dtype=np.int64), np.empty((0, 6))
     t = np.fromiter((w.t for w in samples), float, len(samples))

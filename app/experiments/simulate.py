@@ -8,6 +8,7 @@ import json
 import multiprocessing
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -87,8 +88,14 @@ class ClusterError(RuntimeError):
     """The Dask cluster cannot run the trials (unreachable, missing package, workers with other code)."""
 
 
-_TRIAL_MODULES = ("touchreg.app.meshes", __name__)  # besides touchreg.core and the shipped meshes
 _FINGERPRINT: list[str] = []
+
+
+def _trial_modules() -> list[str]:
+    """The app modules a trial runs through besides touchreg.core: mesh loading, this runner, and wherever the
+    model, scenario and selector factories live."""
+    names = ["touchreg.app.meshes", __name__] + [f.__module__ for f in (get_model, get_scenario, make_selector)]
+    return list(dict.fromkeys(names))
 
 
 def trial_fingerprint() -> str:
@@ -105,7 +112,7 @@ def trial_fingerprint() -> str:
     h = hashlib.sha256()
     files = [f for pkg in (core, static) for f in sorted(Path(pkg.__file__).parent.iterdir())
              if f.suffix in (".py", ".stl", ".json")]
-    files += [Path(importlib.import_module(m).__file__) for m in _TRIAL_MODULES]
+    files += [Path(importlib.import_module(m).__file__) for m in _trial_modules()]
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     for dist in ("numpy", "scipy", "numba", "trimesh"):
@@ -128,11 +135,30 @@ def cluster_trial(exp: Experiment, seed: int, fingerprint: str) -> dict:
         return run_one(exp, seed)
 
 
-def _connect(address: str):
+def check_scheduler(address: str) -> None:
+    """A clear ClusterError now for a bad or unreachable address or a missing distributed package."""
     try:
-        from distributed import Client
+        from distributed.comm import parse_address
     except ImportError as e:  # pragma: no cover - the test extra installs it
         raise ClusterError("--scheduler needs dask's distributed package: pip install 'touchreg[cluster]'") from e
+    from distributed.comm.addressing import parse_host_port
+
+    try:
+        scheme, loc = parse_address(address)
+        host, port = parse_host_port(loc)
+    except ValueError as e:
+        raise ClusterError(f"bad --scheduler address {address!r} ({e}); expected tcp://HOST:PORT") from None
+    if scheme == "tcp":  # a plain probe first: a clear error at once rather than a client retrying for 30 s
+        try:
+            socket.create_connection((host, port), timeout=10).close()
+        except OSError as e:
+            raise ClusterError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+
+
+def _connect(address: str):
+    check_scheduler(address)
+    from distributed import Client
+
     try:
         return Client(address, timeout="30s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:

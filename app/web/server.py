@@ -16,17 +16,15 @@ from ...core.selection import DEFAULT_METHOD
 from ...hardware.errors import HardwareError
 from ..catalogue import METHODS
 from ..meshes import MeshLoadError
-from ..rig import hardware_rig, simulated_rig
+from ..rig import Workspace, hardware_rig, simulated_rig
 from ..session import Session, SessionError, SessionSettings
 from . import __doc__ as PACKAGE_DOC
+from . import security
 
 if TYPE_CHECKING:  # viser loads on ``serve`` only: the other subcommands start faster without it
     import viser
 
     from .app import WebApp
-
-LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
-
 
 def default_log_path() -> Path:
     base = Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "touchreg" / "sessions"
@@ -46,13 +44,18 @@ def lock_down(server: viser.ViserServer) -> None:
     server.gui.configure_theme(show_share_button=False)  # the web app's theme keeps it hidden
 
 
-def open_server(host: str, port: int) -> viser.ViserServer:
-    """A locked-down viser server on ``host:port`` (port 0: a free one). viser moves on to the next port
-    when the one asked for is taken; a port given explicitly is a promise to whoever connects to it, so
-    that is refused with SystemExit (the message says which port and what to do)."""
-    import viser
-
-    server = viser.ViserServer(host=host, port=port, label="touchreg", verbose=False)
+def open_server(host: str, port: int, policy: security.SecurityPolicy | None = None) -> viser.ViserServer:
+    """A locked-down viser server on ``host:port`` (port 0: a free one) behind the transport gate of
+    ``policy`` (Host/Origin checks, the access token, frame and content headers; :mod:`.security`). viser
+    moves on to the next port when the one asked for is taken; a port given explicitly is a promise to
+    whoever connects to it, so that is refused with SystemExit (the message says which port and what to do).
+    Without ``policy`` (tests on loopback): Host and Origin are checked, no token is asked for."""
+    if policy is None:
+        policy = security.SecurityPolicy.for_bind(host, None)
+    try:
+        server = security.create_server(policy, host=host, port=port, label="touchreg", verbose=False)
+    except RuntimeError as exc:
+        raise SystemExit(f"touchreg serve: {exc}") from exc
     if port and server.get_port() != port:
         bound = server.get_port()
         server.stop()
@@ -72,8 +75,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("human", "auto"), default="human")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
-    p.add_argument("--ft", default="sim", help="F/T sensor: sim | robotiq:URL | ascii:URL (default sim)")
-    p.add_argument("--arm", default="sim", help="arm: sim | manual (default sim)")
+    p.add_argument("--ft", default="sim",
+                   help="F/T sensor: sim | robotiq:URL | ascii:URL | netft:HOST | ur:HOST (default sim; URL or HOST "
+                   "'fake' starts a built-in fake device)")
+    p.add_argument("--arm", default="sim", help="arm: sim | manual | ur:HOST (default sim; ur:fake a fake UR "
+                   "controller around the simulated part)")
+    p.add_argument("--ft-mount", default=None, metavar="ROT",
+                   help="rotation flange-from-sensor: rz=90 | A,B,C degrees | rotvec=X,Y,Z (hardware/README.md)")
     p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=0, help="port (default 0: a free one); a port in use is an error")
     p.add_argument("--particles", type=int, default=3200)
@@ -92,6 +100,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scripted-operator", action="store_true", help="a simulated operator registers live (demo)")
     p.add_argument("--miss-distance", type=float, default=1.0, help="scripted operator: landing error radius")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (tests, CI)")
+    g = p.add_argument_group("access and motion limits (README: Security)")
+    g.add_argument("--token", default=None, help="access token (default: $TOUCHREG_TOKEN, else a new random one; "
+                   "printed in the URL)")
+    g.add_argument("--token-file", default=None, metavar="FILE", help="read the access token from FILE (kiosks)")
+    g.add_argument("--no-token", action="store_true", help="no access token (only with a loopback --host)")
+    g.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="also accept this browser origin, e.g. https://robot.example.com behind a reverse proxy")
+    g.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also accept this name in the Host header (a DNS name of this machine)")
+    g.add_argument("--workspace", default=None, metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
+                   help="box in robot coordinates no commanded motion leaves (default: the simulated part's box "
+                   "plus a margin)")
+    g.add_argument("--max-speed", type=float, default=None, help="speed limit of every commanded motion, mesh "
+                   "units/s (default 100)")
     p.set_defaults(func=main)
     return p
 
@@ -105,9 +127,12 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         except (MeshLoadError, SessionError, ValueError, KeyError) as exc:
             raise SystemExit(f"touchreg serve: cannot resume {args.resume}: {exc}") from exc
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
-    settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
-                               seed=seed, tol_translation=args.tol_translation, tol_rotation_deg=args.tol_rotation,
-                               probe_radius=args.probe_radius)
+    try:
+        settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
+                                   seed=seed, tol_translation=args.tol_translation,
+                                   tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius)
+    except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
+        raise SystemExit(f"touchreg serve: {exc}") from exc
     try:
         return Session(settings, log=args.log or default_log_path())
     except MeshLoadError as exc:
@@ -124,7 +149,17 @@ def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserSe
         raise SystemExit(f"touchreg serve: unknown method {method!r}; choose from {', '.join(METHODS)}")
     if args.mesh_dir is not None and not Path(args.mesh_dir).expanduser().is_dir():
         raise SystemExit(f"touchreg serve: --mesh-dir {args.mesh_dir} is not a directory")
-    server = open_server(args.host, args.port)  # first: a taken port leaves no session log behind
+    # the token and the Origin/Host policy first: a bad flag starts nothing
+    try:
+        token = security.resolve_token(token=args.token, token_file=args.token_file, no_token=args.no_token,
+                                       host=args.host)
+        policy = security.SecurityPolicy.for_bind(args.host, token, args.allow_origin, args.allow_host)
+        limits = {"max_speed": args.max_speed} if args.max_speed else {}
+        if args.workspace:
+            limits["workspace"] = Workspace.parse(args.workspace)
+    except (security.SecurityError, HardwareError, ValueError) as exc:
+        raise SystemExit(f"touchreg serve: {exc}") from exc
+    server = open_server(args.host, args.port, policy)  # before the session: a taken port leaves no log behind
     try:
         session = _session(args, method)
     except SystemExit:
@@ -132,7 +167,7 @@ def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserSe
         raise
     try:
         rig = hardware_rig(args.ft, args.arm, realtime=True, model=session.model, scenario=session.scenario,
-                           seed=session.settings.seed)
+                           seed=session.settings.seed, ft_mount=args.ft_mount, **limits)
         rig.start()
     except (HardwareError, ValueError) as exc:
         session.close()
@@ -141,9 +176,14 @@ def build(args: argparse.Namespace, threads: bool = True) -> tuple[viser.ViserSe
     factory = None
     if rig.simulated:
         def factory(model, scenario, seed):
-            return simulated_rig(model, scenario, seed, realtime=True)
+            # a new part (mesh or mode): a new default box unless --workspace set one
+            return simulated_rig(model, scenario, seed, realtime=True, **limits)
     app = WebApp(server, session, rig, n_draw=args.draw, auto_confirm=args.auto_confirm, export_path=args.export,
                  mesh_dir=args.mesh_dir, rig_factory=factory, threads=threads)
+    app.security = policy
+    app.url = security.token_url(server, policy)  # the URL to open: it carries the token
+    policy.on_refused = lambda r: app.clients.notify_all("Connection refused", r.describe()[0].upper()
+                                                         + r.describe()[1:], "red", 10.0)
     return server, app
 
 
@@ -161,16 +201,24 @@ def main(args: argparse.Namespace | list[str] | None = None) -> int:
             return 2
         raise
     s, rig = app.session.settings, app.rig
-    url = f"http://{server.get_host()}:{server.get_port()}"
+    url = app.url
     print(f"touchreg serve: '{s.object}' ({app.session.model.n_faces} faces), {s.mode} mode, selection {s.method}, "
           f"{s.particles} particles, seed {s.seed}")
     print(f"  hardware: {rig.description}")
     if app.session.view.n_contacts:
         print(f"  resumed {app.session.view.n_contacts} contacts from {app.session.log.path}")
     print(f"  session log: {app.session.log.path}")
-    if args.host not in LOCAL_HOSTS:
-        print(f"  WARNING: listening on {args.host}: anyone who can reach this port can drive the registration")
+    if rig.can_move and rig.workspace is not None:
+        print(f"  workspace (robot frame): {rig.workspace.describe()}; speed limit {rig.max_speed:g}/s")
+    if app.security.token is None:
+        print("  no access token (--no-token): any program on this machine can drive the arm")
+    if not security.is_loopback(args.host):
+        import socket
+
+        other = f"http://{socket.gethostname()}:{server.get_port()}/?token={app.security.token}"
+        print(f"  listening on {args.host}: from another device open {other} (or this machine's IP address)")
     print(f"\n  open {url} in a browser\n", flush=True)
+    app.commands.warm_up((s.method,))  # in the worker, first: the operator's first Start does not wait for numba
     if args.scripted_operator:
         if not rig.simulated:
             print("touchreg serve: --scripted-operator needs the simulated hardware", file=sys.stderr)
@@ -185,6 +233,7 @@ def main(args: argparse.Namespace | list[str] | None = None) -> int:
     finally:
         app.close()
         server.stop()
+        security.gate_of(server).close()
     return 0
 
 

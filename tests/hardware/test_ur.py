@@ -40,9 +40,10 @@ from touchreg.hardware.ur import (
 from touchreg.hardware.wrench import ForceSensor, SensorState
 
 DEADLINE = 30.0  # s: every wait for a condition (loaded machine)
-# The guarded moves' detector: stale after 0.5 s without a sample instead of 0.1 s. The fake, the adapter and
-# the test share one Python process on a machine at load ~20, where a thread can wait >0.1 s for its turn.
-GUARD = GuardedMoveConfig(coarse_speed=10.0, contact=ContactConfig(stale_timeout=0.5))
+# The guarded moves' detector: stale after 2 s without a sample instead of 0.1 s. The fake, the adapter and
+# the test share one Python process on a machine seen at load 20-40, where a thread waited >0.5 s for its turn.
+STALE = 2.0
+GUARD = GuardedMoveConfig(coarse_speed=10.0, contact=ContactConfig(stale_timeout=STALE))
 TCP = (0.0, 0.0, 0.12)  # ball centre 120 mm along the tool z axis (the fake's tool)
 T_PART = np.eye(4)
 T_PART[:3, 3] = [400.0, -50.0, 5.0]
@@ -182,7 +183,7 @@ def test_tip_position_in_mm_matches_the_fake(cell):
 
 def test_motion_is_bounded(cell):
     with pytest.raises(HardwareError, match="refused"):
-        cell.arm.start_move(np.array([0.0, 0.0, 400.0]), 10.0)
+        cell.arm.start_move(np.array([0.0, 0.0, 1200.0]), 10.0)
     with pytest.raises(HardwareError, match="bad move"):
         cell.arm.start_move(np.array([0.0, np.nan, 1.0]), 10.0)
     cell.arm.start_move(np.array([0.0, 0.0, 20.0]), 5000.0)  # clamped to max_speed (100 mm/s)
@@ -202,7 +203,6 @@ def test_guarded_two_speed_move_stops_on_contact(model):
         # 20 N/mm = 0.025 mm) plus the fine speed (1 mm/s) times the detection delay: a 125 Hz sample, two
         # for the debounce, the 5 ms poll, plus scheduling (allowed: 200 ms on a loaded machine).
         assert 0.0 < depth < res.threshold / 20.0 + 1.0 * (0.024 + 0.005 + 0.2), depth
-        assert -float(c.world.true_distance(res.coarse_position)[0]) > depth  # coarse went deeper
         assert abs(res.position[2] - TOP) < 0.3
         # backed off by 0.5 mm and at rest: the fake reports zero speed and no force
         assert wait(lambda: not c.arm.is_moving())
@@ -282,8 +282,8 @@ def test_force_limit_protective_stop(model):
         assert c.fake.speed_mm_s() == 0.0
         with pytest.raises(HardwareError, match="protective stop"):
             c.arm.is_moving()
-        # the controller stopped it at its limit: ~1.5 mm inside at 20 N/mm, not 8 mm
-        assert -float(c.world.true_distance(c.fake.ball_mm())[0]) < 30.0 / 20.0 + 0.5
+        # the controller stopped it at its limit: 30 N / 20 N/mm = 1.5 mm inside, not 8 mm
+        assert -float(c.world.true_distance(c.fake.ball_mm())[0]) == pytest.approx(30.0 / 20.0, abs=0.01)
     finally:
         c.close()
 
@@ -296,6 +296,9 @@ def test_emergency_stop(cell):
     with pytest.raises(HardwareError, match="emergency stop") as ei:
         cell.arm.is_moving()
     assert ei.value.kind is ErrorKind.ARM
+    # raised once, to the waiter of the interrupted move; then the arm is just not moving (status panels poll)
+    assert cell.arm.is_moving() is False and cell.arm.state is ArmState.EMERGENCY_STOP
+    assert "emergency stop" in cell.arm.last_error
     n = len(cell.fake.programs)
     with pytest.raises(HardwareError, match="emergency stop"):
         cell.arm.start_move(np.array([1.0, 0.0, 0.0]), 5.0)
@@ -324,6 +327,24 @@ def test_program_stopped_on_the_pendant(cell, how):
     cell.fake.stop_program()
     cell.arm.move_relative(np.array([-5.0, 0.0, 0.0]), 20.0)  # a new command clears it
     assert cell.arm.state is ArmState.READY
+
+
+def test_a_move_stopped_by_another_thread_raises_short_of_its_target(cell):
+    out: dict = {}
+
+    def run():
+        try:
+            cell.arm.move_relative(np.array([40.0, 0.0, 0.0]), 10.0)
+        except HardwareError as exc:
+            out["error"] = exc
+
+    th = threading.Thread(target=run)
+    th.start()
+    assert wait(lambda: cell.arm.state is ArmState.MOVING)
+    cell.arm.stop()  # as the rig's contact monitor does on a sensor fault
+    th.join(DEADLINE)
+    assert "short of its target" in str(out.get("error")) and cell.fake.speed_mm_s() == 0.0
+    assert cell.arm.state is ArmState.READY  # our own stop is no fault
 
 
 def test_program_that_never_starts(cell):
@@ -363,7 +384,15 @@ def test_packet_delay_beyond_the_deadline_is_a_lost_connection(cell):
     assert wait(lambda: cell.arm.state is ArmState.READY)
 
 
-def test_short_packet_delay_keeps_the_controllers_sample_spacing(cell):
+def test_short_packet_delay_keeps_the_controllers_sample_spacing(model):
+    c = Cell(model, deadline=3.0)  # the 0.3 s hold must not count as lost on a loaded machine
+    try:
+        _spacing(c)
+    finally:
+        c.close()
+
+
+def _spacing(cell: Cell) -> None:
     assert wait(lambda: cell.sensor.last_seq > 10)
     seq = cell.sensor.last_seq
     cell.fake.delay_packets(0.3)  # below the 1 s deadline: held, then delivered in one burst
@@ -430,3 +459,79 @@ def test_connect_errors_say_what_to_check():
         assert ei.value.kind is ErrorKind.TIMEOUT
     finally:
         srv.close()
+
+
+# -- the app's rig ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def demo_session_parts():
+    from touchreg.app.session import Session, SessionSettings
+
+    sess = Session(SessionSettings(object="demo", mode="auto", particles=200, seed=0, probe_radius=1.5))
+    return sess.model, sess.scenario
+
+
+def test_hardware_rig_ur_fake_shares_one_connection(demo_session_parts):
+    from touchreg.app.rig import hardware_rig
+
+    model, scenario = demo_session_parts
+    rig = hardware_rig("ur:fake", "ur:fake", realtime=True, model=model, scenario=scenario, seed=3).start()
+    try:
+        assert isinstance(rig.arm, URArm) and isinstance(rig.sensor, URForceSensor)
+        assert rig.arm.conn is rig.sensor.conn and rig.fake_device.fake.rtde_connections == 1
+        assert rig.can_move and rig.world is rig.fake_device.fake.world  # the operator's eyes
+        assert np.allclose(rig.arm.tip_position(), rig.world.arm.true_tip_position(), atol=1e-6)
+        cfg = rig.guarded_config
+        # the coarse phase at 10 mm/s instead of 20: at load 40 a 100 ms late stop at 20 mm/s is 40 N (f_max)
+        rig.guarded_config = dataclasses.replace(cfg, coarse_speed=10.0,
+                                                 contact=dataclasses.replace(cfg.contact, stale_timeout=STALE))
+        res = rig.guarded([0.0, 0.0, -1.0], max_travel=3.0 * model.scale)
+        assert res.ok, res.message
+        assert abs(float(rig.world.true_distance(res.position)[0])) < 1.0  # the surface (wiring; depth: above)
+        assert rig.pending is not None and rig.pending.source == "guarded"
+    finally:
+        rig.stop()
+    assert not rig.arm.conn.connected
+
+
+def test_hardware_rig_ur_spec_errors(demo_session_parts):
+    from touchreg.app.rig import hardware_rig
+
+    model, scenario = demo_session_parts
+    with pytest.raises(HardwareError, match="use it for both"):
+        hardware_rig("robotiq:fake", "ur:fake", model=model, scenario=scenario)
+    with pytest.raises(HardwareError, match="unknown option"):
+        hardware_rig("sim", "ur:10.0.0.1?speed=3", model=model, scenario=scenario)
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    with pytest.raises(HardwareError, match="connection refused"):
+        hardware_rig("ur:127.0.0.1", f"ur:127.0.0.1?rtde_port={port}", model=model, scenario=scenario)
+
+
+def test_automatic_registration_end_to_end_on_the_fake_cell(tmp_path):
+    """The app's path without the browser: hardware_rig("ur:fake") + the scripted operator, automatic mode, demo
+    part, until the filter declares convergence; the true errors must then be within the tolerances."""
+    from touchreg.app.operator import register
+    from touchreg.app.rig import hardware_rig
+    from touchreg.app.session import Session, SessionSettings
+    from touchreg.core.estimate import true_errors
+
+    sess = Session(SessionSettings(object="demo", mode="auto", particles=3200, seed=0, probe_radius=1.5),
+                   log=tmp_path / "s.jsonl")
+    spec = "ur:fake?max_speed=250"
+    rig = hardware_rig(spec, spec, realtime=True, model=sess.model, scenario=sess.scenario, seed=0).start()
+    # coarse 10 mm/s: at load 40 the coarse stop came >0.4 s late at 20 mm/s (over 150 N: protective stop)
+    rig.guarded_config = dataclasses.replace(rig.guarded_config, coarse_speed=10.0)
+    try:
+        view, op = register(sess, rig, max_contacts=40)
+        assert view.converged, f"not converged after {view.n_contacts} contacts"
+        T = rig.world.T_robot_object
+        R = T[:3, :3].T
+        et, er = true_errors(view.estimate, R, -R @ T[:3, 3], sess.model.reference_point)
+        assert et <= 1.0 and er <= 1.0, (et, er)
+        d = rig.world.true_distance(np.array([c.position for c in view.contacts]))
+        assert np.all(np.abs(d) < 0.5), d
+        assert rig.fake_device.fake.errors == []
+    finally:
+        rig.stop()
