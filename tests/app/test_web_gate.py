@@ -110,11 +110,10 @@ def test_a_watchers_click_on_the_part_indicates_nothing(make_app):  # noqa: F811
         watcher.close()
 
 
-def refused(app, client_id) -> list[str]:
-    return [body for cid, title, body in app.notes if cid == client_id and title in ("Value refused", "Refused")]
-
-
 def test_numbers_and_choices_are_checked_on_the_server(running):
+    """Two layers: the transport gate (:mod:`touchreg.app.web.security`) drops a value the control could not
+    have produced; the input gate checks every value that reaches an input (from the transport or set in
+    this process) against the field's range, and says which field and which range."""
     app, op, _, op_id, _ = running
     p = app.panels
     step = p.probe.step
@@ -126,23 +125,22 @@ def test_numbers_and_choices_are_checked_on_the_server(running):
         (p.mode.tol_translation, math.inf, "Tolerance (mesh units) must be a number between 0.05 and 50 (got inf)"),
         (p.display.draw, 10**7, "Particles drawn (top by weight) must be a whole number between 0 and 20000"),
         (p.registration.reject_id, -3, "Contact # to reject must be a whole number between 0 and 1e+09"),
-        (p.mode.method, "no-such-method", "Touch selection: 'no-such-method' is not one of"),
-        (p.mode.mode, "manual", "Mode: 'manual' is not one of human, auto"),
+        (p.registration.reject_id, 10**10, "Contact # to reject must be a whole number between 0 and 1e+09"),
     ]
     settings = app.session.settings.to_dict()
     for handle, value, message in cases:
-        k = len(refused(app, op_id))
         shown = handle.value
-        op.set_value(handle, value)
-        wait_for(lambda k=k: len(refused(app, op_id)) > k, what=f"the refusal of {value!r} for {handle.label}")
-        assert message in refused(app, op_id)[-1]
-        wait_for(lambda h=handle, s=shown: op.last_value(h) == s, what=f"{handle.label} shown as it was")
+        op.set_value(handle, value)  # from the operator's tab
+        handle.value = value  # and as it reaches the input's callback
+        assert app.notes[-1][1] == "Value refused" and message in app.notes[-1][2], (value, app.notes[-1])
         assert handle.value == shown and app.gate.value(handle) == shown
-    k = len(refused(app, op_id))
+    op.set_value(p.mode.method, "no-such-method")
+    op.set_value(p.mode.mode, "manual")
     op.set_value(p.probe.jog, "+W")  # a button that does not exist
-    wait_for(lambda: len(refused(app, op_id)) > k, what="the refusal of a forged button")
-    assert "no option '+W'" in refused(app, op_id)[-1]
+    op.set_value(p.mode.tol_rotation, 2.0)  # in range: it arrives after all the others
+    wait_for(lambda: app.session.settings.tol_rotation_deg == 2.0, what="the valid value after the forged ones")
     app.commands.worker.submit(lambda: None).result()
+    settings["tol_rotation_deg"] = 2.0
     assert app.session.settings.to_dict() == settings and app.gate.value(step) == before
     assert len(app.layers.particles.segments.batched_positions) == app.layers.particles.n_draw
     assert not app.rig.arm.is_moving()
