@@ -52,7 +52,7 @@ class RegistrationPanel:
             self.status = gui.add_markdown("")
             gui.add_html(text.LEGEND)
             with gui.add_folder("Reject / reset", expand_by_default=False):
-                self.reject_id = gui.add_number(self.REJECT.name, 1, step=1, min=0)
+                self.reject_id = gui.add_number(self.REJECT.name, 1, step=1, min=self.REJECT.lo, max=self.REJECT.hi)
                 self.reject = gui.add_button("Reject contact as outlier", icon=viser.Icon.X, color="orange")
                 self.undo = gui.add_button("Undo last contact", icon=viser.Icon.ARROW_BACK_UP)
                 self.skip = gui.add_button("New suggestion", icon=viser.Icon.REFRESH,

@@ -128,22 +128,24 @@ def test_numbers_and_choices_are_checked_on_the_server(running):
         (p.registration.reject_id, 10**10, "Contact # to reject must be a whole number between 0 and 1e+09"),
     ]
     settings = app.session.settings.to_dict()
+    shown = {id(h): h.value for h, _, _ in cases}
     for handle, value, message in cases:
-        shown = handle.value
-        op.set_value(handle, value)  # from the operator's tab
-        handle.value = value  # and as it reaches the input's callback
+        handle.value = value  # as a value reaches the input's callback
         assert app.notes[-1][1] == "Value refused" and message in app.notes[-1][2], (value, app.notes[-1])
-        assert handle.value == shown and app.gate.value(handle) == shown
+        assert handle.value == shown[id(handle)] and app.gate.value(handle) == shown[id(handle)]
+    for handle, value, _ in cases:
+        op.set_value(handle, value)  # from the operator's tab, through both gates
     op.set_value(p.mode.method, "no-such-method")
     op.set_value(p.mode.mode, "manual")
     op.set_value(p.probe.jog, "+W")  # a button that does not exist
     op.set_value(p.mode.tol_rotation, 2.0)  # in range: it arrives after all the others
     wait_for(lambda: app.session.settings.tol_rotation_deg == 2.0, what="the valid value after the forged ones")
     app.commands.worker.submit(lambda: None).result()
-    settings["tol_rotation_deg"] = 2.0
+    settings["tol_rotation_deg"] = shown[id(p.mode.tol_rotation)] = 2.0
     assert app.session.settings.to_dict() == settings and app.gate.value(step) == before
     assert len(app.layers.particles.segments.batched_positions) == app.layers.particles.n_draw
     assert not app.rig.arm.is_moving()
+    assert [(h.label, h.value) for h, _, _ in cases if h.value != shown[id(h)]] == []
     gizmo = app.layers.probe.gizmo
     grip = np.asarray(gizmo.position, float).copy()
     tip = app.rig.world.arm.true_tip_position().copy()
