@@ -244,9 +244,12 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
     def particles(visible):
         app.layers.particles.segments.visible = visible
 
-    count = page.evaluate("""() => { let n = 0; window.__viserMutable.nodeRefFromName['/particles']
-        .traverse(o => { if (o.isInstancedMesh) n += o.count; }); return n; }""")
-    assert count == 1000  # the browser holds all the drawn particles ...
+    def count():
+        return page.evaluate("""() => { let n = 0; window.__viserMutable.nodeRefFromName['/particles']
+            .traverse(o => { if (o.isInstancedMesh) n += o.count; }); return n; }""")
+
+    # the browser holds all the drawn particles (once the last update has arrived) ...
+    wait_for(lambda: count() == 1000, 60, "the browser to hold all 1000 drawn particles", app)
     assert changed_after(page, particles) > 0.0005, "the particles were not rendered"  # ... and draws them
 
 
