@@ -657,9 +657,7 @@ def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=Non
         if the_arm is None and arm != "manual":
             raise HardwareError(f"unknown arm {arm!r} with --ft {ft}: use --arm ur:HOST or --arm manual")
         rig = Rig(sensor, the_arm if the_arm is not None else ManualArm(), world, realtime=realtime,
-                  workspace=workspace if workspace is not None or world is None
-                  else default_workspace(model, world.T_robot_object, world.arm.tip_position()),
-                  max_speed=max_speed)
+                  workspace=workspace, max_speed=max_speed)  # a real cell's box comes from --workspace
     where = "fake controller on loopback" if fake is not None else ", ".join(sorted(hosts))
     rig.description = (f"Universal Robots ({where}): {'arm' if the_arm is not None else 'manual arm'}, "
                        f"{rig.sensor.device_name}")

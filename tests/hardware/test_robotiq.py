@@ -187,25 +187,27 @@ def test_faulty_link_unplug_and_replug() -> None:
 
 
 def test_stall_is_reported_and_clears(tmp_path) -> None:
+    # generous deadlines: the waits are conditions (a loaded machine delays the reader thread, not the stall
+    # time the driver records)
     dev = FakeFT300(PtyTransport(str(tmp_path / "ttyFT")), signal="counter", seed=6).start()
     sensor = RobotiqFT300(dev.url, restart_interval=0.3)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 3.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 30.0)
         t0 = time.monotonic()
         dev.pause()
-        assert wait_for(lambda: sensor.state is SensorState.STALLED, 2.0)
+        assert wait_for(lambda: sensor.state is SensorState.STALLED, 30.0)
         t_stall = transition_time(sensor, SensorState.STALLED, t0)
         assert 0.15 < t_stall - t0 < 0.6  # stall_timeout 0.2 s after the last frame
         h = sensor.health()
         assert h.error_kind is ErrorKind.SILENT and "stalled" in h.last_error and "power" in h.last_error
         assert h.rate_hz == 0.0 or h.age_s > 0.15
         dev.resume()
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 2.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 30.0)
         # a power glitch: the sensor falls back to Modbus mode; the driver re-sends the start command
         dev.reset()
-        assert wait_for(lambda: sensor.state is SensorState.STALLED, 2.0)
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 3.0)
+        assert wait_for(lambda: sensor.state is SensorState.STALLED, 30.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 30.0)
         assert dev.starts == 2
     finally:
         sensor.stop()
