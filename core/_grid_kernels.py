@@ -37,7 +37,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._kernels import CHUNK, _nearest, _resolve, point_triangle
+from ._kernels import CHUNK, _box_d2, _nearest, _resolve, point_triangle
 
 _JIT = dict(cache=True, error_model="numpy", fastmath=False)
 CELL_BLOCK = 256  # cells per parallel work item of the build
@@ -91,14 +91,6 @@ def _within(px, py, pz, R2, box, child, count, tri, stack, out_k, out_d, n):
         sp -= 1
         node = stack[sp]
     return n
-
-
-@njit(**_JIT)
-def _box_d2(box, j, px, py, pz):
-    dx = max(box[j, 0] - px, 0.0, px - box[j, 3])
-    dy = max(box[j, 1] - py, 0.0, py - box[j, 4])
-    dz = max(box[j, 2] - pz, 0.0, pz - box[j, 5])
-    return dx * dx + dy * dy + dz * dz
 
 
 @njit(**_JIT)
