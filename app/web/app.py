@@ -296,7 +296,8 @@ class WebApp:
             rig.poll()
         st = rig.state()
         v = self.session.view
-        self.panels.force.render(v, st, history=lambda: rig.force_history(10.0))
+        # while the worker computes an update the plot waits: the tab's next frame is the suggestion's
+        self.panels.force.render(v, st, history=None if self.commands.busy else lambda: rig.force_history(10.0))
         self.panels.probe.render(v, st)
         if self.layers is not None:
             self.layers.probe.update(v, st.tip, rig.truth_T)

@@ -231,18 +231,23 @@ class CandidatesLayer:
 
 
 class ContactsLayer:
-    """The contacts so far, coloured by their residual (rejected ones grey), each labelled with its id."""
+    """The contacts so far, coloured by their residual (rejected ones grey), each labelled with its id.
+
+    Light updates: the spheres move and recolour in place while their count holds (one new batch when a contact
+    is added or taken back); a label is created once per contact and then only moved (viser sends nothing for
+    an unchanged position)."""
 
     def __init__(self, stage: Stage) -> None:
         self.stage = stage
         self._ico = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
         self.spheres: viser.BatchedMeshHandle | None = None
-        self.labels: list[viser.LabelHandle] = []
+        self.labels: dict[int, viser.LabelHandle] = {}
+        self._radius = 0.0
 
     def update(self, view: View) -> None:
-        self.clear()
         est = view.estimate
         if est is None or not view.contacts:
+            self.clear()
             return
         pts = est.to_object(np.array([c.position for c in view.contacts]))
         colors = residual_colors(view.derived.residuals.normalized)
@@ -251,18 +256,35 @@ class ContactsLayer:
             colors = np.vstack([colors, np.tile(COLORS["rejected"], (len(view.rejected), 1))]).astype(np.uint8)
         scene = self.stage.scene
         rad = max(self.stage.model.probe_radius, 0.011 * self.stage.unit)
-        self.spheres = scene.add_batched_meshes_simple(
-            "/contacts", self._ico.vertices * rad, self._ico.faces,
-            batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(pts), 1)), batched_positions=pts.astype(np.float32),
-            batched_colors=colors, lod="off", cast_shadow=False, receive_shadow=False)
-        self.labels = [scene.add_label(f"/contact_labels/{c.id}", f"#{c.id}", position=pts[i] + 1.6 * rad,
-                                       font_screen_scale=0.7) for i, c in enumerate(view.contacts)]
+        h = self.spheres
+        if h is not None and len(h.batched_positions) == len(pts) and rad == self._radius:
+            with self.stage.server.atomic():
+                h.batched_positions = pts.astype(np.float32)
+                h.batched_colors = colors
+        else:
+            remove(h)
+            self.spheres = scene.add_batched_meshes_simple(
+                "/contacts", self._ico.vertices * rad, self._ico.faces,
+                batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(pts), 1)), batched_positions=pts.astype(np.float32),
+                batched_colors=colors, lod="off", cast_shadow=False, receive_shadow=False)
+            self._radius = rad
+        ids = {c.id for c in view.contacts}
+        for cid in [k for k in self.labels if k not in ids]:
+            remove(self.labels.pop(cid))
+        for i, c in enumerate(view.contacts):
+            at = tuple(float(x) for x in pts[i] + 1.6 * rad)
+            label = self.labels.get(c.id)
+            if label is None:
+                self.labels[c.id] = scene.add_label(f"/contact_labels/{c.id}", f"#{c.id}", position=at,
+                                                    font_screen_scale=0.7)
+            else:
+                label.position = at
 
     def clear(self) -> None:
         remove(self.spheres)
-        for h in self.labels:
+        for h in self.labels.values():
             remove(h)
-        self.spheres, self.labels = None, []
+        self.spheres, self.labels = None, {}
 
 
 class IndicatedLayer:
@@ -272,6 +294,7 @@ class IndicatedLayer:
         self.stage, self.halfwidth = stage, halfwidth
         self.dot: viser.IcosphereHandle | None = None
         self.box: viser.LineSegmentsHandle | None = None
+        self._at: np.ndarray | None = None
 
     def update(self, view: View, clicked: np.ndarray | None = None) -> None:
         """``clicked``: the point clicked before the start (the session has it once started)."""
@@ -279,6 +302,10 @@ class IndicatedLayer:
         if p is None or view.settings.mode != "human":
             self.clear()
             return
+        if self.dot is not None and self._at is not None and np.array_equal(self._at, p):
+            return  # drawn already: nothing to send
+        self.clear()
+        self._at = np.array(p, float)
         scene, unit = self.stage.scene, self.stage.unit
         self.dot = scene.add_icosphere("/indicated", radius=0.008 * unit, color=COLORS["indicated"], position=tuple(p))
         c = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * self.halfwidth
@@ -290,29 +317,39 @@ class IndicatedLayer:
         remove(self.dot)
         remove(self.box)
         self.dot = self.box = None
+        self._at = None
 
 
 @dataclass
 class Hole:
+    name: str
     dot: viser.IcosphereHandle
     label: viser.LabelHandle
 
 
 class HolesLayer:
-    """Once converged: the part's validation holes, labelled with their robot coordinates."""
+    """Once converged: the part's validation holes, labelled with their robot coordinates (created once, then
+    only their labels' text follows the estimate)."""
 
     def __init__(self, stage: Stage, session: Session) -> None:
         self.stage, self.session = stage, session
         self.holes: list[Hole] = []
 
     def update(self, view: View) -> None:
-        self.clear()
         if not view.converged:
+            self.clear()
             return
+        holes = self.session.holes_in_robot()
+        if [h.name for h in self.holes] == [h["name"] for h in holes]:
+            for drawn, h in zip(self.holes, holes, strict=True):
+                drawn.label.text = text.hole_label(h)
+            return
+        self.clear()
         scene, unit = self.stage.scene, self.stage.unit
-        for h in self.session.holes_in_robot():
+        for h in holes:
             name = h["name"]
             self.holes.append(Hole(
+                name,
                 scene.add_icosphere(f"/holes/{name}", radius=0.012 * unit, color=COLORS["hole"],
                                     position=tuple(h["object"])),
                 scene.add_label(f"/holes/{name}/label", text.hole_label(h), position=(0.0, 0.0, 0.03 * unit),

@@ -86,16 +86,24 @@ class ForcePanel:
                 scales={"x": U.Scale(time=False, auto=True), "y": U.Scale(auto=True)}, aspect=2.2)
             self.tare = gui.add_button("Re-tare (probe free and still)", icon=viser.Icon.SCALE)
         self._every = _Every(0.1)
+        self._plot_every = _Every(1.0 / self.PLOT_HZ)
+
+    # The plot is most of what the tab receives (bench/bench_browser.py: ~145 KB/s idle at 10 Hz and 300 rows;
+    # viser sends it as float64): at 4 Hz and <= 150 rows about a sixth, and it waits while an update is drawn.
+    PLOT_HZ = 4.0
+    PLOT_ROWS = 150
 
     def render(self, view: View, rig_state: RigState, history: Callable[[], np.ndarray] | None = None) -> None:
-        """The badge every frame; the numbers and the plot (``history()``: rows t, fx, fy, fz) at 10 Hz."""
+        """The badge every frame; the numbers at 10 Hz; the plot (``history()``: rows t, fx, fy, fz) at
+        ``PLOT_HZ`` (``history`` None: not this frame)."""
         self.contact.content = text.contact_badge(rig_state)
-        if not self._every():
+        if self._every():
+            self.force.content = text.force(rig_state)
+        if history is None or not self._plot_every():
             return
-        self.force.content = text.force(rig_state)
-        h = history() if history is not None else np.zeros((0, 4))
+        h = history()
         if len(h) >= 2:
-            h = h[:: max(1, len(h) // 300)]
+            h = h[:: -(-len(h) // self.PLOT_ROWS)]
             f = h[:, 1:4]
             self.plot.data = (h[:, 0] - h[-1, 0], f[:, 0], f[:, 1], f[:, 2], np.linalg.norm(f, axis=1))
 

@@ -99,6 +99,53 @@ def test_human_guided_flow_click_start_confirm(make_app):
     assert kinds.count("contact") == 3
 
 
+def test_contact_labels_are_made_once_and_follow_the_estimate(make_app):
+    app = make_app()
+    sess = app.session
+    first_touch(app)
+    op = ScriptedOperator(SessionTarget(sess), app.rig, seed=2)
+    labels = []
+    for _ in range(3):
+        assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
+        app.tick()
+        app.confirm(None).result()
+        labels.append(dict(app.layers.contacts.labels))
+    assert sorted(labels[-1]) == [c.id for c in sess.contacts]
+    for earlier in labels[:-1]:  # the same handles: a label is created once, then only moved
+        assert all(labels[-1][cid] is h for cid, h in earlier.items())
+    est = sess.view.estimate
+    rad = max(sess.model.probe_radius, 0.011 * app.stage.unit)
+    for c in sess.contacts:  # where the current estimate puts each contact, in the part's frame
+        np.testing.assert_allclose(labels[-1][c.id].position, est.to_object(c.position[None])[0] + 1.6 * rad,
+                                   atol=1e-5)
+    last = sess.contacts[-1].id
+    app.undo(None).result()
+    assert last not in app.layers.contacts.labels and labels[-1][last]._impl.removed
+    assert len(app.layers.contacts.spheres.batched_positions) == len(sess.contacts)
+
+
+def test_holes_are_drawn_once_converged_and_then_only_relabelled(make_app):
+    from touchreg.app.operator import register
+    from touchreg.core.selection import DEFAULT_METHOD
+
+    app = make_app(particles=1600, method=DEFAULT_METHOD, seed=0)
+    view, _ = register(app.session, app.rig, miss_distance=1.0, max_contacts=40)
+    assert view.converged
+    app.refresh()
+    holes = list(app.layers.holes.holes)
+    want = app.session.holes_in_robot()
+    assert [h.name for h in holes] == [h["name"] for h in want] and holes
+    for drawn, h in zip(holes, want, strict=True):
+        np.testing.assert_allclose(drawn.dot.position, h["object"])
+    app.refresh()  # nothing changed: the same handles, nothing re-created
+    assert all(a is b for a, b in zip(app.layers.holes.holes, holes, strict=True))
+    app.undo(None).result()  # back one contact: the holes stay only if the pose is still declared
+    if app.session.view.converged:
+        assert len(app.layers.holes.holes) == len(want)
+    else:
+        assert app.layers.holes.holes == [] and all(h.dot._impl.removed for h in holes)
+
+
 def test_particles_are_drawn_along_the_probe_axis_with_weight_opacity(make_app):
     app = make_app()
     first_touch(app)
@@ -462,3 +509,19 @@ def test_the_kernels_compile_in_the_worker_before_the_first_start(make_app):
     assert app.commands.busy is None
     app.commands.worker.submit(lambda: None).result(timeout=900)
     assert app.session.view.n_contacts == 1
+
+
+def test_the_force_plot_is_decimated_and_waits_while_an_update_is_computed(make_app):
+    app = make_app()
+    panel = app.panels.force
+    st = app.rig.state()
+    t = np.linspace(-10.0, 0.0, 3000)
+    hist = np.column_stack([t, np.sin(t), np.cos(t), 0.1 * t])
+    panel._plot_every.last = -np.inf  # due now
+    panel.render(app.session.view, st, history=lambda: hist)
+    data = panel.plot.data
+    assert 2 <= len(data[0]) <= panel.PLOT_ROWS and data[0][-1] == 0.0  # times relative to the newest row drawn
+    np.testing.assert_allclose(data[4], np.linalg.norm(hist[:: -(-len(hist) // panel.PLOT_ROWS), 1:4], axis=1))
+    panel._plot_every.last = -np.inf
+    panel.render(app.session.view, st, history=None)  # the worker is busy: no plot this frame
+    assert panel.plot.data is data or all(np.array_equal(a, b) for a, b in zip(panel.plot.data, data, strict=True))
