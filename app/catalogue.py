@@ -17,16 +17,26 @@ _MODELS: dict = {}
 _SCENARIOS: dict = {}
 
 
-def get_model(spec: str, probe_radius: float = 0.0):
-    """The mesh model of a shipped object (A, B, C, demo) or a mesh file, built once per process and
-    probe radius (trial workers reuse it). Raises ``MeshLoadError`` on bad input."""
+def get_model(spec: str, probe_radius: float = 0.0, units: str | None = None):
+    """The mesh model of a shipped object (A, B, C, demo) or a mesh file, built once per process, probe radius
+    and unit (trial workers reuse it). ``units`` (``--units``: mm, cm, m, in) is the file's unit; the model is
+    in mm (:func:`touchreg.app.meshes.load_mesh`). Raises ``MeshLoadError`` on bad input."""
     from ..core.geometry import MeshModel
     from .meshes import load_mesh
 
-    key = (spec, probe_radius)
+    key = (spec, probe_radius) if units is None else (spec, probe_radius, str(units).strip().lower())
     if key not in _MODELS:
-        _MODELS[key] = MeshModel(load_mesh(spec), probe_radius=probe_radius)
+        _MODELS[key] = MeshModel(load_mesh(spec, units=units), probe_radius=probe_radius)
     return _MODELS[key]
+
+
+def add_units_argument(p) -> None:
+    """``--units``: the unit of a mesh file (STL does not say); every command that loads a mesh has it."""
+    from .meshes import MESH_UNITS
+
+    p.add_argument("--units", choices=tuple(MESH_UNITS), default=None,
+                   help="the mesh file's length unit; it is converted to mm (default: taken as mm, with a warning "
+                        "when its size is implausible for a part)")
 
 
 def object_name(spec: str) -> str | None:

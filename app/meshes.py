@@ -264,7 +264,7 @@ def _cmd_objects(args: argparse.Namespace) -> int:
     print(f"{'name':6} {'faces':>6}  {'watertight':10}  bounds")
     for name in objects.OBJECTS:
         try:
-            mesh = load_mesh(directory / f"{name}.stl")
+            mesh = load_mesh(directory / f"{name}.stl", units=args.units)
         except MeshLoadError as exc:
             print(f"{name:6} {'-':>6}  {'-':10}  {exc} (run: touchreg objects --write DIR)")
             continue
@@ -284,5 +284,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p = subparsers.add_parser("objects", help="list the known object meshes; optionally (re)generate them")
     p.add_argument("--write", metavar="DIR", help="generate A, B, C, demo (+ features, OBJECTS.md) into DIR")
     p.add_argument("--png", metavar="FILE", help="also render the listed objects to a PNG")
+    p.add_argument("--units", choices=tuple(MESH_UNITS), default=None,
+                   help="read the meshes in DIR as this unit (converted to mm; an implausible size is refused)")
     p.set_defaults(func=_cmd_objects)
     return p

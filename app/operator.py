@@ -173,9 +173,13 @@ class ScriptedOperator:
     def auto_height(self, first_contact: np.ndarray) -> float:
         """Automatic mode: a start height above the whole part from prior knowledge only (no true pose):
         the first contact plus the part's height, the +-10 deg tilt over its size, and the standoff."""
-        lo, hi = self.model.bounds
-        return float(first_contact[2] + (hi[2] - lo[2]) + np.sin(np.radians(12.0)) * self.model.scale
-                     + self.model.probe_radius + self.standoff)
+        return float(first_contact[2] + self.auto_lift(self.model, self.standoff))
+
+    @staticmethod
+    def auto_lift(model, standoff: float) -> float:
+        """:meth:`auto_height` above the first contact."""
+        lo, hi = model.bounds
+        return float((hi[2] - lo[2]) + np.sin(np.radians(12.0)) * model.scale + model.probe_radius + standoff)
 
     def descend_at(self, robot_xy, z_start: float) -> np.ndarray | None:
         """Automatic mode: a guarded descent along -z at robot ``(x, y)`` from height ``z_start``."""

@@ -144,6 +144,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sigma-z", type=float, default=None)
     p.add_argument("--tol-translation", type=float, default=None)
     p.add_argument("--tol-rotation", type=float, default=None, help="degrees")
+    p.add_argument("--units", choices=("mm", "cm", "m", "in"), default=None,
+                   help="the mesh file's unit (default: the session's); e.g. a metre export recorded without --units")
     p.add_argument("--json", type=Path, default=None, help="also write the per-contact comparison here")
     p.set_defaults(func=main)
     return p
@@ -163,7 +165,7 @@ def main(args: argparse.Namespace | list[str] | None = None) -> int:
     try:
         res = replay(args.log, method=args.method, particles=args.particles, particle_floor=args.particle_floor,
                      seed=args.seed, sigma_f=args.sigma_f, sigma_z=args.sigma_z, tol_translation=args.tol_translation,
-                     tol_rotation_deg=args.tol_rotation)
+                     tol_rotation_deg=args.tol_rotation, units=args.units)
     except (ValueError, MeshLoadError) as exc:
         print(f"touchreg replay: {exc}", file=sys.stderr)
         return 2

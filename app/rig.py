@@ -508,17 +508,20 @@ def default_workspace(model, T_robot_object: np.ndarray, start, margin: float | 
 def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_noise: float = 0.01,
                   sensor: SimSensorConfig | None = None, clearance: float | None = None,
                   guarded: GuardedMoveConfig = APP_GUARDED, workspace: Workspace | None = None,
-                  max_speed: float = DEFAULT_MAX_SPEED) -> Rig:
+                  max_speed: float = DEFAULT_MAX_SPEED, core_world=None) -> Rig:
     """A simulated sensor + arm around a hidden pose drawn like the paper's trials (``draw_world``).
 
     The tip starts ``clearance`` (default 5% of the part's diagonal, >= 5) above the part: in the
     automatic mode straight above the true first contact of the paper's protocol (a descent from there
     hits it), in the human-guided mode above a random spot of the part's top, higher than the whole part.
+    ``core_world``: a :class:`touchreg.core.simulation.World` already drawn (a table trial's hidden pose and
+    first contact) instead of one drawn from ``seed``.
     """
     from ..core.simulation import draw_world
 
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 77])
-    core_world, _, _ = draw_world(model, scenario, rng)
+    if core_world is None:
+        core_world, _, _ = draw_world(model, scenario, rng)
     truth = core_world.truth  # object-from-robot, x_O = R x_R + b
     T = truth.inverse().matrix  # the object in robot coordinates
     lift = clearance if clearance is not None else max(5.0, 0.05 * model.scale)
@@ -543,20 +546,23 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
 
 def hardware_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
                  baud: int | None = None, ft_mount: str | None = None, tool: ToolLoad | None = None,
-                 workspace: Workspace | None = None, max_speed: float = DEFAULT_MAX_SPEED, frame_arm=None) -> Rig:
+                 workspace: Workspace | None = None, max_speed: float = DEFAULT_MAX_SPEED, frame_arm=None,
+                 core_world=None) -> Rig:
     """Build the rig from the ``--ft`` / ``--arm`` / ``--ft-mount`` / ``--workspace`` / ``--max-speed`` flags (see
     :func:`touchreg.app.web.server.add_parser`). ``frame_arm``: the arm whose wrist orientation turns a serial
-    sensor's wrench into robot axes (a UR arm with an FT 300; default the manual arm, identity)."""
+    sensor's wrench into robot axes (a UR arm with an FT 300; default the manual arm, identity). ``core_world``:
+    the hidden pose of a simulated part (``--arm sim``, ``ur:fake``) already drawn (:func:`simulated_rig`)."""
     ft = (ft or "sim").strip()
     arm = (arm or "sim").strip().lower()
     if arm.startswith("ur:") or ft.lower().startswith("ur:"):
         return ur_rig(ft, arm, realtime=realtime, model=model, scenario=scenario, seed=seed, baud=baud,
-                      ft_mount=ft_mount, workspace=workspace, max_speed=max_speed)
+                      ft_mount=ft_mount, workspace=workspace, max_speed=max_speed, core_world=core_world)
     if ft == "sim" or arm == "sim":
         if not (ft == "sim" and arm == "sim"):
             raise HardwareError("the simulated sensor needs the simulated arm (--ft sim --arm sim); with a real "
                                 "sensor use --arm manual")
-        return simulated_rig(model, scenario, seed, realtime, workspace=workspace, max_speed=max_speed)
+        return simulated_rig(model, scenario, seed, realtime, workspace=workspace, max_speed=max_speed,
+                             core_world=core_world)
     if arm != "manual":
         raise HardwareError(f"unknown arm {arm!r}: use --arm sim or --arm manual")
     from ..hardware.fakes import start_fake
@@ -605,7 +611,7 @@ class _URCell:
 
 def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=None, seed: int = 0,
            baud: int | None = None, ft_mount: str | None = None, workspace: Workspace | None = None,
-           max_speed: float = DEFAULT_MAX_SPEED) -> Rig:
+           max_speed: float = DEFAULT_MAX_SPEED, core_world=None) -> Rig:
     """``--arm ur:HOST`` and/or ``--ft ur:HOST`` (hardware/README.md, Universal Robots cell). On one host the
     arm and the wrist sensor share one RTDE connection. ``ur:fake`` (for both) starts a fake controller on
     loopback around a simulated part placed as with ``--arm sim``, so the scripted operator can run."""
@@ -621,7 +627,7 @@ def ur_rig(ft: str, arm: str, *, realtime: bool = True, model=None, scenario=Non
         if not (arm_spec and ft_spec and hosts == {"fake"}):
             raise HardwareError("ur:fake is one simulated robot cell: use it for both --arm and --ft (its forces "
                                 "come from its simulated part)")
-        world = simulated_rig(model, scenario, seed, realtime=True).world  # the hidden pose, as --arm sim
+        world = simulated_rig(model, scenario, seed, realtime=True, core_world=core_world).world  # as --arm sim
         fake = FakeURController(world, seed=seed).start()
 
     def config(spec: str, **extra) -> ur.URConfig:

@@ -202,10 +202,15 @@ class TrialSettings:
     config: FilterConfig = field(default_factory=FilterConfig)
 
 
-def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSettings, seed: int) -> dict:
-    """One registration from the prior to the stopping rule (or the cap). Returns a JSON-able record."""
+def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSettings, seed: int,
+              world_factory=None) -> dict:
+    """One registration from the prior to the stopping rule (or the cap). Returns a JSON-able record.
+
+    ``world_factory(model, scenario, rng) -> (world, prior, c0)`` replaces :func:`draw_world` (the default): a
+    world whose ``touch`` makes the contacts some other way (``touchreg table --hardware``: through a simulated
+    arm, F/T sensor and contact detector), with the same ``truth``, ``first_approach`` and ``approach``."""
     rng = np.random.default_rng(seed)
-    world, prior, c0 = draw_world(model, scenario, rng)
+    world, prior, c0 = (world_factory or draw_world)(model, scenario, rng)
     filt = initialize(model, prior, c0, settings.config, rng, first_approach=world.first_approach)
     t_start = time.perf_counter()
     tol_t, tol_r = settings.tol_translation, settings.tol_rotation_deg

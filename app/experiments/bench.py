@@ -40,7 +40,7 @@ import numpy as np
 from ...core.filter import FilterConfig, ParticleSchedule
 from ...core.prior import initialize
 from ...core.simulation import Scenario, draw_world
-from ..catalogue import METHODS, get_model, get_scenario
+from ..catalogue import METHODS, add_units_argument, get_model, get_scenario
 
 DEFAULT_OBJECTS = ("A", "B", "C", "demo")
 DEFAULT_PARTICLE_SCALING = (800, 3200, 12800)
@@ -298,6 +298,7 @@ class BenchOptions:
     seed: int = 0
     threads: int = 1
     quick: bool = False
+    units: str | None = None  # the mesh files' unit (--units); models are in mm
 
 
 def machine_info() -> dict:
@@ -355,7 +356,7 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
             return tick
 
         for obj in opts.objects:
-            model = get_model(obj)
+            model = get_model(obj, units=opts.units)
             for mode in opts.modes:
                 scenario = get_scenario(obj, model, mode)
                 for method in opts.methods:
@@ -531,6 +532,7 @@ def add_parser(sub) -> None:
     p.add_argument("--threads", type=int, default=1, help="numba threads (default 1, as simulate's workers)")
     p.add_argument("--quick", action="store_true", help="small run: fewer touches, J scaling 800,3200 only")
     p.add_argument("--json", type=Path, default=None, help="write all figures to this file")
+    add_units_argument(p)
     p.set_defaults(func=main)
 
 
@@ -551,7 +553,7 @@ def options_from_args(args) -> BenchOptions | str:
         if o not in known.OBJECTS and not resolve_mesh_path(o).exists():
             return f"unknown object {o!r}; choose from {', '.join(known.OBJECTS)} or a mesh file"
         try:
-            get_model(o)
+            get_model(o, units=args.units)
         except MeshLoadError as e:
             return str(e)
     modes = _csv(args.modes)
@@ -574,7 +576,7 @@ def options_from_args(args) -> BenchOptions | str:
     if touches < 1 or args.particles < 10 or any(j < 10 for j in js) or any(f < 50 for f in fs):
         return "need --touches >= 1, particle counts >= 10, face counts >= 50"
     return BenchOptions(tuple(objs), tuple(modes), tuple(methods), touches, args.particles, js, fs,
-                        args.trimesh_points, args.seed, args.threads, args.quick)
+                        args.trimesh_points, args.seed, args.threads, args.quick, args.units)
 
 
 def main(args: argparse.Namespace) -> int:

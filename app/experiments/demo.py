@@ -16,6 +16,7 @@ import numpy as np
 from ...core.estimate import contact_residuals, estimate_pose, true_errors, uncertainty
 from ...core.prior import initialize
 from ...core.simulation import draw_world
+from ..catalogue import add_units_argument
 
 
 def add_parser(sub) -> None:
@@ -28,6 +29,7 @@ def add_parser(sub) -> None:
     p.add_argument("--tol-translation", type=float, default=1.0)
     p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
     p.add_argument("--max-contacts", type=int, default=60)
+    add_units_argument(p)
     p.set_defaults(func=main)
 
 
@@ -36,7 +38,7 @@ def main(args: argparse.Namespace) -> int:
     from ..meshes import MeshLoadError, load_features
 
     try:
-        model = get_model(args.object)
+        model = get_model(args.object, units=args.units)
     except MeshLoadError as e:
         print(f"touchreg demo: {e}", file=sys.stderr)
         return 2

@@ -21,7 +21,7 @@ import numpy as np
 
 from ...core.filter import FilterConfig, ParticleSchedule
 from ...core.simulation import TrialSettings, run_trial, summarize
-from ..catalogue import METHODS, get_model, get_scenario, make_selector
+from ..catalogue import METHODS, add_units_argument, get_model, get_scenario, make_selector
 
 
 @dataclass(frozen=True)
@@ -34,15 +34,28 @@ class Experiment:
     settings: TrialSettings = field(default_factory=TrialSettings)
     probe_radius: float = 0.0
     selector_options: dict = field(default_factory=dict)
+    hardware: str = "none"  # how contacts are made: a Gaussian draw, or through a cell (app/experiments/cell.py)
+    units: str | None = None  # the mesh file's unit (--units); models are in mm
 
 
 _MODELS: dict = {}
 
 
 def run_one(exp: Experiment, seed: int) -> dict:
-    model = get_model(exp.object, exp.probe_radius)
+    model = get_model(exp.object, exp.probe_radius, exp.units)
     scenario = get_scenario(exp.object, model, exp.mode)
-    record = run_trial(model, scenario, make_selector(exp.method, exp.selector_options), exp.settings, seed)
+    selector = make_selector(exp.method, exp.selector_options)
+    if exp.hardware == "none":
+        record = run_trial(model, scenario, selector, exp.settings, seed)
+    else:
+        from .cell import CellTrial
+
+        cell = CellTrial(exp.hardware, seed)
+        try:
+            record = run_trial(model, scenario, selector, exp.settings, seed, world_factory=cell.draw)
+        finally:
+            cell.close()
+        record.update(cell.extra())
     record["object"] = exp.object
     return record
 
@@ -95,6 +108,7 @@ def _trial_modules() -> list[str]:
     """The app modules a trial runs through besides touchreg.core: mesh loading, this runner, and wherever the
     model, scenario and selector factories live."""
     names = ["touchreg.app.meshes", __name__] + [f.__module__ for f in (get_model, get_scenario, make_selector)]
+    names += ["touchreg.app.experiments.cell", "touchreg.app.rig", "touchreg.app.operator"]  # --hardware trials
     return list(dict.fromkeys(names))
 
 
@@ -107,10 +121,10 @@ def trial_fingerprint() -> str:
     import importlib
     import importlib.metadata as md
 
-    from ... import core, static
+    from ... import core, hardware, static
 
     h = hashlib.sha256()
-    files = [f for pkg in (core, static) for f in sorted(Path(pkg.__file__).parent.iterdir())
+    files = [f for pkg in (core, hardware, static) for f in sorted(Path(pkg.__file__).parent.iterdir())
              if f.suffix in (".py", ".stl", ".json")]
     files += [Path(importlib.import_module(m).__file__) for m in _trial_modules()]
     for f in files:
@@ -295,6 +309,10 @@ def add_parser(sub) -> None:
     p.add_argument("--particle-floor", type=int, default=ParticleSchedule().floor,
                    help="smallest particle count as the schedule decreases (default %(default)s)")
     p.add_argument("--probe-radius", type=float, default=0.0)
+    add_units_argument(p)
+    p.add_argument("--hardware", choices=("none", "sim", "fake-ur"), default="none",
+                   help="contacts from a Gaussian draw (none) or through the simulated cell or the UR driver and "
+                        "its fake (touchreg table --help); automatic mode only")
     p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
     add_scheduler_argument(p)
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
@@ -342,7 +360,7 @@ def main(args: argparse.Namespace) -> int:
     from ..meshes import MeshLoadError
 
     try:
-        get_model(args.object, args.probe_radius)
+        get_model(args.object, args.probe_radius, args.units)
     except MeshLoadError as e:
         print(f"touchreg simulate: {e}", file=sys.stderr)
         return 2
@@ -350,7 +368,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"touchreg simulate: unknown method {args.method!r}; choose from {', '.join(METHODS)}",
               file=sys.stderr)
         return 2
-    exp = Experiment(args.object, args.mode, args.method, settings_from_args(args), args.probe_radius)
+    if args.hardware != "none" and args.mode != "auto":
+        print(f"touchreg simulate: --hardware {args.hardware} runs the automatic mode only: give --mode auto",
+              file=sys.stderr)
+        return 2
+    exp = Experiment(args.object, args.mode, args.method, settings_from_args(args), args.probe_radius,
+                     hardware=args.hardware, units=args.units)
     seeds = trial_seeds(args.seed, args.trials)
     t0 = time.perf_counter()
     workers = min(args.workers, args.trials)

@@ -17,6 +17,11 @@ Outputs in ``--out DIR``:
   kill or a crash runs only the trials the journal lacks, with the stored settings, and writes the same
   table as an uninterrupted run. A directory that holds a run is not started again.
 
+``--hardware sim`` (paper Table I c) makes every contact through the app's simulated cell instead of a Gaussian
+draw: arm, F/T sensor, contact detector, two-speed guarded descents (automatic mode only); ``--hardware fake-ur``
+through the UR driver against the fake controller on loopback, in real time (app/experiments/cell.py). The
+default ``none`` is the paper's simulation.
+
 ``--scheduler tcp://HOST:PORT`` runs the trials on a Dask cluster instead of the local process pool: the
 same records trial by trial (a trial is a pure function of its cell and seed, one numba thread per worker
 process as locally); a worker that dies mid-trial has its trials re-run on the others.
@@ -39,6 +44,8 @@ from pathlib import Path
 from ...core.filter import ParticleSchedule
 from ...core.simulation import summarize
 from ..catalogue import METHODS, get_model
+from ..meshes import MESH_UNITS
+from .cell import HARDWARE
 from .simulate import (
     ClusterError,
     Experiment,
@@ -59,6 +66,10 @@ PAPER_TABLE1: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
     ("human", "A"): {"random": (12.3, 0.2), "weight": (10.7, 0.2), "gauss": (11.6, 0.2), "kde": (10.4, 0.2)},
     ("human", "B"): {"random": (26.9, 1.2), "weight": (12.5, 0.3), "gauss": (17.2, 0.6), "kde": (11.4, 0.3)},
     ("human", "C"): {"random": (8.9, 0.2), "weight": (7.8, 0.1), "gauss": (8.6, 0.1), "kde": (8.0, 0.1)},
+}
+# Paper Table I c: the robot experiment (automatic, an arm and an F/T sensor, coarse then fine approach), N = 30.
+PAPER_TABLE1C: dict[str, tuple[float, float]] = {
+    "random": (15.2, 0.5), "weight": (12.7, 0.5), "gauss": (12.3, 0.6), "kde": (12.1, 0.3),
 }
 PAPER_LABELS = {"random": "Random", "weight": "Weight", "gauss": "Single Gauss.", "kde": "Kernel Gauss."}
 MODE_TITLES = {
@@ -96,6 +107,8 @@ SETTING_DEFAULTS: dict[str, object] = {
     "methods": ["random", "weight", "gauss", "kde"], "stop": "declared", "seed": 0, "max_contacts": 100,
     "tol_translation": 1.0, "tol_rotation": 1.0, "particles": 3200, "particle_floor": ParticleSchedule().floor,
     "selector_options": {},
+    "hardware": "none",
+    "units": None,
 }
 SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
 RUN_FILE = "table1_run.json"  # the settings, written before the first trial
@@ -127,21 +140,29 @@ def add_parser(sub) -> None:
     p.add_argument("--selector-option", dest="selector_options", action="append", default=S, metavar="KEY=VALUE",
                    type=_option,
                    help="an EntropySelector field for every non-random method, e.g. sigma_scale=0.5 (repeatable)")
+    p.add_argument("--hardware", choices=HARDWARE, default=S,
+                   help="contacts from a Gaussian draw (none, default) or through the simulated cell (sim: arm, F/T "
+                        "sensor, detector; paper Table I c) or the UR driver and fake controller (fake-ur); automatic "
+                        "mode only")
+    p.add_argument("--units", choices=tuple(MESH_UNITS), default=S,
+                   help="the unit of the mesh files in --objects (converted to mm; default: taken as mm)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
 
 def build_jobs(objects: list[str], modes: list[str], methods: list[str], settings, trials: int,
-               seed: int, options: dict | None = None) -> list[tuple[Experiment, int]]:
+               seed: int, options: dict | None = None, hardware: str = "none",
+               units: str | None = None) -> list[tuple[Experiment, int]]:
     """All (experiment, seed) jobs, seed-major so the progress bar's ETA sees every cell early."""
     seeds = trial_seeds(seed, trials)
     opts = dict(options or {})
-    cells = [Experiment(o, mo, me, settings, selector_options={} if me == "random" else opts)
+    cells = [Experiment(o, mo, me, settings, selector_options={} if me == "random" else opts, hardware=hardware,
+                        units=units)
              for o in objects for mo in modes for me in methods]
     return [(exp, s) for s in seeds for exp in cells]
 
 
-def cell_rows(records: list[dict], objects, modes, methods, max_contacts: int) -> list[dict]:
+def cell_rows(records: list[dict], objects, modes, methods, max_contacts: int, hardware: str = "none") -> list[dict]:
     rows = []
     for o in objects:
         for mo in modes:
@@ -152,7 +173,7 @@ def cell_rows(records: list[dict], objects, modes, methods, max_contacts: int) -
                 row = summarize(trials, max_contacts)
                 row.update(object=o, mode=mo, method=me, seconds=float(sum(t["seconds"] for t in trials)))
                 row["mean_select_ms"] = float(sum(t["select_ms_mean"] for t in trials) / len(trials))
-                paper = PAPER_TABLE1.get((mo, o), {}).get(me)
+                paper = PAPER_TABLE1.get((mo, o), {}).get(me) if hardware == "none" else PAPER_TABLE1C.get(me)
                 row["paper_mean"], row["paper_se"] = (paper if paper else (None, None))
                 rows.append(row)
     return rows
@@ -183,10 +204,14 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
     )
     if meta["stop"] == "truth":
         lines.append("With `--stop truth` trials end at the truth criterion, so few or no declarations are seen.")
+    hardware = meta.get("hardware", "none")
     for mode in dict.fromkeys(r["mode"] for r in rows):
         mrows = [r for r in rows if r["mode"] == mode]
         methods = list(dict.fromkeys(r["method"] for r in mrows))
-        lines += ["", f"## {MODE_TITLES.get(mode, mode)}", ""]
+        title = MODE_TITLES.get(mode, mode) if hardware == "none" else (
+            f"c. Automatic registration through the cell (--hardware {hardware}); in brackets the paper's robot "
+            "experiment (N = 30)")
+        lines += ["", f"## {title}", ""]
         lines.append("| Object | " + " | ".join(PAPER_LABELS.get(m, m) for m in methods) + " |")
         lines.append("| :---: |" + " :---: |" * len(methods))
         for obj in dict.fromkeys(r["object"] for r in mrows):
@@ -212,15 +237,42 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
                 f"{r['median_translation_error']:.2f} / {r['median_rotation_error_deg']:.2f} | "
                 f"{r['mean_select_ms']:.0f} |"
             )
+    if hardware != "none":
+        lines += _chain_lines(rows, meta.get("records", []))
     where = f"the Dask cluster at {meta['scheduler']}" if meta.get("scheduler") else f"{meta['workers']} workers"
     lines += ["", f"Command: `{meta['command']}`; {meta['wall_seconds']:.0f} s wall on {where}.", ""]
     return "\n".join(lines)
 
 
+def _chain_lines(rows: list[dict], records: list[dict]) -> list[str]:
+    """Per cell: where the chain's contacts lay (true signed distance, negative = inside), as reported and as the
+    filter got them, and the guarded moves that found no contact."""
+    import numpy as np
+
+    lines = ["", "Contacts through the chain: true signed distance to the surface (mean ± sd, negative = inside the "
+             "part) of the reported tip and of the compensated contact the filter got (app/experiments/cell.py).", "",
+             "| Object | Method | contacts | reported | compensated | guarded moves without contact |",
+             "| :--- | :--- | ---: | ---: | ---: | :--- |"]
+    for r in rows:
+        trials = [t for t in records if (t["object"], t["mode"], t["method"]) == (r["object"], r["mode"], r["method"])]
+        raw = np.concatenate([t.get("contact_depth_raw", []) for t in trials] or [np.zeros(0)])
+        comp = np.concatenate([t.get("contact_depth", []) for t in trials] or [np.zeros(0)])
+        fails: dict[str, int] = {}
+        for t in trials:
+            for k, v in t.get("guarded_failures", {}).items():
+                fails[k] = fails.get(k, 0) + v
+        if not len(raw):
+            continue
+        lines.append(f"| {r['object']} | {r['method']} | {len(raw)} | {raw.mean():.3f} ± {raw.std():.3f} | "
+                     f"{comp.mean():.3f} ± {comp.std():.3f} | "
+                     f"{', '.join(f'{k} {v}' for k, v in sorted(fails.items())) or 'none'} |")
+    return lines
+
+
 def write_outputs(out: Path, rows: list[dict], records: list[dict], meta: dict) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "table1.md", out / "table1.csv", out / "table1.json", out / "table1_trials.json"]
-    paths[0].write_text(render_markdown(rows, meta))
+    paths[0].write_text(render_markdown(rows, {**meta, "records": records}))
     with paths[1].open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(ROW_KEYS), extrasaction="ignore")
         w.writeheader()
@@ -322,6 +374,7 @@ def read_run_file(out: Path) -> dict:
         raise RunDirError(f"{out} holds no {RUN_FILE}: not a touchreg table run to resume")
     try:
         run = json.loads(path.read_text())
+        run["settings"] = {"hardware": "none", "units": None, **run["settings"]}  # older runs: the defaults
         if run.get("format") != 1 or set(run["settings"]) != set(SETTING_DEFAULTS):
             raise ValueError("unknown format")
     except (ValueError, KeyError, TypeError) as e:
@@ -365,9 +418,11 @@ def _invalid(s: dict) -> str | None:
         return f"unknown mode(s) {', '.join(bad)}; choose from auto, human"
     if s["trials"] < 1:
         return "--trials must be >= 1"
+    if s["hardware"] != "none" and s["modes"] != ["auto"]:
+        return f"--hardware {s['hardware']} runs the automatic mode only: give --modes auto"
     try:
         for o in s["objects"]:
-            get_model(o)
+            get_model(o, units=s["units"])
     except MeshLoadError as e:
         return str(e)
     if s["selector_options"]:
@@ -425,7 +480,7 @@ def main(args: argparse.Namespace) -> int:
             return 2
     settings = settings_from_args(argparse.Namespace(**s))
     jobs = build_jobs(s["objects"], s["modes"], s["methods"], settings, s["trials"], s["seed"],
-                      s["selector_options"])
+                      s["selector_options"], s["hardware"], s["units"])
     keys = [_trial_key(exp, seed) for exp, seed in jobs]
     if not resuming:
         write_run_file(out, s, command, trial_fingerprint())
@@ -462,8 +517,9 @@ def main(args: argparse.Namespace) -> int:
         "max_contacts": s["max_contacts"], "tol_translation": s["tol_translation"],
         "tol_rotation_deg": s["tol_rotation"], "workers": workers, "scheduler": args.scheduler,
         "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
+        "hardware": s["hardware"], "units": s["units"],
     }
-    rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"])
+    rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"], s["hardware"])
     for p in write_outputs(out, rows, records, meta):
         print(p)
     return 0

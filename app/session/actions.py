@@ -136,7 +136,7 @@ class Session:
 
         spec = str(spec).strip()
         try:
-            model = get_model(spec, self.settings.probe_radius)
+            model = get_model(spec, self.settings.probe_radius, self.settings.units)
             scenario = get_scenario(spec, model, self.settings.mode)
         except MeshLoadError:
             raise
@@ -168,14 +168,17 @@ class Session:
                 raise SessionError("the mode can only change before the first touch: reset first")
             if new.probe_radius != self.settings.probe_radius and started:
                 raise SessionError("the probe radius can only change before the first touch: reset first")
+            if new.units != self.settings.units and started:
+                raise SessionError("the mesh units can only change before the first touch: reset first")
             refilter = any(getattr(new, k) != getattr(self.settings, k)
                            for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "probe_radius"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
-                if new.mode != self.settings.mode or new.probe_radius != self.settings.probe_radius:
+                if (new.mode, new.probe_radius, new.units) != (self.settings.mode, self.settings.probe_radius,
+                                                               self.settings.units):
                     if self.mesh_spec is not None:
                         from ..catalogue import get_model, get_scenario
 
-                        self.model = get_model(self.mesh_spec, new.probe_radius)
+                        self.model = get_model(self.mesh_spec, new.probe_radius, new.units)
                         self.scenario = get_scenario(self.mesh_spec, self.model, new.mode)
                 if new.method != self.settings.method or new.selector_options != self.settings.selector_options:
                     self._selector = None

@@ -97,9 +97,11 @@ class SessionSettings:
     sigma_f: float = 0.3
     sigma_z: float = 0.1
     max_contacts: int = 100
+    units: str | None = None  # the mesh file's unit (--units mm|cm|m|in); the model is in mm. None: taken as mm
 
     def __post_init__(self) -> None:
         from ..catalogue import METHODS, make_selector
+        from ..meshes import MESH_UNITS
 
         if not isinstance(self.object, str) or not self.object.strip():
             raise SettingsError(f"object must be a shipped name (A, B, C, demo) or a mesh file, got {self.object!r}")
@@ -107,6 +109,8 @@ class SessionSettings:
             raise SettingsError(f"mode must be 'human' or 'auto', got {self.mode!r}")
         if self.method not in METHODS:
             raise SettingsError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.units is not None and self.units not in MESH_UNITS:
+            raise SettingsError(f"units must be one of {', '.join(MESH_UNITS)} (or unset: mm), got {self.units!r}")
         for name, limit in LIMITS.items():
             value = getattr(self, name)
             if name == "particle_floor" and value is None:

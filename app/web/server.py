@@ -14,7 +14,7 @@ import numpy as np
 
 from ...core.selection import DEFAULT_METHOD
 from ...hardware.errors import HardwareError
-from ..catalogue import METHODS
+from ..catalogue import METHODS, add_units_argument
 from ..meshes import MeshLoadError
 from ..rig import Workspace, hardware_rig, simulated_rig
 from ..session import Session, SessionError, SessionSettings
@@ -88,6 +88,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--draw", type=int, default=1000, help="particles drawn in the browser (top by weight)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: new each run; logged)")
     p.add_argument("--probe-radius", type=float, default=1.0, help="probe ball radius, mesh units (default 1)")
+    add_units_argument(p)
     p.add_argument("--tol-translation", type=float, default=1.0)
     p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
     p.add_argument("--log", type=Path, default=None, help="session log (JSON lines; default under ~/.local/state)")
@@ -130,7 +131,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
     try:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
-                                   tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius)
+                                   tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
+                                   units=args.units)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:
