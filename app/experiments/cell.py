@@ -62,7 +62,7 @@ class CellWorld:
         cfg = self.rig.guarded_config
         world = self.rig.world
         sensor = world.sensor_config
-        hz = getattr(getattr(getattr(self.rig.arm, "conn", None), "config", None), "hz", None)
+        hz = getattr(getattr(getattr(self.rig.arm, "conn", None), "config", None), "frequency", None)
         if hz is not None:  # a UR: the force arrives with each RTDE package, no transport latency modelled
             sensor = SimSensorConfig(rate_hz=float(hz), stiffness=sensor.stiffness, noise_force=sensor.noise_force,
                                      latency=0.0, latency_jitter=0.0)

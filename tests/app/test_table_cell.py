@@ -132,3 +132,7 @@ def test_a_fake_ur_trial_goes_through_the_rtde_driver():
     # the ball centre past the surface by the detection delay, as in the simulated chain (0.065 +- 0.015 measured)
     assert all(-0.5 < d < 0 for d in extra["contact_depth_raw"]), extra
     assert all(abs(d) < 0.3 for d in extra["contact_depth"]), extra
+    # the compensation uses the UR's package rate (125 Hz) and no transport latency, not the simulated sensor's
+    ur_sensor = SimSensorConfig(rate_hz=125.0, latency=0.0, latency_jitter=0.0)
+    s_ur = expected_overtravel(ur_sensor, GuardedMoveConfig().contact, 1.0, 0.005)[0]
+    assert abs(extra["contact_offset"][0] - s_ur) < 0.005, (extra["contact_offset"], s_ur)
