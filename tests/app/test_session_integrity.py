@@ -69,6 +69,8 @@ def _started(tmp_path, n: int = 3, **kw):
     ("method", "telepathy", r"method must be one of random, .*, got 'telepathy'"),
     ("selector_options", {"sigma": math.nan}, r"selector option sigma must be finite"),
     ("selector_options", {"bogus": 1}, r"selector_options for kde"),
+    ("units", "furlong", r"units must be one of mm, cm, m, in"),
+    ("units", 1000.0, r"units must be one of"),
 ])
 def test_every_setting_is_range_checked(field, value, message):
     kw = {"method": "kde"} if field == "selector_options" else {}
@@ -78,7 +80,8 @@ def test_every_setting_is_range_checked(field, value, message):
 
 def test_limits_cover_every_numeric_setting():
     numeric = {n for n, v in SessionSettings().to_dict().items() if isinstance(v, (int, float)) or v is None}
-    assert numeric - {"particle_floor"} <= set(LIMITS) and "particle_floor" in LIMITS
+    # units: None or a name of meshes.MESH_UNITS (checked by name, test_every_setting_is_range_checked)
+    assert numeric - {"particle_floor", "units"} <= set(LIMITS) and "particle_floor" in LIMITS
     for name, limit in LIMITS.items():  # the bounds themselves are accepted
         for v in (limit.lo, limit.hi):
             assert getattr(SessionSettings(**{name: int(v) if limit.integer else v}), name) == v
