@@ -140,10 +140,20 @@ class CellTrial:
         core_world, prior, _ = draw_world(model, scenario, rng)  # the hidden pose and prior of this seed
         self.rig = self._rig(model, scenario, core_world)
         op = ScriptedOperator(None, self.rig, seed=self.seed)
-        res = self.rig.guarded(DOWN, max_travel=3.0 * model.scale)
-        if not res.ok:
+        # where to go back to for another try (the simulated arm's true position: reading its noisy one would draw
+        # from the world's random stream and change the trial)
+        start = np.asarray(getattr(self.rig.arm, "true_tip_position", self.rig.arm.tip_position)(), float)
+        first_failures: Counter = Counter()
+        for _ in range(3):  # a guarded move that aborted (a late stop under load: over-force) is tried again
+            res = self.rig.guarded(DOWN, max_travel=3.0 * model.scale)
+            if res.ok:
+                break
+            first_failures[res.reason] += 1
+            self.rig.move_to(start, 50.0)
+        else:
             raise RuntimeError(f"the first descent found no contact: {res.message}")
         self.world = CellWorld(core_world, self.rig, op, res.position, self.compensate)
+        self.world.failures.update(first_failures)
         c0 = self.world.measured(res)
         self.world.c0 = c0
         self.world.z_start = op.auto_height(c0)
