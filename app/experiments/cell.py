@@ -27,11 +27,13 @@ contact stiffness, cos θ = 1). Each record keeps the true signed distance of ev
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections import Counter
 
 import numpy as np
 
 from ...core.simulation import Scenario, Touch, draw_world
+from ...hardware.errors import HardwareError
 from ...hardware.sim import SimSensorConfig, expected_overtravel
 
 HARDWARE = ("none", "sim", "fake-ur")
@@ -88,11 +90,34 @@ class CellWorld:
         start = np.array([xy[0], xy[1], self.z_start])
         self.operator.travel_to(start, z_safe=self.z_start)
         self.operator.stats.touches += 1
-        res = self.rig.guarded(DOWN, max_travel=2.0 * self.operator.model.scale)
+        try:
+            res = self.rig.guarded(DOWN, max_travel=2.0 * self.operator.model.scale)
+        except HardwareError as exc:
+            if not self._unlock(exc):
+                raise
+            self.failures["protective_stop"] += 1
+            return None
         if not res.ok:
             self.failures[res.reason] += 1
             return None
         return self.measured(res)
+
+    def _unlock(self, exc: HardwareError) -> bool:
+        """The fake controller stopped itself at its force limit (a stop that came late on a loaded machine): unlock
+        it, as the operator would on the pendant, and go on with the next touch. False: another fault."""
+        from ...hardware.ur import ArmState
+
+        fake = getattr(getattr(self.rig, "fake_device", None), "fake", None)
+        if fake is None or getattr(self.rig.arm, "state", None) is not ArmState.PROTECTIVE_STOP:
+            return False
+        fake.unlock_protective_stop()
+        deadline = time.monotonic() + 10.0
+        while self.rig.arm.state is not ArmState.READY:
+            if time.monotonic() > deadline:
+                state = self.rig.arm.state.value
+                raise HardwareError(f"the fake controller stayed in {state} after unlocking") from exc
+            time.sleep(0.02)
+        return True
 
     def approach(self, t: Touch) -> np.ndarray:
         return DOWN.copy()

@@ -173,7 +173,9 @@ def cell_rows(records: list[dict], objects, modes, methods, max_contacts: int, h
                 row = summarize(trials, max_contacts)
                 row.update(object=o, mode=mo, method=me, seconds=float(sum(t["seconds"] for t in trials)))
                 row["mean_select_ms"] = float(sum(t["select_ms_mean"] for t in trials) / len(trials))
-                paper = PAPER_TABLE1.get((mo, o), {}).get(me) if hardware == "none" else PAPER_TABLE1C.get(me)
+                # the paper's robot experiment touched its metal part: our demo part is its model
+                paper = (PAPER_TABLE1.get((mo, o), {}).get(me) if hardware == "none"
+                         else PAPER_TABLE1C.get(me) if o == "demo" else None)
                 row["paper_mean"], row["paper_se"] = (paper if paper else (None, None))
                 rows.append(row)
     return rows

@@ -136,3 +136,41 @@ def test_a_fake_ur_trial_goes_through_the_rtde_driver():
     ur_sensor = SimSensorConfig(rate_hz=125.0, latency=0.0, latency_jitter=0.0)
     s_ur = expected_overtravel(ur_sensor, GuardedMoveConfig().contact, 1.0, 0.005)[0]
     assert abs(extra["contact_offset"][0] - s_ur) < 0.005, (extra["contact_offset"], s_ur)
+
+
+def test_a_protective_stop_mid_descent_is_a_missed_touch_and_the_trial_goes_on():
+    """The fake controller's protective stop (its force limit after a late stop on a loaded machine, here injected
+    mid-descent) ends that touch without a contact, is counted, unlocked as on the pendant; the next touch works."""
+    import threading
+    import time
+
+    from touchreg.core.simulation import Touch
+
+    model = get_model("demo")
+    scenario = get_scenario("demo", model, "auto")
+    seed = trial_seeds(5, 1)[0]
+    cell = CellTrial("fake-ur", seed)
+    try:
+        world, _, c0 = cell.draw(model, scenario, np.random.default_rng(seed))
+        fake = cell.rig.fake_device.fake
+        fired = threading.Event()
+
+        def stop_mid_descent() -> None:
+            deadline = time.monotonic() + 60.0
+            arm = fake.world.arm
+            while time.monotonic() < deadline:  # a condition: descending (the travel before it goes up and across)
+                if arm.velocities_at(np.array(fake.world.time))[2] < -1.0 and fake.ball_mm()[2] < world.z_start - 3.0:
+                    fake.protective_stop()
+                    fired.set()
+                    return
+                time.sleep(0.005)
+
+        t = threading.Thread(target=stop_mid_descent, daemon=True)
+        t.start()
+        assert world.touch(Touch(xy_offset=np.zeros(2))) is None
+        t.join(60.0)
+        assert fired.is_set() and world.failures["protective_stop"] == 1
+        c = world.touch(Touch(xy_offset=np.zeros(2)))  # the same spot again: the arm was unlocked
+        assert c is not None and abs(c[2] - c0[2]) < 1.0 and len(world.depth) == 2
+    finally:
+        cell.close()
