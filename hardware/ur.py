@@ -965,6 +965,7 @@ class URArm:
         """Move the ball centre to ``target`` (mm, base frame) in a straight line, orientation kept (blocking)."""
         target = np.asarray(target, float).reshape(3)
         with self._lock:
+            self._fault = None  # a new command clears the last program fault (as in start_move)
             st = self._check()
             here = self._ball(st)
         self.move_relative(target - here, speed)

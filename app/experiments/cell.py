@@ -93,23 +93,29 @@ class CellWorld:
         try:
             res = self.rig.guarded(DOWN, max_travel=2.0 * self.operator.model.scale)
         except HardwareError as exc:
-            if not self._unlock(exc):
+            fault = self._recover(exc)
+            if fault is None:
                 raise
-            self.failures["protective_stop"] += 1
+            self.failures[fault] += 1
             return None
         if not res.ok:
             self.failures[res.reason] += 1
             return None
         return self.measured(res)
 
-    def _unlock(self, exc: HardwareError) -> bool:
-        """The fake controller stopped itself at its force limit (a stop that came late on a loaded machine): unlock
-        it, as the operator would on the pendant, and go on with the next touch. False: another fault."""
+    def _recover(self, exc: HardwareError) -> str | None:
+        """A fault of the fake controller that ended a touch, handled as the operator would, and the trial goes on
+        with the next touch: a protective stop (its force limit, after a stop that came late on a loaded machine) is
+        unlocked as on the pendant; a motion program that ended short of its target (PROGRAM_STOPPED, seen on a
+        retract at load 20) is cleared by the next command. Returns the fault's name, None for any other."""
         from ...hardware.ur import ArmState
 
         fake = getattr(getattr(self.rig, "fake_device", None), "fake", None)
-        if fake is None or getattr(self.rig.arm, "state", None) is not ArmState.PROTECTIVE_STOP:
-            return False
+        state = getattr(self.rig.arm, "state", None)
+        if fake is None or state not in (ArmState.PROTECTIVE_STOP, ArmState.PROGRAM_STOPPED):
+            return None
+        if state is ArmState.PROGRAM_STOPPED:
+            return "program_stopped"
         fake.unlock_protective_stop()
         deadline = time.monotonic() + 10.0
         while self.rig.arm.state is not ArmState.READY:
@@ -117,7 +123,7 @@ class CellWorld:
                 state = self.rig.arm.state.value
                 raise HardwareError(f"the fake controller stayed in {state} after unlocking") from exc
             time.sleep(0.02)
-        return True
+        return "protective_stop"
 
     def approach(self, t: Touch) -> np.ndarray:
         return DOWN.copy()

@@ -138,9 +138,11 @@ def test_a_fake_ur_trial_goes_through_the_rtde_driver():
     assert abs(extra["contact_offset"][0] - s_ur) < 0.005, (extra["contact_offset"], s_ur)
 
 
-def test_a_protective_stop_mid_descent_is_a_missed_touch_and_the_trial_goes_on():
-    """The fake controller's protective stop (its force limit after a late stop on a loaded machine, here injected
-    mid-descent) ends that touch without a contact, is counted, unlocked as on the pendant; the next touch works."""
+@pytest.mark.parametrize("fault", ["protective_stop", "stop_program"])
+def test_a_fault_mid_descent_is_a_missed_touch_and_the_trial_goes_on(fault):
+    """A protective stop of the fake controller (its force limit after a late stop on a loaded machine) or a motion
+    program that ends short (seen on a retract at load 20), injected mid-descent, ends that touch without a
+    contact and is counted; the stop is unlocked as on the pendant, and the next touch works."""
     import threading
     import time
 
@@ -160,7 +162,7 @@ def test_a_protective_stop_mid_descent_is_a_missed_touch_and_the_trial_goes_on()
             arm = fake.world.arm
             while time.monotonic() < deadline:  # a condition: descending (the travel before it goes up and across)
                 if arm.velocities_at(np.array(fake.world.time))[2] < -1.0 and fake.ball_mm()[2] < world.z_start - 3.0:
-                    fake.protective_stop()
+                    getattr(fake, fault)()
                     fired.set()
                     return
                 time.sleep(0.005)
@@ -169,7 +171,8 @@ def test_a_protective_stop_mid_descent_is_a_missed_touch_and_the_trial_goes_on()
         t.start()
         assert world.touch(Touch(xy_offset=np.zeros(2))) is None
         t.join(60.0)
-        assert fired.is_set() and world.failures["protective_stop"] == 1
+        name = {"protective_stop": "protective_stop", "stop_program": "program_stopped"}[fault]
+        assert fired.is_set() and dict(world.failures) == {name: 1}
         c = world.touch(Touch(xy_offset=np.zeros(2)))  # the same spot again: the arm was unlocked
         assert c is not None and abs(c[2] - c0[2]) < 1.0 and len(world.depth) == 2
     finally:
