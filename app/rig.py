@@ -538,7 +538,15 @@ def simulated_rig(model, scenario, seed: int = 0, realtime: bool = True, *, arm_
                            start_position=start, seed=int(seed) & 0xFFFFFFFF, realtime=realtime)
     cfg = world.sensor_config
     tool = ToolLoad(cfg.tool_mass_kg, cfg.tool_com_m) if cfg.tool_mass_kg else None
-    ws = workspace if workspace is not None else default_workspace(model, T, start)
+    if workspace is None:
+        high = start
+        if scenario.mode == "auto":  # the box reaches the automatic mode's start height above the first contact
+            from .operator import ScriptedOperator  # (operator imports this module)
+
+            standoff = max(5.0, 0.04 * model.scale)  # ScriptedOperator's default
+            high = np.maximum(start, core_world.c0_true + [0.0, 0.0, ScriptedOperator.auto_lift(model, standoff) + 5.0])
+        workspace = default_workspace(model, T, high)
+    ws = workspace
     return Rig(frame_sensor(world.sensor, world.arm, cfg.mount(), tool), world.arm, world, realtime=realtime,
                guarded=guarded, jog_speed=max(5.0, 0.05 * model.scale), workspace=ws, max_speed=max_speed,
                description=f"simulated F/T sensor and arm ({scenario.mode} prior)")

@@ -141,18 +141,10 @@ class CellTrial:
         self.world: CellWorld | None = None
 
     def _rig(self, model, scenario: Scenario, core_world):
-        from ..operator import ScriptedOperator
-        from ..rig import default_workspace, hardware_rig, simulated_rig
+        from ..rig import hardware_rig, simulated_rig
 
-        if self.hardware == "sim":
-            # the app's default box, up to the automatic mode's start height above the true first contact (the
-            # default's margin, max(20, 35% of the part's size), is below it on the demo part)
-            lo, hi = model.bounds
-            standoff = max(5.0, 0.04 * model.scale)  # ScriptedOperator's default
-            high = core_world.c0_true + [0.0, 0.0, ScriptedOperator.auto_lift(model, standoff) + 5.0]
-            ws = default_workspace(model, core_world.truth.inverse().matrix, high)
-            return simulated_rig(model, scenario, self.seed, realtime=False, core_world=core_world,
-                                 workspace=ws).start()
+        if self.hardware == "sim":  # the app's default box (up to the automatic start height)
+            return simulated_rig(model, scenario, self.seed, realtime=False, core_world=core_world).start()
         rig = hardware_rig(FAKE_UR_SPEC, FAKE_UR_SPEC, realtime=True, model=model, scenario=scenario,
                            seed=self.seed, core_world=core_world).start()
         # coarse 10 mm/s as the fake cell's end-to-end test: the fake streams from this process, and under load a

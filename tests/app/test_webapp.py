@@ -525,3 +525,20 @@ def test_the_force_plot_is_decimated_and_waits_while_an_update_is_computed(make_
     panel._plot_every.last = -np.inf
     panel.render(app.session.view, st, history=None)  # the worker is busy: no plot this frame
     assert panel.plot.data is data or all(np.array_equal(a, b) for a, b in zip(panel.plot.data, data, strict=True))
+
+
+@pytest.mark.parametrize("obj", ["A", "B", "C", "demo"])
+def test_the_default_workspace_holds_the_automatic_start_height(obj):
+    # the automatic mode's touches start above the whole part (ScriptedOperator.auto_height); a default box
+    # below that height refused the first move on the demo part
+    from touchreg.app.catalogue import get_model, get_scenario
+    from touchreg.core.simulation import draw_world
+
+    model = get_model(obj, 1.0)
+    scenario = get_scenario(obj, model, "auto")
+    world, _, _ = draw_world(model, scenario, np.random.default_rng(0))
+    rig = simulated_rig(model, scenario, seed=0, realtime=False, core_world=world)
+    op = ScriptedOperator(None, rig, seed=0)
+    start = np.array([*world.c0_true[:2], op.auto_height(world.c0_true)])
+    assert rig.workspace.contains(start), (start, rig.workspace)
+    assert rig.workspace.contains(rig.state().tip)
