@@ -63,7 +63,7 @@ def estimate_pose(
     particles near the densest of the top-weighted particles (a kernel density over reference-point
     position and rotation, bandwidth twice the tolerances)."""
     ps = filt.particles
-    w = ps.weights
+    w = filt.posterior_weights()
     b = ps.translations(filt.c0)
     ref = filt.model.reference_point
     refs = reference_in_robot(ps.rotation, b, ref)
@@ -93,11 +93,23 @@ def posterior_samples(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Draw (rotation, translation) samples from the filter's own posterior: a particle by weight,
     then its rotation Gaussian. (The anchor is the particle's; the roughening kernel's spread is
-    covered by the particle cloud itself.)"""
+    covered by the particle cloud itself.) With a learned noise model, a (particle, noise hypothesis) pair
+    by its weight ``P_jk``, then that pair's rotation Gaussian (:mod:`touchreg.core.noise`): the noise
+    marginalized out."""
     ps = filt.particles
-    j = rng.choice(len(ps), size=n, p=ps.weights)
-    L = np.linalg.cholesky(ps.cov[j] + 1e-15 * np.eye(3))
+    post = filt.noise_posterior()
+    if post is None:
+        j = rng.choice(len(ps), size=n, p=ps.weights)
+        mean, cov = None, ps.cov[j]
+    else:
+        K = post.pair_weight.shape[1]
+        jk = rng.choice(len(ps) * K, size=n, p=post.pair_weight.ravel())
+        j, k = jk // K, jk % K
+        mean, cov = post.delta[j, k], post.cov[j, k]
+    L = np.linalg.cholesky(cov + 1e-15 * np.eye(3))
     delta = np.einsum("nab,nb->na", L, rng.standard_normal((n, 3)))
+    if mean is not None:
+        delta = delta + mean
     R = exp_so3(delta) @ ps.rotation[j]
     b = ps.anchor[j] - np.einsum("nab,b->na", R, filt.c0)
     return R, b

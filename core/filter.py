@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import _filter_kernels as FK
+from .noise import NoiseGrid, NoisePosterior, history_terms, hypotheses, noise_posterior
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -53,7 +54,9 @@ class MeasurementModel:
 
     ``sigma_f`` is the Gaussian position uncertainty of the mesh features, ``sigma_z`` the contact
     measurement noise; ``outlier_prob`` is the mixture weight ``eps`` of the outlier term, spread
-    uniformly over signed distances in ``[-outlier_halfwidth, outlier_halfwidth]``.
+    uniformly over signed distances in ``[-outlier_halfwidth, outlier_halfwidth]``. ``noise_scale`` ``s``
+    scales the noise std: the variance is ``s^2 (sigma_f^2 + sigma_z^2)`` (the learned noise's working
+    hypothesis, :mod:`touchreg.core.noise`; 1 with a fixed noise model).
     """
 
     sigma_f: float = 0.3
@@ -63,6 +66,11 @@ class MeasurementModel:
 
     @property
     def variance(self) -> float:
+        return self.noise_scale**2 * self.prior_variance
+
+    @property
+    def prior_variance(self) -> float:
+        """``V_0 = sigma_f^2 + sigma_z^2``, the variance the model was given."""
         return self.sigma_f**2 + self.sigma_z**2
 
     # Facing term: a probe approaching along ``a`` can only touch a surface whose outward normal ``n``
@@ -70,6 +78,7 @@ class MeasurementModel:
     # bottom face one thickness lower (seen on object C: confident 1.5-unit z errors).
     facing_floor: float = 0.02
     facing_width: float = 0.15
+    noise_scale: float = 1.0
 
     @property
     def log_outlier_density(self) -> float:
@@ -118,6 +127,9 @@ class FilterConfig:
     # the stopping rule, and at most this many restarts per registration (each re-runs every contact).
     consistency_alpha: float = 0.05
     max_restarts: int = 5
+    # The contact noise learned from the contacts (touchreg.core.noise): noise-scale hypotheses, or None for the
+    # measurement model's fixed noise.
+    noise: NoiseGrid | None = None
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -484,6 +496,10 @@ class RBPF:
         self.recover = True  # restart when lost (off inside a restart's own run)
         self.restarts = 0
         self._outliers_at_restart = 1  # restart only when the outlier count exceeds this
+        # learned noise: the index of the working hypothesis k* (its scale is config.measurement.noise_scale)
+        self.noise_index = None if self.config.noise is None else self.config.noise.index_one
+        if self.config.noise is not None and self.config.measurement.noise_scale != 1.0:
+            raise ValueError("a filter with a learned noise model starts at noise_scale 1 (the model as given)")
 
     @property
     def c0(self) -> np.ndarray:
@@ -544,11 +560,20 @@ class RBPF:
                          self.approach_array)
 
         self.log_likelihood += log_marg
+        grid = cfg.noise
+        wider = False
+        if grid is not None and len(grid.scales) > 1:
+            k = self.noise_posterior().working_choice()
+            if k != self.noise_index:
+                wider = k > self.noise_index
+                self.set_noise_index(k)
+            ps = self.particles
 
         ess = ps.ess()
         target = cfg.schedule.count(self.n_contacts)
         resampled = False
-        if ess < cfg.ess_threshold * len(ps) or target < len(ps):
+        # (after a move to a wider noise the set is narrower than its new target: resample-move spreads it)
+        if ess < cfg.ess_threshold * len(ps) or target < len(ps) or wider:
             self._resample(target)
             resampled = True
         restarted = False
@@ -563,6 +588,47 @@ class RBPF:
         report = UpdateReport(self.n_contacts, log_marg, inlier, ess, resampled, len(self.particles), restarted)
         self.history.append(report)
         return report
+
+    def noise_posterior(self) -> NoisePosterior | None:
+        """The posterior over the noise-scale hypotheses and the pose mixture it implies (:mod:`touchreg.core.noise`),
+        or None with a fixed noise model."""
+        grid = self.config.noise
+        if grid is None:
+            return None
+        ps = self.particles
+        m = self.config.measurement
+        terms = history_terms(ps.anchor, ps.rotation, ps.prior_rotation, ps.plane_n, ps.plane_o, self.displacements)
+        scales = np.asarray(grid.scales, float)
+        hyp = hypotheses(terms, self.prior_info_rotation, scales**2 * m.prior_variance, m.outlier_prob,
+                         m.log_outlier_density)
+        return noise_posterior(ps.weights, hyp.log_evidence, grid.log_prior, self.noise_index, ps.cov, hyp,
+                               scales * np.sqrt(m.prior_variance))
+
+    def posterior_weights(self) -> np.ndarray:
+        """(J,) particle weights of the pose posterior: the working weights, marginalized over the noise
+        hypotheses when the noise is learned."""
+        post = self.noise_posterior()
+        return self.particles.weights if post is None else post.particle_weights
+
+    def set_noise_index(self, k: int) -> None:
+        """Run with noise hypothesis ``k`` from now on: re-solve every particle's rotation under ``V_k`` over its
+        history and reweight it by the ratio of its Laplace evidences, ``w_j <- w_j p(z | p0_j, k) / p(z | p0_j,
+        k*)`` (importance sampling: the set then targets ``p(p0 | z, k)``); the marginal-likelihood estimate
+        moves by ``log sum_j w_j p(z | p0_j, k) / p(z | p0_j, k*)``."""
+        grid = self.config.noise
+        m = replace(self.config.measurement, noise_scale=float(grid.scales[k]))
+        self.config = replace(self.config, measurement=m)
+        ps = self.particles
+        w = ps.weights
+        old = np.array(ps.log_evidence, dtype=float)
+        refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor, m, self.model,
+                         self.config.refine_iterations, self.reassociate_distance, self.approach_array)
+        dl = ps.log_evidence - old
+        top = float(dl.max())
+        self.log_likelihood += float(np.log(np.sum(w * np.exp(dl - top)))) + top
+        ps.log_weight = ps.log_weight + dl
+        ps.log_weight -= ps.log_weight.max()
+        self.noise_index = int(k)
 
     @property
     def reassociate_distance(self) -> float:
@@ -617,8 +683,11 @@ class RBPF:
         later = np.arange(1, T)
         out = self.outlier_probabilities()[1:] > 0.5
         order = np.concatenate([later[out], later[~out]])
+        # (a learned noise starts from the model as given, as the prior particles were drawn under it)
+        config = self.config if self.config.noise is None else replace(
+            self.config, measurement=replace(self.config.measurement, noise_scale=1.0))
         fresh = RBPF(self.model, self.prior_particles.take(np.arange(len(self.prior_particles))), self.c0,
-                     self.config, np.random.default_rng(self.rng.integers(2**63)), self.prior_info_rotation,
+                     config, np.random.default_rng(self.rng.integers(2**63)), self.prior_info_rotation,
                      self.prior_info_anchor, self.anchor_region)
         fresh.recover = False
         fresh.approaches[0] = self.approaches[0]
@@ -629,6 +698,11 @@ class RBPF:
         inv = np.argsort(np.concatenate([[0], order]))  # fresh's column inv[t] holds contact t
         for name in ("plane_n", "plane_o", "lin_point", "noise"):
             setattr(new, name, getattr(new, name)[:, inv])
+        if fresh.noise_index != self.noise_index:  # both sets under the same noise before they are merged
+            fresh.contacts = [fresh.contacts[0]] + [self.contacts[t] for t in range(1, T)]
+            fresh.approaches = list(self.approaches)
+            fresh.set_noise_index(self.noise_index)
+            new = fresh.particles
         old = self.particles
         log_w_old = _log_normalized(old.log_weight) + self.log_likelihood
         log_w_new = _log_normalized(new.log_weight) + fresh.log_likelihood

@@ -5,7 +5,9 @@ Pure: a trial is a function of the mesh model, the scenario, the selector and a 
 Robot frame. The simulated robot reports ball-centre positions ``c`` in its own frame; the hidden truth
 is object-from-robot ``x_O = R* x_R + b*``. In the automatic mode the probe descends along the robot's
 -z axis; in the human-guided mode the operator touches a chosen surface point from any direction.
-Every simulated contact carries isotropic Gaussian noise (0.1 in the paper).
+Every simulated contact carries isotropic Gaussian noise (``Scenario.noise``, 0.1 in the paper) and, optionally, a
+constant offset ``Scenario.bias`` along the approach (a contact detector with latency reports the probe that far
+past the true contact).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ class Scenario:
     prior_halfwidth: float = 15.0  # 15 (auto) or 3 (human) per the paper
     touch_halfwidth: float = 30.0  # automatic touches: x-y offsets within +- this of the first contact
     noise: float = 0.1
+    bias: float = 0.0  # constant offset of every contact along its approach direction (robot frame)
     auto_angle_deg: float = 10.0  # truth angles uniform in +- this (auto)
     human_angle_deg: tuple[float, float, float] = (20.0, 20.0, 180.0)
     human_z_halfwidth: float = 10.0
@@ -118,8 +121,11 @@ class World:
         self.rng = rng
         self.first_approach: np.ndarray | None = None
 
-    def _noisy(self, c: np.ndarray) -> np.ndarray:
-        return c + self.scenario.noise * self.rng.standard_normal(3)
+    def _noisy(self, c: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
+        c = c + self.scenario.noise * self.rng.standard_normal(3)
+        if self.scenario.bias != 0.0:  # (skipped at 0: the default trials stay bit for bit as they were)
+            c = c + self.scenario.bias * approach
+        return c
 
     def descend(self, xy_robot: np.ndarray) -> np.ndarray | None:
         """Exact ball-centre contact of a descent along robot -z at robot x-y, or None if it misses."""
@@ -143,10 +149,10 @@ class World:
         """The measured contact (robot frame, with noise) for a touch, or None for no contact."""
         if t.xy_offset is not None:
             c = self.descend(self.c0_true[:2] + t.xy_offset)
-            return None if c is None else self._noisy(c)
+            return None if c is None else self._noisy(c, np.array([0.0, 0.0, -1.0]))
         q = self.model.query(np.asarray(t.surface_point)[None])
         ball = q.closest[0] + self.model.probe_radius * q.normal[0]
-        return self._noisy(self.truth.to_robot(ball))
+        return self._noisy(self.truth.to_robot(ball), -(q.normal[0] @ self.truth.R))
 
 
 def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[World, Prior, np.ndarray]:
@@ -187,7 +193,7 @@ def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[Wor
             world.first_approach = np.array([0.0, 0.0, -1.0])
         else:
             world.first_approach = -(model.query(p0[None]).normal[0] @ R)
-        return world, prior, world._noisy(c0_true)
+        return world, prior, world._noisy(c0_true, world.first_approach)
     raise RuntimeError("could not draw a ground-truth pose for this scenario (is the prior region on the mesh?)")
 
 
@@ -214,7 +220,10 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     declared_errors = None
     misses = 0
     select_s = update_s = 0.0
+    noise = None
     while True:
+        if filt.config.noise is not None:
+            noise = filt.noise_posterior()
         est = estimate_pose(filt, tol_t, tol_r)
         unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
         et, er = true_errors(est, world.truth.R, world.truth.b, model.reference_point)
@@ -273,7 +282,8 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
         "seconds": time.perf_counter() - t_start,
         "update_ms_mean": 1000.0 * update_s / n_up,
         "select_ms_mean": 1000.0 * select_s / n_up,
-    }
+    } | ({} if noise is None else {"noise_sigma_mean": noise.sigma_mean, "noise_sigma_std": noise.sigma_std,
+                                   "noise_sigma_working": float(noise.sigma[noise.working])})
 
 
 def summarize(trials: list[dict], max_contacts: int = 100) -> dict:

@@ -14,12 +14,13 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ...core.filter import FilterConfig, ParticleSchedule
+from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
+from ...core.noise import NoiseGrid
 from ...core.simulation import TrialSettings, run_trial, summarize
 from ..catalogue import METHODS, get_model, get_scenario, make_selector
 
@@ -34,6 +35,8 @@ class Experiment:
     settings: TrialSettings = field(default_factory=TrialSettings)
     probe_radius: float = 0.0
     selector_options: dict = field(default_factory=dict)
+    contact_noise: float = 0.1  # the simulated contacts' isotropic noise (std, mesh units)
+    contact_bias: float = 0.0  # their constant offset along the approach
 
 
 _MODELS: dict = {}
@@ -42,6 +45,8 @@ _MODELS: dict = {}
 def run_one(exp: Experiment, seed: int) -> dict:
     model = get_model(exp.object, exp.probe_radius)
     scenario = get_scenario(exp.object, model, exp.mode)
+    if (scenario.noise, scenario.bias) != (exp.contact_noise, exp.contact_bias):
+        scenario = replace(scenario, noise=exp.contact_noise, bias=exp.contact_bias)
     record = run_trial(model, scenario, make_selector(exp.method, exp.selector_options), exp.settings, seed)
     record["object"] = exp.object
     return record
@@ -295,11 +300,45 @@ def add_parser(sub) -> None:
     p.add_argument("--particle-floor", type=int, default=ParticleSchedule().floor,
                    help="smallest particle count as the schedule decreases (default %(default)s)")
     p.add_argument("--probe-radius", type=float, default=0.0)
+    add_noise_arguments(p)
     p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
     add_scheduler_argument(p)
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=main)
+
+
+NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_f, "contact_bias": 0.0,
+                  "noise_model": "fixed"}
+NOISE_MODELS = ("fixed", "learned")
+
+
+def _non_negative(text: str) -> float:
+    value = float(text)
+    if not (value >= 0.0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def add_noise_arguments(p, default=None) -> None:
+    """The simulated contacts' noise and bias and the filter's noise model (``default``: the value every option
+    gets, e.g. argparse.SUPPRESS; None: ``NOISE_DEFAULTS``)."""
+    d = NOISE_DEFAULTS
+
+    def dflt(key):
+        return d[key] if default is None else default
+
+    p.add_argument("--contact-noise", type=_non_negative, default=dflt("contact_noise"), metavar="S",
+                   help=f"std of the simulated contacts' isotropic noise (default {d['contact_noise']})")
+    p.add_argument("--contact-bias", type=float, default=dflt("contact_bias"), metavar="B",
+                   help="constant offset of every simulated contact along its approach, as a detector with latency "
+                        f"gives (default {d['contact_bias']})")
+    p.add_argument("--model-noise", type=_non_negative, default=dflt("model_noise"), metavar="S",
+                   help=f"the filter's feature noise sigma_f (default {d['model_noise']}; the contact noise "
+                        f"sigma_z {MeasurementModel().sigma_z} is added in quadrature)")
+    p.add_argument("--noise-model", choices=NOISE_MODELS, default=dflt("noise_model"),
+                   help="fixed: the model noise as given; learned: noise-scale hypotheses weighted by the contacts "
+                        f"(docs/design.md, Estimator; default {d['noise_model']})")
 
 
 def add_scheduler_argument(p) -> None:
@@ -309,8 +348,10 @@ def add_scheduler_argument(p) -> None:
 
 
 def settings_from_args(args) -> TrialSettings:
-    config = FilterConfig(schedule=ParticleSchedule(initial=args.particles,
-                                                    floor=min(args.particle_floor, args.particles)))
+    config = FilterConfig(measurement=MeasurementModel(sigma_f=args.model_noise),
+                          schedule=ParticleSchedule(initial=args.particles,
+                                                    floor=min(args.particle_floor, args.particles)),
+                          noise=NoiseGrid() if args.noise_model == "learned" else None)
     return TrialSettings(
         max_contacts=args.max_contacts,
         tol_translation=args.tol_translation,
@@ -350,7 +391,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"touchreg simulate: unknown method {args.method!r}; choose from {', '.join(METHODS)}",
               file=sys.stderr)
         return 2
-    exp = Experiment(args.object, args.mode, args.method, settings_from_args(args), args.probe_radius)
+    exp = Experiment(args.object, args.mode, args.method, settings_from_args(args), args.probe_radius,
+                     contact_noise=args.contact_noise, contact_bias=args.contact_bias)
     seeds = trial_seeds(args.seed, args.trials)
     t0 = time.perf_counter()
     workers = min(args.workers, args.trials)
@@ -371,6 +413,7 @@ def main(args: argparse.Namespace) -> int:
         meta = {"command": " ".join(sys.argv), "settings": exp.settings.config.to_dict(),
                 "tol_translation": args.tol_translation, "tol_rotation_deg": args.tol_rotation,
                 "max_contacts": args.max_contacts, "seed": args.seed, "workers": workers,
+                "contact_noise": args.contact_noise, "contact_bias": args.contact_bias,
                 "scheduler": args.scheduler}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"trials": trials, "summary": summary, "meta": meta}, indent=1))

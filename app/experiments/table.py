@@ -40,8 +40,10 @@ from ...core.filter import ParticleSchedule
 from ...core.simulation import summarize
 from ..catalogue import METHODS, get_model
 from .simulate import (
+    NOISE_DEFAULTS,
     ClusterError,
     Experiment,
+    add_noise_arguments,
     add_scheduler_argument,
     check_scheduler,
     default_workers,
@@ -95,7 +97,7 @@ SETTING_DEFAULTS: dict[str, object] = {
     "trials": 100, "objects": ["A", "B", "C"], "modes": ["auto", "human"],
     "methods": ["random", "weight", "gauss", "kde"], "stop": "declared", "seed": 0, "max_contacts": 100,
     "tol_translation": 1.0, "tol_rotation": 1.0, "particles": 3200, "particle_floor": ParticleSchedule().floor,
-    "selector_options": {},
+    "selector_options": {}, **NOISE_DEFAULTS,
 }
 SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
 RUN_FILE = "table1_run.json"  # the settings, written before the first trial
@@ -127,16 +129,19 @@ def add_parser(sub) -> None:
     p.add_argument("--selector-option", dest="selector_options", action="append", default=S, metavar="KEY=VALUE",
                    type=_option,
                    help="an EntropySelector field for every non-random method, e.g. sigma_scale=0.5 (repeatable)")
+    add_noise_arguments(p, S)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
 
 def build_jobs(objects: list[str], modes: list[str], methods: list[str], settings, trials: int,
-               seed: int, options: dict | None = None) -> list[tuple[Experiment, int]]:
+               seed: int, options: dict | None = None, contact_noise: float = NOISE_DEFAULTS["contact_noise"],
+               contact_bias: float = NOISE_DEFAULTS["contact_bias"]) -> list[tuple[Experiment, int]]:
     """All (experiment, seed) jobs, seed-major so the progress bar's ETA sees every cell early."""
     seeds = trial_seeds(seed, trials)
     opts = dict(options or {})
-    cells = [Experiment(o, mo, me, settings, selector_options={} if me == "random" else opts)
+    cells = [Experiment(o, mo, me, settings, selector_options={} if me == "random" else opts,
+                        contact_noise=contact_noise, contact_bias=contact_bias)
              for o in objects for mo in modes for me in methods]
     return [(exp, s) for s in seeds for exp in cells]
 
@@ -174,6 +179,11 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         f"{meta['max_contacts']} contacts (a trial that never meets the truth criterion counts as the cap); "
         f"stop = {meta['stop']}."
     )
+    noise = {k: meta.get(k, v) for k, v in NOISE_DEFAULTS.items()}
+    if noise != NOISE_DEFAULTS:
+        lines.append("")
+        lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
+                     f"approach; model feature noise {noise['model_noise']:g}, noise model {noise['noise_model']}.")
     lines.append("")
     lines.append(
         "*Contacts to truth* is the paper-comparable count (contacts, the first included, until the true "
@@ -322,8 +332,11 @@ def read_run_file(out: Path) -> dict:
         raise RunDirError(f"{out} holds no {RUN_FILE}: not a touchreg table run to resume")
     try:
         run = json.loads(path.read_text())
-        if run.get("format") != 1 or set(run["settings"]) != set(SETTING_DEFAULTS):
+        # a run started before a setting existed ran with its default (the noise settings came later)
+        missing = set(SETTING_DEFAULTS) - set(run["settings"])
+        if run.get("format") != 1 or set(run["settings"]) - set(SETTING_DEFAULTS) or missing - set(NOISE_DEFAULTS):
             raise ValueError("unknown format")
+        run["settings"].update({k: NOISE_DEFAULTS[k] for k in missing})
     except (ValueError, KeyError, TypeError) as e:
         raise RunDirError(f"{path}: not a table run file ({e})") from None
     return run
@@ -425,7 +438,7 @@ def main(args: argparse.Namespace) -> int:
             return 2
     settings = settings_from_args(argparse.Namespace(**s))
     jobs = build_jobs(s["objects"], s["modes"], s["methods"], settings, s["trials"], s["seed"],
-                      s["selector_options"])
+                      s["selector_options"], s["contact_noise"], s["contact_bias"])
     keys = [_trial_key(exp, seed) for exp, seed in jobs]
     if not resuming:
         write_run_file(out, s, command, trial_fingerprint())
@@ -462,6 +475,7 @@ def main(args: argparse.Namespace) -> int:
         "max_contacts": s["max_contacts"], "tol_translation": s["tol_translation"],
         "tol_rotation_deg": s["tol_rotation"], "workers": workers, "scheduler": args.scheduler,
         "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
+        **{k: s[k] for k in NOISE_DEFAULTS},
     }
     rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"])
     for p in write_outputs(out, rows, records, meta):

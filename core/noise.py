@@ -1,0 +1,211 @@
+"""The contact noise learned from the contacts: a grid of noise-scale hypotheses (docs/design.md, Estimator:
+learned noise).
+
+Model. The measurement variance is ``V_k = s_k^2 V_0`` for one of ``K`` scales ``s_k`` (``V_0 = sigma_f^2 +
+sigma_z^2`` of the measurement model), the same ``k`` for every contact, with prior ``pi_k``. The joint posterior
+factors as
+
+    p(p0, delta, k | z) = p(k | z) p(p0 | z, k) p(delta | p0, z, k).
+
+The filter's particle set targets ``p(p0, delta | z, k*)`` for one *working* hypothesis ``k*`` (it runs with
+``V_{k*}``); every other hypothesis is reached from it by importance sampling.
+
+Per particle ``j`` and hypothesis ``k``: one IRLS Gauss-Newton step from the particle's solution under ``V_{k*}``,
+over its stored contact planes, as the batch re-linearization (``_filter_kernels._refine_particle``) does:
+
+    r_t = n_t . (p0 + R_bar u_t) - o_t,    H_t = (R_bar u_t x n_t)^T,    e = Log(R_bar R0^T)
+    rho_tk = (1-eps) N(r_t; 0, V_k) / [(1-eps) N(r_t; 0, V_k) + eps/V],    W_tk = rho_tk / V_k
+    A_k = P0 + sum_t W_tk H_t^T H_t,    g_k = P0 e + sum_t W_tk H_t^T r_t
+    delta_k = -A_k^-1 g_k,    Sigma_k = A_k^-1
+    l_jk = sum_t log[(1-eps) N(r_t + H_t delta_k; 0, V_k) + eps/V]
+           - 1/2 (e + delta_k)^T P0 (e + delta_k) - 1/2 log(|A_k| / |P0|)
+
+``l_jk`` is the Laplace approximation of ``log p(z | p0_j, k)`` (the facing term does not depend on ``k`` and is
+left out: only differences over ``k`` are used). With the working weights ``w_j``:
+
+    c_k = sum_j w_j exp(l_jk - l_jk*)                       (estimates p(z | k) / p(z | k*))
+    p(k | z) = pi_k c_k / sum_i pi_i c_i
+    P_jk = p(k | z) w_j exp(l_jk - l_jk*) / c_k             (posterior weight of particle j under hypothesis k)
+
+so the pose posterior marginalized over the noise is the mixture over pairs ``(j, k)`` with weights ``P_jk`` and
+rotation ``N(delta_k, Sigma_k)`` about ``R_bar_j``. For ``k = k*`` the pair is the working particle itself
+(``w_j``, ``delta = 0``, ``Sigma_j``): with one hypothesis the filter is exactly the fixed-noise filter.
+
+Pure numpy, arrays in and out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .rotations import log_so3
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def _default_scales() -> tuple[float, ...]:
+    return tuple(float(2.0 ** (i / 2.0)) for i in range(-6, 5))  # 1/8 .. 4, a factor sqrt(2) apart
+
+
+@dataclass(frozen=True)
+class NoiseGrid:
+    """Noise-scale hypotheses ``s_k`` (the measurement std is ``s_k sqrt(V_0)``) and their prior: a normal in
+    ``log2 s`` about 1 (the measurement model as given) with standard deviation ``prior_sd_log2``, on the grid.
+
+    The default grid spans 1/8 to 4 times the model's noise in steps of sqrt(2): with the default model
+    (0.32) that is 0.04 to 1.26 units."""
+
+    scales: tuple[float, ...] = _default_scales()
+    prior_sd_log2: float = 1.5
+
+    def __post_init__(self):
+        s = np.asarray(self.scales, float)
+        if s.ndim != 1 or len(s) == 0 or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"noise scales must be positive and finite, got {self.scales}")
+        if np.any(np.diff(s) <= 0):
+            raise ValueError(f"noise scales must be strictly increasing, got {self.scales}")
+        if not np.any(s == 1.0):
+            raise ValueError("the noise scales must include 1.0 (the model as given, where the filter starts)")
+        if not (self.prior_sd_log2 > 0):
+            raise ValueError(f"prior_sd_log2 must be positive, got {self.prior_sd_log2}")
+
+    @property
+    def index_one(self) -> int:
+        return int(np.flatnonzero(np.asarray(self.scales) == 1.0)[0])
+
+    @property
+    def log_prior(self) -> np.ndarray:
+        """``log pi_k``, normalized over the grid."""
+        lp = -0.5 * (np.log2(np.asarray(self.scales, float)) / self.prior_sd_log2) ** 2
+        return lp - _logsumexp(lp)
+
+
+def _logsumexp(a: np.ndarray, axis=None) -> np.ndarray:
+    m = np.max(a, axis=axis, keepdims=True)
+    out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
+    return out.squeeze() if axis is None else np.squeeze(out, axis=axis)
+
+
+@dataclass(frozen=True)
+class HistoryTerms:
+    """Each particle's contacts linearized at its current solution (the module docstring's ``r, H, e``)."""
+
+    r: np.ndarray  # (J,T) residuals n . (p0 + R_bar u) - o
+    H: np.ndarray  # (J,T,3) d r / d delta = (R_bar u x n)^T
+    e: np.ndarray  # (J,3) prior error Log(R_bar R0^T)
+
+
+def history_terms(anchor: np.ndarray, rotation: np.ndarray, prior_rotation: np.ndarray, plane_n: np.ndarray,
+                  plane_o: np.ndarray, displacements: np.ndarray) -> HistoryTerms:
+    """``r, H, e`` of every particle over its stored contact planes (``ParticleSet`` fields, ``U`` (T,3))."""
+    U = np.asarray(displacements, float).reshape(-1, 3)
+    v = np.einsum("jab,tb->jta", rotation, U)
+    r = np.einsum("jta,jta->jt", plane_n, anchor[:, None, :] + v) - plane_o
+    H = np.cross(v, plane_n)
+    e = log_so3(np.einsum("jab,jcb->jac", rotation, prior_rotation))
+    return HistoryTerms(r, H, e)
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """Per particle and hypothesis (module docstring): the Laplace log-evidence and the rotation Gaussian."""
+
+    log_evidence: np.ndarray  # (J,K) l_jk
+    delta: np.ndarray  # (J,K,3) delta_k, about R_bar_j
+    cov: np.ndarray  # (J,K,3,3) Sigma_k
+
+
+def hypotheses(terms: HistoryTerms, P0: np.ndarray, variances: np.ndarray, outlier_prob: float,
+               log_outlier_density: float) -> Hypotheses:
+    """``l_jk, delta_k, Sigma_k`` for the variances ``V_k`` (K,): one robust Gauss-Newton step per hypothesis."""
+    r, H, e = terms.r, terms.H, terms.e
+    V = np.asarray(variances, float)
+    J, T = r.shape
+    log_in0 = np.log1p(-outlier_prob) - 0.5 * (LOG_2PI + np.log(V))  # (K,) inlier log-density at r = 0
+    log_in = log_in0 - 0.5 * r[..., None] ** 2 / V  # (J,T,K)
+    rho = 1.0 / (1.0 + np.exp(np.minimum(log_outlier_density - log_in, 700.0)))
+    W = np.maximum(rho, 1e-12) / V  # (J,T,K), as the kernel's IRLS weight 1 / (V / rho)
+    Wt = np.ascontiguousarray(W.transpose(0, 2, 1))  # (J,K,T)
+    HH = (H[:, :, :, None] * H[:, :, None, :]).reshape(J, T, 9)
+    A = P0 + (Wt @ HH).reshape(J, -1, 3, 3)
+    g = (e @ P0.T)[:, None, :] + Wt @ (H * r[..., None])
+    cov = np.linalg.inv(A)
+    cov = 0.5 * (cov + cov.transpose(0, 1, 3, 2))
+    delta = -np.einsum("jkab,jkb->jka", cov, g)
+    rk = r[..., None] + np.einsum("jta,jka->jtk", H, delta)
+    loglik = np.logaddexp(log_in0 - 0.5 * rk**2 / V, log_outlier_density).sum(axis=1)  # (J,K)
+    ek = e[:, None, :] + delta
+    quad = np.einsum("jka,ab,jkb->jk", ek, P0, ek)
+    logdet = np.linalg.slogdet(A)[1] - np.linalg.slogdet(P0)[1]
+    return Hypotheses(loglik - 0.5 * quad - 0.5 * logdet, delta, cov)
+
+
+@dataclass(frozen=True)
+class NoisePosterior:
+    """The posterior over the noise-scale hypotheses and the pose mixture it implies (module docstring)."""
+
+    sigma: np.ndarray  # (K,) measurement std of each hypothesis, s_k sqrt(V_0)
+    prob: np.ndarray  # (K,) p(k | z)
+    working: int  # k*, the hypothesis the particle set runs with
+    pair_weight: np.ndarray  # (J,K) P_jk
+    delta: np.ndarray  # (J,K,3) rotation mean of each pair about R_bar_j
+    cov: np.ndarray  # (J,K,3,3) its covariance
+
+    @property
+    def sigma_mean(self) -> float:
+        return float(self.prob @ self.sigma)
+
+    @property
+    def sigma_std(self) -> float:
+        return float(np.sqrt(max(self.prob @ self.sigma**2 - self.sigma_mean**2, 0.0)))
+
+    def sigma_quantile(self, q: float) -> float:
+        """The smallest grid sigma whose posterior CDF reaches ``q``."""
+        return float(self.sigma[min(int(np.searchsorted(np.cumsum(self.prob), q)), len(self.sigma) - 1)])
+
+    @property
+    def particle_weights(self) -> np.ndarray:
+        """(J,) marginal weights ``sum_k P_jk`` (the working weights with one hypothesis)."""
+        return self.pair_weight.sum(axis=1)
+
+    def working_choice(self) -> int:
+        """The hypothesis the filter should run with next: one grid step from the working one toward the posterior
+        median of sigma (one step per contact: while the pose is still ambiguous the noise posterior swings with
+        the particle set, and a jump would re-weight the set by a large factor on little evidence)."""
+        median = min(int(np.searchsorted(np.cumsum(self.prob), 0.5)), len(self.sigma) - 1)
+        return self.working + int(np.sign(median - self.working))
+
+    def to_dict(self) -> dict:
+        return {"sigma": self.sigma.tolist(), "prob": self.prob.tolist(),
+                "working_sigma": float(self.sigma[self.working]), "sigma_mean": self.sigma_mean,
+                "sigma_std": self.sigma_std}
+
+
+def noise_posterior(weights: np.ndarray, log_evidence: np.ndarray, log_prior: np.ndarray, working: int,
+                    working_cov: np.ndarray, hyp: Hypotheses, sigma: np.ndarray) -> NoisePosterior:
+    """``p(k | z)`` and the pair weights ``P_jk`` from the working weights ``w_j`` (J,), ``l_jk`` (J,K), ``log pi_k``
+    (K,) and the working index ``k*``; the working hypothesis's pairs are the particles themselves (``w_j``,
+    ``delta = 0``, ``working_cov`` (J,3,3))."""
+    w = np.asarray(weights, float)
+    K = log_evidence.shape[1]
+    dl = log_evidence - log_evidence[:, [working]]  # l_jk - l_jk*, exactly 0 in column k*
+    with np.errstate(divide="ignore"):
+        log_w = np.log(w)
+    log_pair = log_w[:, None] + dl
+    log_c = _logsumexp(log_pair, axis=0)  # (K,) log c_k
+    log_c[working] = 0.0  # c_k* = sum_j w_j = 1
+    lp = log_prior + log_c
+    prob = np.exp(lp - _logsumexp(lp))
+    if K == 1:
+        prob = np.ones(1)
+    pair = prob * np.exp(log_pair - log_c)
+    pair[:, working] = prob[working] * w
+    delta = hyp.delta.copy()
+    cov = hyp.cov.copy()
+    delta[:, working] = 0.0
+    cov[:, working] = working_cov
+    if K > 1:
+        pair /= pair.sum()
+    return NoisePosterior(np.asarray(sigma, float), prob, int(working), pair, delta, cov)
