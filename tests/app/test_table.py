@@ -138,3 +138,63 @@ def test_resume_refuses_other_settings_and_bad_journals_and_loses_nothing(tmp_pa
     assert _run(["table", "--resume", str(tmp_path / "nothing")]) == 2
     assert "not a touchreg table run" in capsys.readouterr().err
     assert {p.name for p in out.iterdir()} == set(kept)
+
+
+NOISY = ["--contact-noise", "0.3", "--contact-bias", "0.1", "--model-noise", "0.2", "--noise-model", "learned"]
+
+
+def test_noise_settings_reach_the_trials_are_stored_and_resume_refuses_others(tmp_path, capsys):
+    plain, noisy = tmp_path / "plain", tmp_path / "noisy"
+    assert _run([*RESUMABLE, "--out", str(plain)]) == 0
+    assert _run([*RESUMABLE, *NOISY, "--out", str(noisy)]) == 0
+    stored = json.loads((noisy / table.RUN_FILE).read_text())["settings"]
+    assert (stored["contact_noise"], stored["contact_bias"], stored["model_noise"], stored["noise_model"]) == (
+        0.3, 0.1, 0.2, "learned")
+    meta = json.loads((noisy / "table1_trials.json").read_text())["meta"]
+    assert meta["settings"]["measurement"]["sigma_f"] == 0.2 and meta["settings"]["noise"] is not None
+    _, a = _outputs(plain)
+    _, b = _outputs(noisy)
+    # the same seeds (hidden poses), other contacts: the first contact differs by the noise and the bias
+    assert [t["seed"] for t in a] == [t["seed"] for t in b]
+    assert all(x["errors_translation"][0] != y["errors_translation"][0] for x, y in zip(a, b, strict=True))
+    assert all("noise_sigma_mean" in t and "noise_sigma_mean" not in s for s, t in zip(a, b, strict=True))
+    assert "Simulated contact noise 0.3, bias 0.1" in (noisy / "table1.md").read_text()
+    capsys.readouterr()
+    assert _run(["table", "--resume", str(noisy), "--contact-noise", "0.1", "--noise-model", "fixed"]) == 2
+    err = capsys.readouterr().err
+    assert "--contact-noise 0.1 (the run has 0.3)" in err and "--noise-model fixed (the run has learned)" in err
+    assert _run(["table", "--resume", str(noisy), *NOISY, "--quiet"]) == 0
+    assert "3 of 3 trials done" in capsys.readouterr().err
+
+
+def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert _run([*RESUMABLE, "--out", str(out)]) == 0
+    want = _outputs(out)
+    run = json.loads((out / table.RUN_FILE).read_text())
+    for k in ("contact_noise", "contact_bias", "model_noise", "noise_model"):
+        del run["settings"][k]
+    (out / table.RUN_FILE).write_text(json.dumps(run))
+    journal = out / "table1_trials.jsonl"
+    journal.write_bytes(b"".join(journal.read_bytes().splitlines(keepends=True)[:2]))  # one trial to run again
+    capsys.readouterr()
+    assert _run(["table", "--resume", str(out), "--quiet", "--workers", "1"]) == 0
+    assert "2 of 3 trials done" in capsys.readouterr().err
+    assert _outputs(out) == want
+    # a key the table does not know is still refused
+    run["settings"]["warp"] = 9
+    (out / table.RUN_FILE).write_text(json.dumps(run))
+    assert _run(["table", "--resume", str(out), "--quiet"]) == 2
+    assert "not a table run file" in capsys.readouterr().err
+
+
+def test_the_cluster_task_of_a_trial_depends_on_its_noise_settings():
+    """A Dask task's key is the hash of its experiment: trials with other noise settings are other tasks (a
+    cluster never hands back a cached trial of another noise)."""
+    from touchreg.app.experiments.simulate import Experiment, _task_key
+
+    base = Experiment("A", "human", "random")
+    keys = {_task_key(e, 7, "f") for e in (base, Experiment("A", "human", "random", contact_noise=0.3),
+                                            Experiment("A", "human", "random", contact_bias=0.1))}
+    assert len(keys) == 3
+    assert _task_key(base, 7, "f") == _task_key(Experiment("A", "human", "random"), 7, "f")
