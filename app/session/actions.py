@@ -169,7 +169,8 @@ class Session:
             if new.probe_radius != self.settings.probe_radius and started:
                 raise SessionError("the probe radius can only change before the first touch: reset first")
             refilter = any(getattr(new, k) != getattr(self.settings, k)
-                           for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "probe_radius"))
+                           for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "noise_model",
+                                     "probe_radius"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
                 if new.mode != self.settings.mode or new.probe_radius != self.settings.probe_radius:
                     if self.mesh_spec is not None:
@@ -388,7 +389,8 @@ class Session:
         unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
         res = contact_residuals(filt, est)
         sug = None if unc.converged else self._suggest(filt, est, last_id, 0)
-        return Derived(est, unc, res, sug, time.perf_counter() - t0)
+        noise = filt.noise_posterior()
+        return Derived(est, unc, res, sug, time.perf_counter() - t0, None if noise is None else noise.to_dict())
 
     def _suggest(self, filt: RBPF, est: PoseEstimate, last_id: int, skips: int) -> Suggestion:
         """The selector's next touch (Algorithm 1), with its scored candidates when it reports them."""

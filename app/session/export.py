@@ -87,6 +87,8 @@ def document(settings: SessionSettings, derived: Derived, contacts: list[Contact
                         "angle_std_deg": u.angle_std_deg, "confidence": settings.confidence,
                         "n_outliers": u.n_outliers, "outlier_p_value": u.outlier_p_value,
                         "consistent": u.consistent},
+        # the learned contact noise: sigma per hypothesis, its posterior, mean and spread (None: a fixed model)
+        "noise": derived.noise,
         "contacts": rows,
         "rejected_contacts": [c.to_json() for c in rejected],
         "indicated_point": None if indicated_point is None else floats(indicated_point),

@@ -16,6 +16,7 @@ import numpy as np
 
 from ...core.estimate import PoseEstimate, Residuals, Uncertainty
 from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
+from ...core.noise import NoiseGrid
 from ...core.selection import DEFAULT_METHOD
 from ...core.simulation import Touch
 
@@ -59,6 +60,7 @@ LIMITS: dict[str, Limit] = {
     "max_contacts": Limit(2, 1000, "contacts", integer=True),
 }
 MODES = ("human", "auto")
+NOISE_MODELS = ("fixed", "learned")
 
 
 def _checked(name: str, value: Any, limit: Limit) -> float | int:
@@ -97,6 +99,7 @@ class SessionSettings:
     sigma_f: float = 0.3
     sigma_z: float = 0.1
     max_contacts: int = 100
+    noise_model: str = "fixed"  # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise)
 
     def __post_init__(self) -> None:
         from ..catalogue import METHODS, make_selector
@@ -112,6 +115,8 @@ class SessionSettings:
             if name == "particle_floor" and value is None:
                 continue
             object.__setattr__(self, name, _checked(name, value, limit))
+        if self.noise_model not in NOISE_MODELS:
+            raise SettingsError(f"noise_model must be one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
         if not isinstance(self.selector_options, dict):
             raise SettingsError(f"selector_options must be a mapping of option names, got {self.selector_options!r}")
         for k, v in self.selector_options.items():
@@ -125,7 +130,8 @@ class SessionSettings:
     def filter_config(self) -> FilterConfig:
         floor = self.particles if self.particle_floor is None else min(self.particle_floor, self.particles)
         return FilterConfig(measurement=MeasurementModel(sigma_f=self.sigma_f, sigma_z=self.sigma_z),
-                            schedule=ParticleSchedule(initial=self.particles, floor=floor))
+                            schedule=ParticleSchedule(initial=self.particles, floor=floor),
+                            noise=NoiseGrid() if self.noise_model == "learned" else None)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -136,9 +142,10 @@ class SessionSettings:
 
     @classmethod
     def from_dict(cls, d: dict) -> SessionSettings:
-        """Settings from a dict (a log's): unknown keys are ignored (older or newer logs)."""
+        """Settings from a dict (a log's): unknown keys are ignored (older or newer logs); a log from before the
+        noise model was a setting ran with the fixed one."""
         names = set(cls.names())
-        return cls(**{k: v for k, v in d.items() if k in names})
+        return cls(**{"noise_model": "fixed", **{k: v for k, v in d.items() if k in names}})
 
     def changed(self, **changes) -> SessionSettings:
         """A validated copy with ``changes``; an unknown name is an error."""
@@ -206,6 +213,7 @@ class Derived:
     residuals: Residuals
     suggestion: Suggestion | None  # None once converged
     seconds: float  # time to compute the update and all of this
+    noise: dict | None = None  # the learned noise's posterior (NoisePosterior.to_dict()), None with a fixed model
 
 
 def status_record(derived: Derived, contacts: list[ContactRecord], restarts: int, n_particles: int) -> dict:

@@ -68,6 +68,9 @@ def status(v: View, holes: list[dict]) -> str:
         f"**P(error ≤ {u.tol_translation:g}, ≤ {u.tol_rotation_deg:g}°)** {u.p_within:.3f} — "
         + ("**converged ✓**" if u.converged else "not converged"),
     ]
+    if d.noise is not None:
+        lines.append(f"**contact noise** {d.noise['sigma_mean']:.3f} ± {d.noise['sigma_std']:.3f} (learned; the "
+                     f"model's {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f})")
     if not u.consistent:
         lines.append(f"⚠ **{u.n_outliers} contacts are explained only as outliers** (p = "
                      f"{u.outlier_p_value:.2g}): the filter may have locked onto a wrong pose and will "

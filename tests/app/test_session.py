@@ -334,3 +334,27 @@ def test_killed_session_resumes_with_every_contact(tmp_path):
     assert view.n_contacts == len(logged) + 2 or view.converged
     assert [c.id for c in view.contacts][: len(logged)] == [e["id"] for e in logged]
     assert [e["event"] for e in read_log(log)].count("resume") == 1
+
+
+def test_learned_noise_is_in_the_view_the_export_and_the_status_and_resumes_exactly(tmp_path):
+    """With noise_model="learned" the derived state carries the noise posterior (a distribution over the grid whose
+    mean and spread follow from it), the export holds it, the web status names it; a resumed session re-runs to
+    the same posterior; switching the model re-runs the filter and drops it."""
+    from touchreg.app.web import text
+
+    sess = _session(tmp_path, noise_model="learned")
+    world, ind, c0 = _world(sess)
+    _run(sess, world, ind, c0, 6)
+    noise = sess.view.derived.noise
+    sigma, prob = np.asarray(noise["sigma"]), np.asarray(noise["prob"])
+    assert prob.sum() == pytest.approx(1.0) and noise["sigma_mean"] == pytest.approx(prob @ sigma)
+    assert noise["sigma_std"] == pytest.approx(np.sqrt(prob @ sigma**2 - (prob @ sigma) ** 2))
+    doc = json.loads(sess.export(tmp_path / "reg.json").read_text())
+    assert doc["noise"] == noise and doc["settings"]["noise_model"] == "learned"
+    assert f"**contact noise** {noise['sigma_mean']:.3f} ± {noise['sigma_std']:.3f}" in text.status(sess.view, [])
+    again = Session.resume(tmp_path / "s.jsonl")
+    assert again.view.derived.noise == noise
+    sess.update_settings(noise_model="fixed")
+    assert sess.view.derived.noise is None and "contact noise" not in text.status(sess.view, [])
+    with pytest.raises(Exception, match="noise_model"):
+        SessionSettings(noise_model="guess")
