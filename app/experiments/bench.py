@@ -151,13 +151,15 @@ def _contained_kernel(filt, scenario: Scenario, res, out: CaseResult) -> None:
 
 
 def run_case(model, scenario: Scenario, method: str, J: int, touches: int, seed: int, name: str = "",
-             kernel: bool = True, tick=None) -> CaseResult:
+             kernel: bool = True, tick=None, noise_model: str = "fixed") -> CaseResult:
     """The timed loop of one case (module docstring). ``tick()`` is called after every touch."""
+    from ...core.noise import NoiseGrid
     from ...core.selection import PAPER_METHODS, make_selector
 
     rng = np.random.default_rng(seed)
     world, prior, c0 = draw_world(model, scenario, rng)
-    config = FilterConfig(schedule=ParticleSchedule(initial=J, floor=J))
+    config = FilterConfig(schedule=ParticleSchedule(initial=J, floor=J),
+                          noise=NoiseGrid() if noise_model == "learned" else None)
     filt = initialize(model, prior, c0, config, rng, first_approach=world.first_approach)
     sel = make_selector(method)
     # The contained-kernel accounting (rows x passes + rays) describes Algorithm 1 as the paper runs it,
@@ -298,6 +300,7 @@ class BenchOptions:
     seed: int = 0
     threads: int = 1
     quick: bool = False
+    noise_model: str = "fixed"  # the filter's noise model in the timed loop (fixed | learned)
 
 
 def machine_info() -> dict:
@@ -360,6 +363,7 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
                 scenario = get_scenario(obj, model, mode)
                 for method in opts.methods:
                     res = run_case(model, scenario, method, opts.particles, opts.touches, opts.seed, obj,
+                                   noise_model=opts.noise_model,
                                    tick=ticker(f"{obj}/{mode}/{method}"))
                     rows.append(res.summary())
                     if res.last_rows is not None and (method == "kde" or (obj, mode) not in ref_rows):
@@ -416,6 +420,7 @@ def run_bench(opts: BenchOptions, log=None) -> dict:
             "objects": list(opts.objects), "modes": list(opts.modes), "methods": list(opts.methods),
             "seed": opts.seed, "threads": opts.threads, "quick": opts.quick,
             "iekf_passes": FilterConfig().iekf_passes, "trimesh_points": opts.trimesh_points,
+            "noise_model": opts.noise_model,
         },
         "objects": objects,
         "rows": rows,
@@ -530,6 +535,8 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="world seed (the same for every method)")
     p.add_argument("--threads", type=int, default=1, help="numba threads (default 1, as simulate's workers)")
     p.add_argument("--quick", action="store_true", help="small run: fewer touches, J scaling 800,3200 only")
+    p.add_argument("--noise-model", choices=("fixed", "learned"), default="fixed",
+                   help="the filter's noise model in the timed loop (docs/design.md, Learned noise)")
     p.add_argument("--json", type=Path, default=None, help="write all figures to this file")
     p.set_defaults(func=main)
 
@@ -574,7 +581,7 @@ def options_from_args(args) -> BenchOptions | str:
     if touches < 1 or args.particles < 10 or any(j < 10 for j in js) or any(f < 50 for f in fs):
         return "need --touches >= 1, particle counts >= 10, face counts >= 50"
     return BenchOptions(tuple(objs), tuple(modes), tuple(methods), touches, args.particles, js, fs,
-                        args.trimesh_points, args.seed, args.threads, args.quick)
+                        args.trimesh_points, args.seed, args.threads, args.quick, args.noise_model)
 
 
 def main(args: argparse.Namespace) -> int:
