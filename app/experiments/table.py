@@ -47,8 +47,10 @@ from ..catalogue import METHODS, get_model
 from ..meshes import MESH_UNITS
 from .cell import HARDWARE
 from .simulate import (
+    NOISE_DEFAULTS,
     ClusterError,
     Experiment,
+    add_noise_arguments,
     add_scheduler_argument,
     check_scheduler,
     default_workers,
@@ -109,6 +111,7 @@ SETTING_DEFAULTS: dict[str, object] = {
     "selector_options": {},
     "hardware": "none",
     "units": None,
+    **NOISE_DEFAULTS,
 }
 SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
 RUN_FILE = "table1_run.json"  # the settings, written before the first trial
@@ -146,18 +149,20 @@ def add_parser(sub) -> None:
                         "mode only")
     p.add_argument("--units", choices=tuple(MESH_UNITS), default=S,
                    help="the unit of the mesh files in --objects (converted to mm; default: taken as mm)")
+    add_noise_arguments(p, S)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
 
 def build_jobs(objects: list[str], modes: list[str], methods: list[str], settings, trials: int,
                seed: int, options: dict | None = None, hardware: str = "none",
-               units: str | None = None) -> list[tuple[Experiment, int]]:
+               units: str | None = None, contact_noise: float = NOISE_DEFAULTS["contact_noise"],
+               contact_bias: float = NOISE_DEFAULTS["contact_bias"]) -> list[tuple[Experiment, int]]:
     """All (experiment, seed) jobs, seed-major so the progress bar's ETA sees every cell early."""
     seeds = trial_seeds(seed, trials)
     opts = dict(options or {})
     cells = [Experiment(o, mo, me, settings, selector_options={} if me == "random" else opts, hardware=hardware,
-                        units=units)
+                        units=units, contact_noise=contact_noise, contact_bias=contact_bias)
              for o in objects for mo in modes for me in methods]
     return [(exp, s) for s in seeds for exp in cells]
 
@@ -197,6 +202,11 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         f"{meta['max_contacts']} contacts (a trial that never meets the truth criterion counts as the cap); "
         f"stop = {meta['stop']}."
     )
+    noise = {k: meta.get(k, v) for k, v in NOISE_DEFAULTS.items()}
+    if noise != NOISE_DEFAULTS:
+        lines.append("")
+        lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
+                     f"approach; model feature noise {noise['model_noise']:g}, noise model {noise['noise_model']}.")
     lines.append("")
     lines.append(
         "*Contacts to truth* is the paper-comparable count (contacts, the first included, until the true "
@@ -376,9 +386,12 @@ def read_run_file(out: Path) -> dict:
         raise RunDirError(f"{out} holds no {RUN_FILE}: not a touchreg table run to resume")
     try:
         run = json.loads(path.read_text())
-        run["settings"] = {"hardware": "none", "units": None, **run["settings"]}  # older runs: the defaults
-        if run.get("format") != 1 or set(run["settings"]) != set(SETTING_DEFAULTS):
+        # a run started before a setting existed ran with its default (hardware, units and the noise came later)
+        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS}
+        missing = set(SETTING_DEFAULTS) - set(run["settings"])
+        if run.get("format") != 1 or set(run["settings"]) - set(SETTING_DEFAULTS) or missing - set(later):
             raise ValueError("unknown format")
+        run["settings"].update({k: later[k] for k in missing})
     except (ValueError, KeyError, TypeError) as e:
         raise RunDirError(f"{path}: not a table run file ({e})") from None
     return run
@@ -422,6 +435,10 @@ def _invalid(s: dict) -> str | None:
         return "--trials must be >= 1"
     if s["hardware"] != "none" and s["modes"] != ["auto"]:
         return f"--hardware {s['hardware']} runs the automatic mode only: give --modes auto"
+    if s["hardware"] != "none" and (s["contact_noise"], s["contact_bias"]) != (
+            NOISE_DEFAULTS["contact_noise"], NOISE_DEFAULTS["contact_bias"]):
+        return (f"with --hardware {s['hardware']} the contact error comes out of the cell; --contact-noise and "
+                "--contact-bias set the Gaussian draw only (--hardware none)")
     try:
         for o in s["objects"]:
             get_model(o, units=s["units"])
@@ -482,7 +499,7 @@ def main(args: argparse.Namespace) -> int:
             return 2
     settings = settings_from_args(argparse.Namespace(**s))
     jobs = build_jobs(s["objects"], s["modes"], s["methods"], settings, s["trials"], s["seed"],
-                      s["selector_options"], s["hardware"], s["units"])
+                      s["selector_options"], s["hardware"], s["units"], s["contact_noise"], s["contact_bias"])
     keys = [_trial_key(exp, seed) for exp, seed in jobs]
     if not resuming:
         write_run_file(out, s, command, trial_fingerprint())
@@ -520,6 +537,7 @@ def main(args: argparse.Namespace) -> int:
         "tol_rotation_deg": s["tol_rotation"], "workers": workers, "scheduler": args.scheduler,
         "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
         "hardware": s["hardware"], "units": s["units"],
+        **{k: s[k] for k in NOISE_DEFAULTS},
     }
     rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"], s["hardware"])
     for p in write_outputs(out, rows, records, meta):

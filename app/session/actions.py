@@ -171,7 +171,8 @@ class Session:
             if new.units != self.settings.units and started:
                 raise SessionError("the mesh units can only change before the first touch: reset first")
             refilter = any(getattr(new, k) != getattr(self.settings, k)
-                           for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "probe_radius"))
+                           for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "noise_model",
+                                     "probe_radius"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
                 if (new.mode, new.probe_radius, new.units) != (self.settings.mode, self.settings.probe_radius,
                                                                self.settings.units):
@@ -391,7 +392,8 @@ class Session:
         unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
         res = contact_residuals(filt, est)
         sug = None if unc.converged else self._suggest(filt, est, last_id, 0)
-        return Derived(est, unc, res, sug, time.perf_counter() - t0)
+        noise = filt.noise_posterior()
+        return Derived(est, unc, res, sug, time.perf_counter() - t0, None if noise is None else noise.to_dict())
 
     def _suggest(self, filt: RBPF, est: PoseEstimate, last_id: int, skips: int) -> Suggestion:
         """The selector's next touch (Algorithm 1), with its scored candidates when it reports them."""
