@@ -1007,6 +1007,11 @@ class URArm:
             return False
         with self._lock:
             c = self._cmd
+            if self._fault is not None and c is not None and c.kind == "move" and not c.reported:
+                # latched by the reader after the check above (e.g. the program stopped short as the move
+                # ended): still this move's fault, not a normal end
+                c.done = c.reported = True
+                raise self._fault[1]
             if c is not None and not c.done and not c.started:
                 if time.monotonic() - c.sent < self.config.start_timeout:
                     return True
