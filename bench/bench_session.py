@@ -6,8 +6,8 @@ This measures the time from the Confirm handler being entered to
 
 * ``server``: the suggestion's scene messages handed to viser and flushed (``WebApp.latencies``), and
 * ``wire``:   the first websocket frame carrying the new ``/suggestion`` node arriving at a client
-  connected to the server (a minimal viser-protocol client in this process: the browser's view of it,
-  minus the browser's own parsing and rendering).
+  connected to the server (``touchreg.app.web.protocol_client``, a minimal viser-protocol client in this
+  process: the browser's view of it, minus the browser's own parsing and rendering).
 
 Two ways to confirm, on the same contacts (the same seed gives the same simulated touches):
 
@@ -25,7 +25,6 @@ import argparse
 import os
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -35,45 +34,18 @@ import numpy as np  # noqa: E402
 
 
 class WireProbe:
-    """A minimal viser client: connects, sends one camera message (a client only counts as connected
-    after it), and timestamps every frame that mentions the ``/suggestion`` node."""
+    """Timestamps every frame that mentions the ``/suggestion`` node, as received by a minimal viser client
+    (:class:`touchreg.app.web.protocol_client.ProtocolClient`, the tests' second tab)."""
 
     def __init__(self, port: int) -> None:
-        import msgspec
-        import viser
-        import zstandard
-        from websockets.sync.client import connect
+        from touchreg.app.web.protocol_client import ProtocolClient
 
-        self._msgpack = msgspec.msgpack
-        self._z = zstandard.ZstdDecompressor()
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                          max_size=None, open_timeout=10)
-        self.ws.send(self._msgpack.encode({
-            "type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 300.0),
-            "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800,
-            "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 0.0, 1.0)}))
         self.arrivals: list[float] = []
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self.client = ProtocolClient(port, on_frame=self._frame, record=False)
 
-    def _run(self) -> None:
-        while not self._stop:
-            try:
-                frame = self.ws.recv(timeout=0.5)
-            except TimeoutError:
-                continue
-            except Exception:  # noqa: BLE001 - closed
-                return
-            t = time.perf_counter()
-            if not isinstance(frame, bytes):
-                continue
-            n_inner = int.from_bytes(frame[0:8], "little")
-            n_comp = int.from_bytes(frame[8:16], "little")
-            inner = self._z.decompress(frame[16:16 + n_comp], max_output_size=n_inner)
-            msgs = self._msgpack.decode(inner).get("messages", ())
-            if any(m.get("name") == "/suggestion" for m in msgs if isinstance(m, dict)):
-                self.arrivals.append(t)
+    def _frame(self, t: float, msgs: list[dict]) -> None:
+        if any(m.get("name") == "/suggestion" for m in msgs):
+            self.arrivals.append(t)
 
     def first_after(self, t0: float, timeout: float = 10.0) -> float | None:
         end = time.perf_counter() + timeout
@@ -85,8 +57,7 @@ class WireProbe:
         return None
 
     def close(self) -> None:
-        self._stop = True
-        self.ws.close()
+        self.client.close()
 
 
 def run(args, speculate: bool, tmp: Path) -> dict:

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import dataclasses
 import gzip
 import hashlib
@@ -602,6 +603,28 @@ def _b88decode(s: str) -> bytes:
 _PATCH_LOCK = threading.Lock()
 
 
+@contextlib.contextmanager
+def _without_viser_banner():
+    """viser 1.1.1 prints a box with its URL whatever ``verbose`` says (``rich.print(Panel(...))`` in
+    ``ViserServer.__init__``); that URL carries no token and is refused, so the only URL the operator sees
+    is the one ``touchreg serve`` prints. Drops only that panel; anything else viser prints still shows."""
+    import rich
+    from rich.panel import Panel
+
+    real = rich.print
+
+    def print_but_the_banner(*objects, **kwargs):
+        if len(objects) == 1 and isinstance(objects[0], Panel):
+            return
+        real(*objects, **kwargs)
+
+    rich.print = print_but_the_banner
+    try:
+        yield
+    finally:
+        rich.print = real
+
+
 def create_server(policy: SecurityPolicy, **viser_kwargs):
     """A ``viser.ViserServer(**viser_kwargs)`` whose HTTP and WebSocket traffic passes through the gate.
 
@@ -622,7 +645,8 @@ def create_server(policy: SecurityPolicy, **viser_kwargs):
         orig = wss.serve
         wss.serve = gate.wrap_serve(orig)
         try:
-            server = viser.ViserServer(**viser_kwargs)
+            with _without_viser_banner():
+                server = viser.ViserServer(**viser_kwargs)
         finally:
             wss.serve = orig
     if not gate.installed:

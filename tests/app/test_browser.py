@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import pytest
+import waiting
 
 pytestmark = pytest.mark.browser
 
@@ -52,14 +53,13 @@ LOAD_MS = 300_000  # the first load unpacks and compiles 2.6 MB of viser's clien
 
 
 def wait_for(pred, timeout=20.0, what="condition", app=None):
-    timeout *= SLOW
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.05)
-    notes = "" if app is None else f"; notifications: {app.notes[-3:]}"
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}{notes}")
+    """:func:`waiting.wait_for` with the deadline times ``SLOW``; on a timeout, the app's last notifications."""
+    try:
+        return waiting.wait_for(pred, timeout * SLOW, what, step=0.05)
+    except AssertionError as exc:
+        if app is None:
+            raise
+        raise AssertionError(f"{exc}; notifications: {app.notes[-3:]}") from None
 
 
 @pytest.fixture(scope="module")
@@ -108,26 +108,58 @@ def shot(page) -> np.ndarray:
     return mpimg.imread(io.BytesIO(base64.b64decode(url.split(",", 1)[1])), format="png")
 
 
-def changed_after(page, toggle, settle=0.8) -> float:
-    """Fraction of the 3D view's pixels that change when ``toggle(False)`` hides something (retried if
-    the canvas was resized in between: the page may still be laying out)."""
+def shown_in_page(page, handles, visible: bool) -> bool:
+    """Whether the page's three.js objects of these scene nodes have taken this visibility."""
+    names = [h.name for h in handles]
+    return page.evaluate("([names, v]) => names.every(n => { const o = window.__viserMutable.nodeRefFromName[n]; "
+                         "return o != null && o.visible === v; })", [names, visible])
+
+
+def changed_after(page, *handles) -> float:
+    """Fraction of the 3D view's pixels that change when the scene nodes ``handles`` are hidden (each shot
+    once the page has applied the visibility; retried if the canvas was resized in between: the page may
+    still be laying out)."""
+    def show(visible):
+        for h in handles:
+            h.visible = visible
+        wait_for(lambda: shown_in_page(page, handles, visible), 20, f"the page to {'show' if visible else 'hide'} "
+                 f"{[h.name for h in handles]}")
+
     for _ in range(3):
         before = shot(page)
-        toggle(False)
-        time.sleep(settle)
+        show(False)
         after = shot(page)
-        toggle(True)
+        show(True)
         if before.shape == after.shape:
             return float(np.mean(np.abs(before - after).max(axis=2) > 0.1))
-        time.sleep(settle)
     raise AssertionError(f"the canvas keeps changing size ({before.shape} vs {after.shape})")
 
 
-def camera_applied(client, t0: float) -> None:
-    """The browser applied a camera the server set: it reports its camera back after ``t0``; then one more
-    moment for the frame to be drawn."""
-    wait_for(lambda: client.camera.update_timestamp > t0, 20, "the browser to apply the camera")
-    time.sleep(0.5)
+def next_frame(page) -> None:
+    """The page has drawn a frame after now (two animation frames: the next one may have begun already)."""
+    page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(true))))")
+
+
+_reported: dict[int, list] = {}  # client id -> the cameras its browser reported, in arrival order
+
+
+def set_camera(page, client, position, look_at) -> None:
+    """Move the tab's camera and wait until its browser reports having applied it (a camera message with this
+    position and look-at; viser's server-side setters stamp ``update_timestamp`` themselves, so it cannot tell),
+    then for a frame drawn with it."""
+    if client.client_id not in _reported:
+        seen = _reported[client.client_id] = []
+        client.camera.on_update(lambda cam: seen.append((np.array(cam.position), np.array(cam.look_at))))
+    seen = _reported[client.client_id]
+    position, look_at = np.asarray(position, float), np.asarray(look_at, float)
+    tol = 1e-4 * max(1.0, float(np.linalg.norm(position - look_at)))
+    k = len(seen)
+    client.camera.position = tuple(position)
+    client.camera.look_at = tuple(look_at)  # after the position: setting the position moves look_at along
+    wait_for(lambda: any(np.abs(p - position).max() < tol and np.abs(q - look_at).max() < tol for p, q in seen[k:]),
+             20, f"the browser to report the camera at {position.round(2)} looking at {look_at.round(2)} "
+             f"(last reported: {seen[-1] if seen else None})")
+    next_frame(page)
 
 
 def press(page, name: str) -> None:
@@ -142,15 +174,14 @@ def text_of(page, needle: str) -> str:
 
 def test_page_renders_the_part(env):
     page, app = env["page"], env["app"]
-    time.sleep(2.0)  # first frames under software WebGL
-    img = shot(page)
-    assert img[..., 3].mean() > 0.02 and img[..., :3].std() > 0.02, "the 3D view is blank"
 
-    def mesh(visible):
-        app.layers.object.mesh.visible = visible
-        app.layers.object.edges.visible = visible
+    def drawn():  # the first frames under software WebGL take a while
+        img = shot(page)
+        return img[..., 3].mean() > 0.02 and img[..., :3].std() > 0.02
 
-    assert changed_after(page, mesh) > 0.02, "hiding the mesh changed nothing: it was not rendered"
+    wait_for(drawn, 30, "the 3D view to show something (it stays blank)")
+    assert changed_after(page, app.layers.object.mesh, app.layers.object.edges) > 0.02, \
+        "hiding the mesh changed nothing: it was not rendered"
     assert page.evaluate("window.__viserMutable.nodeRefFromName['/object'] !== undefined")
 
 
@@ -189,10 +220,7 @@ def test_mouse_click_on_the_mesh_starts_there(env):
     wait_for(lambda: app.rig.state().pending is not None and not app.rig.state().moving, 10, "a detected contact", app)
     p = app.rig.world.to_object(app.rig.state().pending.position)[0]
     client = next(iter(server.get_clients().values()))
-    t0 = time.time()
-    client.camera.position = tuple(p + np.array([30.0, -60.0, 90.0]))
-    client.camera.look_at = tuple(p)  # after the position: setting the position moves look_at along
-    camera_applied(client, t0)
+    set_camera(page, client, p + np.array([30.0, -60.0, 90.0]), p)
     box = page.locator(CANVAS).bounding_box()
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     wait_for(lambda: app.indicated is not None, 10, "the click to reach the server")
@@ -236,13 +264,7 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
     # after two contacts the particles spread over the part: back to the overview, hide them, compare
     client = next(iter(env["server"].get_clients().values()))
     cam = env["server"].initial_camera
-    t0 = time.time()
-    client.camera.position = tuple(cam.position)
-    client.camera.look_at = tuple(cam.look_at)
-    camera_applied(client, t0)
-
-    def particles(visible):
-        app.layers.particles.segments.visible = visible
+    set_camera(page, client, cam.position, cam.look_at)
 
     def count():
         return page.evaluate("""() => { let n = 0; window.__viserMutable.nodeRefFromName['/particles']
@@ -250,34 +272,29 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
 
     # the browser holds all the drawn particles (once the last update has arrived) ...
     wait_for(lambda: count() == 1000, 60, "the browser to hold all 1000 drawn particles", app)
-    assert changed_after(page, particles) > 0.0005, "the particles were not rendered"  # ... and draws them
+    assert changed_after(page, app.layers.particles.segments) > 0.0005, "the particles were not rendered"  # drawn
 
 
-@pytest.mark.xfail(strict=False, reason="the pointer renders (1600 px window) but did not go away with the "
-                   "suggestion in view within 45 s in the last runs: open, see the closing note of issue 12")
 def test_a_suggestion_on_the_far_side_gets_a_pointer(env):
     page, app, server = env["page"], env["app"], env["server"]
     client = next(iter(server.get_clients().values()))
     sug, stage = app.session.view.suggestion, app.stage
     n = sug.normal / np.linalg.norm(sug.normal)
-    has = "window.__viserMutable.nodeRefFromName['/pointer'] !== undefined"  # (the overview may hide it too)
+    # mounted in the page: React sets the node's ref to the three.js object, and to null when it unmounts the
+    # removed node (so `!== undefined` stays true after a removal)
+    has = "window.__viserMutable.nodeRefFromName['/pointer'] != null"
     # a laptop-wide window: at 1100 px the control panel covers the right third of the view, where the
     # arrow of this suggestion points from (the pointer sits beside the part, not inside the panel's strip)
     page.set_viewport_size({"width": 1600, "height": 760})
-    t0 = time.time()
-    client.camera.position = tuple(sug.point - 2.0 * stage.unit * n)  # the part between camera and suggestion
-    client.camera.look_at = tuple(stage.model.reference_point)
-    camera_applied(client, t0)
+    set_camera(page, client, sug.point - 2.0 * stage.unit * n, stage.model.reference_point)  # part in between
     wait_for(lambda: page.evaluate(has), 15, "the pointer in the browser", app)
     layer = app._pointers[client.client_id][1]
-    assert changed_after(page, lambda visible: setattr(layer.arrow, "visible", visible)) > 0.0005, \
-        "the pointer was not rendered"
-    client.camera.position = tuple(sug.point + stage.unit * n)  # facing the suggestion
-    client.camera.look_at = tuple(sug.point)
+    assert changed_after(page, layer.arrow) > 0.0005, "the pointer was not rendered"
+    set_camera(page, client, sug.point + stage.unit * n, sug.point)  # facing the suggestion
     wait_for(lambda: not page.evaluate(has), 15, "the pointer to go once the suggestion is in view", app)
+    assert layer.arrow is None and layer.label is None
     cam = server.initial_camera
-    client.camera.position = tuple(cam.position)
-    client.camera.look_at = tuple(cam.look_at)
+    set_camera(page, client, cam.position, cam.look_at)
     page.set_viewport_size({"width": 1100, "height": 760})
 
 
@@ -344,10 +361,11 @@ def test_frame_and_csp_headers_are_sent_and_the_app_runs_under_them(env):
     # a frame of the app inside another page is refused by the browser
     framer = env["browser"].new_page()
     try:
-        framer.set_content(f'<iframe id="f" src="{page.url}"></iframe>')
-        framer.wait_for_timeout(1000)
-        frame = framer.frame_locator("#f")
-        assert frame.locator(CANVAS).count() == 0
+        framer.set_content(f'<iframe id="f" src="{page.url}"></iframe>')  # returns after the load event:
+        # the frame's navigation has ended by then, refused (Chromium's error page in its place) or not
+        child = [f for f in framer.frames if f != framer.main_frame]
+        assert len(child) == 1 and child[0].url.startswith("chrome-error://"), [f.url for f in child]
+        assert framer.frame_locator("#f").locator(CANVAS).count() == 0
     finally:
         framer.close()
 

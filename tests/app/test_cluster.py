@@ -10,12 +10,12 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cloudpickle
 import pytest
 from distributed import Client
+from waiting import wait_for
 
 # The probes below run on the scheduler and the workers, which cannot import this test module: ship them by value.
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -28,16 +28,6 @@ TABLE = ["table", "--objects", "A,B", "--modes", "auto", "--methods", "random,we
 N_TRIALS = 12
 TIMING = {"seconds", "update_ms_mean", "select_ms_mean", "mean_seconds_per_trial", "mean_select_ms"}
 RUN_META = {"command", "wall_seconds", "workers", "scheduler"}  # how a run was made, not what it computed
-
-
-def _wait(cond, timeout: float, what: str, period: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(period)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def _strip(x):
@@ -99,7 +89,7 @@ def cluster(tmp_path_factory):
             except (OSError, ValueError, KeyError):
                 return None
 
-        addr = _wait(address, 90, "the scheduler's address file")
+        addr = wait_for(address, 90, "the scheduler's address file")
         assert addr.startswith("tcp://127.0.0.1:")
         for name in ("w1", "w2"):
             procs.append(_start([sys.executable, "-m", "dask", "worker", addr, "--nthreads", "1", "--nworkers", "1",
@@ -162,7 +152,7 @@ def test_a_worker_killed_mid_trial_has_it_rerun_and_the_table_completes(cluster,
                     return pid, keys[0]
             return None
 
-        pid, key = _wait(busy_worker, 300, "a worker executing a trial", period=0.05)
+        pid, key = wait_for(busy_worker, 300, "a worker executing a trial", step=0.05)
         os.kill(pid, signal.SIGKILL)  # the worker process (its nanny starts a new one)
         _, err = proc.communicate(timeout=900)
         assert proc.returncode == 0, err.decode()[-3000:]
@@ -188,7 +178,7 @@ def test_a_killed_table_resumes_to_the_uninterrupted_table(local_table, tmp_path
     proc = subprocess.Popen([*CLI, *TABLE, "--workers", "2", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _wait(lambda: _lines(journal) >= 3 or proc.poll() is not None, 600, "three trials in the journal")
+        wait_for(lambda: _lines(journal) >= 3 or proc.poll() is not None, 600, "three trials in the journal")
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=60)
     finally:
@@ -236,7 +226,7 @@ def test_ctrl_c_cancels_the_cluster_trials_and_resume_finishes_on_the_cluster(cl
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        _wait(lambda: _lines(journal) >= 2 or proc.poll() is not None, 600, "two trials in the journal")
+        wait_for(lambda: _lines(journal) >= 2 or proc.poll() is not None, 600, "two trials in the journal")
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=120) != 0
     finally:
@@ -245,7 +235,7 @@ def test_ctrl_c_cancels_the_cluster_trials_and_resume_finishes_on_the_cluster(cl
     k = _lines(journal)
     assert k < N_TRIALS and not (out / "table1.json").exists()
     # the pending trials were cancelled: the scheduler forgets every trial task
-    _wait(lambda: client.run_on_scheduler(_trial_tasks) == 0, 120, "the scheduler to drop the cancelled trials")
+    wait_for(lambda: client.run_on_scheduler(_trial_tasks) == 0, 120, "the scheduler to drop the cancelled trials")
     r = _table("table", "--resume", str(out), "--scheduler", address, "--quiet")
     assert f"{k} of {N_TRIALS} trials done" in r.stderr
     assert_same_table(out, local_table)

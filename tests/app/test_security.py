@@ -9,6 +9,7 @@ import asyncio
 import http.client
 import json
 import random
+import re
 import threading
 import time
 
@@ -23,18 +24,10 @@ from touchreg.app.web import security
 from touchreg.app.web import server as webapp
 from touchreg.app.web.app import WebApp
 from touchreg.hardware.errors import HardwareError
+from waiting import wait_for
 
 TOKEN = "test-token-0123456789abcdef"
 EVIL = "http://evil.example.com"
-
-
-def wait_for(pred, timeout=60.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
 
 
 @pytest.fixture
@@ -238,6 +231,18 @@ def test_tokens_come_from_flag_file_env_or_random_and_no_token_only_on_loopback(
     args = p.parse_args(["serve", "--host", "0.0.0.0", "--no-token", "--log", str(tmp_path / "s.jsonl")])
     with pytest.raises(SystemExit, match="refusing to listen on 0.0.0.0 without a token"):
         webapp.build(args, threads=False)
+
+
+def test_serve_prints_one_url_and_it_carries_the_token(tmp_path, capsys):
+    """viser's own banner (a URL without the token, which the gate refuses) is not printed: the only URL the
+    operator sees is the one to open."""
+    assert webapp.main(["--duration", "0", "--particles", "200", "--draw", "50", "--log",
+                        str(tmp_path / "s.jsonl")]) == 0
+    out = capsys.readouterr()
+    urls = re.findall(r"(?:https?|wss?)://\S+", out.out + out.err)
+    assert len(urls) == 1, urls
+    assert re.fullmatch(r"http://127\.0\.0\.1:\d+/\?token=[\w-]{20,}", urls[0]), urls
+    assert f"open {urls[0]} in a browser" in out.out
 
 
 # -- bounded input ----------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """The commanding-tab gate and the server-side checks, through the real viser protocol.
 
-Two tabs (protocol-level clients, :mod:`viser_client`) on a real server: the first to connect is the
+Two tabs (protocol-level clients, :mod:`touchreg.app.web.protocol_client`) on a real server: the first to connect is the
 operator, the second watches. Every kind of input a watcher can touch is sent as the browser would send
 it; nothing changes, and the watcher's screen (as well as the operator's) shows the value as it was.
 Numbers and choices from the operator's tab are checked on the server: out-of-range or forged values
@@ -14,7 +14,8 @@ import math
 import numpy as np
 import pytest
 from test_webapp import first_touch, make_app  # noqa: F401 - make_app is a fixture
-from viser_client import ProtocolClient, wait_for
+from touchreg.app.web.protocol_client import ProtocolClient
+from waiting import wait_for
 
 
 def two_tabs(app):

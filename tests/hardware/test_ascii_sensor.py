@@ -10,15 +10,7 @@ from touchreg.hardware.ascii_sensor import AsciiLineSensor, LineParser, axis_vec
 from touchreg.hardware.errors import ErrorKind
 from touchreg.hardware.fake_ft300 import FakeAsciiDevice, FaultyLink, PtyTransport
 from touchreg.hardware.wrench import SensorState
-
-
-def wait_for(cond, timeout: float, step: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
+from waiting import wait_for
 
 
 def xor(body: str) -> str:
@@ -88,7 +80,7 @@ def test_driver_over_pty_with_banner_junk_and_cut_lines(tmp_path) -> None:
     sensor = AsciiLineSensor(dev.url)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.health().frames >= 200, 8.0)
+        assert wait_for(lambda: sensor.health().frames >= 200)
         dev.pause()
         time.sleep(0.15)
         got = sensor.samples_since(0, raw=True)
@@ -117,7 +109,7 @@ def test_driver_single_value_with_checksums_rejects_corrupted_lines() -> None:
     sensor = AsciiLineSensor(link.open)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.health().frames >= 150, 8.0)
+        assert wait_for(lambda: sensor.health().frames >= 150)
         dev.pause()
         time.sleep(0.1)
         vals = np.array([w.vector for w in sensor.samples_since(0, raw=True)])
@@ -138,7 +130,7 @@ def test_ascii_stall_and_garbage_messages() -> None:
         for _ in range(40):
             link.write(b"\x8f\x13garbage at the wrong baud rate\r\n")
             time.sleep(0.02)
-        assert wait_for(lambda: "in the last 0.5 s" in (sensor.health().last_error or ""), 3.0)
+        assert wait_for(lambda: "in the last 0.5 s" in (sensor.health().last_error or ""))
         h = sensor.health()
         assert h.error_kind is ErrorKind.GARBAGE and "baud rate (115200)" in h.last_error
         assert "ASCII sensor" in h.last_error and h.junk_lines > 10

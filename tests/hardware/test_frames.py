@@ -6,8 +6,6 @@ contact force has a horizontal part and a wrist turn about z changes where it po
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import trimesh
@@ -19,6 +17,7 @@ from touchreg.hardware.errors import HardwareError
 from touchreg.hardware.frames import RobotFrameSensor, ToolLoad, is_rotation, parse_rotation, rotation_about
 from touchreg.hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld
 from touchreg.hardware.wrench import ForceSensor, wrenches_to_array
+from waiting import wait_for
 
 TILT = 35.0
 NORMAL = np.array([np.sin(np.radians(TILT)), 0.0, np.cos(np.radians(TILT))])
@@ -193,9 +192,7 @@ def test_mount_rotation_from_the_flag() -> None:
         np.testing.assert_allclose(rig.sensor.mount, parse_rotation("rz=90"), atol=1e-12)
         rig.start()
         inner = rig.sensor.sensor
-        deadline = time.monotonic() + 30
-        while inner.last_seq < 20 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: inner.last_seq >= 20, what="20 readings from the fake Net F/T")
         seq = inner.last_seq - 10
         raw = inner.samples_since(seq, raw=True)
         robot = rig.sensor.samples_since(seq)

@@ -32,17 +32,7 @@ from touchreg.hardware.netft import (
     unpack_request,
 )
 from touchreg.hardware.wrench import ForceSensor, SensorState
-
-DEADLINE = 30.0
-
-
-def wait_for(cond, timeout: float = DEADLINE, step: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
+from waiting import wait_for
 
 
 def delivered(sensor: NetFT) -> tuple[np.ndarray, np.ndarray]:
@@ -163,7 +153,7 @@ def test_start_reads_the_configuration_streams_and_stop_stops() -> None:
             assert w.fz == pytest.approx(1.0, abs=4.45 / 5000)  # 1 N through 5000 counts/lbf
         finally:
             sensor.stop()
-        assert wait_for(lambda: dev.stops >= 1 and not dev.streaming, 10.0)
+        assert wait_for(lambda: dev.stops >= 1 and not dev.streaming)
         assert sensor.state is SensorState.STOPPED
 
 

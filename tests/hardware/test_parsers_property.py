@@ -8,7 +8,6 @@ frames embedded in arbitrary junk are all delivered, in order.
 from __future__ import annotations
 
 import re
-import time
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -19,6 +18,7 @@ from touchreg.hardware.fake_ft300 import FaultyLink
 from touchreg.hardware.modbus import STREAM_HEADER, StreamFrameParser, encode_stream_frames
 from touchreg.hardware.robotiq import RobotiqFT300
 from touchreg.hardware.wrench import SensorState
+from waiting import wait_for
 
 # Streams that actually exercise the parser: random bytes with headers, real frames and line pieces mixed in.
 frame_values = st.lists(st.floats(-300, 300, allow_nan=False), min_size=6, max_size=6)
@@ -107,12 +107,12 @@ def test_driver_thread_survives_arbitrary_bytes(stream: bytes) -> None:
     try:
         sentinel = encode_stream_frames(np.array([-1.11, 2.22, -3.33, 0.444, -0.555, 0.666]))
         link.write(stream + sentinel)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
+
+        def sentinel_arrived():
             got = sensor.samples_since(0, raw=True)
-            if got and np.allclose(got[-1].vector, [-1.11, 2.22, -3.33, 0.444, -0.555, 0.666]):
-                break
-            time.sleep(0.005)
+            return got if got and np.allclose(got[-1].vector, [-1.11, 2.22, -3.33, 0.444, -0.555, 0.666]) else None
+
+        got = wait_for(sentinel_arrived, what="the sentinel frame", step=0.005)
         assert sensor._thread is not None and sensor._thread.is_alive()
         assert sensor.state is not SensorState.ERROR
         fed = stream + sentinel

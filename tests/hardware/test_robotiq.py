@@ -20,15 +20,7 @@ from touchreg.hardware.fake_ft300 import FakeFT300, FaultyLink, PtyTransport, So
 from touchreg.hardware.modbus import START_STREAM, encode_stream_frames
 from touchreg.hardware.robotiq import RobotiqFT300
 from touchreg.hardware.wrench import ForceSensor, SensorState
-
-
-def wait_for(cond, timeout: float, step: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
+from waiting import wait_for
 
 
 def transition_time(sensor: RobotiqFT300, state: SensorState, after: float) -> float | None:
@@ -82,7 +74,7 @@ def test_loop_backlog_with_faults_delivers_every_good_frame_in_order() -> None:
     feeder = threading.Thread(target=link.write, args=(b"".join(chunks),), daemon=True)
     feeder.start()  # loop:// holds 4 KB: the writer blocks until the driver reads
     try:
-        assert wait_for(lambda: sensor.health().frames >= len(good), 20.0)
+        assert wait_for(lambda: sensor.health().frames >= len(good))
         idx, _ = delivered_indices(sensor)
         assert idx.tolist() == good  # every good frame, nothing else, in order
         h = sensor.health()
@@ -98,7 +90,7 @@ def test_pty_100hz_with_corruption_junk_and_split_reads(tmp_path) -> None:
     sensor = RobotiqFT300(dev.url)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.health().frames >= 300, 8.0)
+        assert wait_for(lambda: sensor.health().frames >= 300)
         dev.pause()
         time.sleep(0.15)  # let the driver drain what is in flight
         stats = check_delivery(dev, sensor)
@@ -117,12 +109,12 @@ def test_pty_unplug_is_reported_within_200ms_and_the_driver_recovers(tmp_path) -
     sensor = RobotiqFT300(dev.url, retry_interval=0.1)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 3.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING)
         latencies = []
         for _ in range(3):
             t_unplug = time.monotonic()
             dev.unplug()
-            assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED, 2.0)
+            assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED)
             t_seen = transition_time(sensor, SensorState.DISCONNECTED, t_unplug)
             latencies.append(t_seen - t_unplug)
             h = sensor.health()
@@ -150,15 +142,15 @@ def test_socket_server_going_away_and_coming_back() -> None:
     sensor = RobotiqFT300(dev.url, retry_interval=0.1)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 3.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING)
         t0 = time.monotonic()
         dev.unplug()
-        assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED, 2.0)
+        assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED)
         assert transition_time(sensor, SensorState.DISCONNECTED, t0) - t0 < 0.2
-        assert wait_for(lambda: "connection refused" in sensor.health().last_error, 1.0)
+        assert wait_for(lambda: "connection refused" in sensor.health().last_error)
         frames = sensor.health().frames
         dev.replug()
-        assert wait_for(lambda: sensor.health().frames > frames + 20, 5.0)
+        assert wait_for(lambda: sensor.health().frames > frames + 20)
         assert sensor.health().reconnects >= 1
     finally:
         sensor.stop()
@@ -171,15 +163,15 @@ def test_faulty_link_unplug_and_replug() -> None:
     sensor = RobotiqFT300(link.open, retry_interval=0.05)
     try:
         sensor.start()
-        assert wait_for(lambda: sensor.health().frames > 20, 3.0)
+        assert wait_for(lambda: sensor.health().frames > 20)
         t0 = time.monotonic()
         link.unplug()
-        assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED, 1.0)
+        assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED)
         assert transition_time(sensor, SensorState.DISCONNECTED, t0) - t0 < 0.2
         dev.reset()
         link.replug()
         frames = sensor.health().frames
-        assert wait_for(lambda: sensor.health().frames > frames + 20, 5.0)
+        assert wait_for(lambda: sensor.health().frames > frames + 20)
         assert link.opens >= 2
     finally:
         sensor.stop()
@@ -204,10 +196,12 @@ def test_stall_is_reported_and_clears(tmp_path) -> None:
         assert h.rate_hz == 0.0 or h.age_s > 0.15
         dev.resume()
         assert wait_for(lambda: sensor.state is SensorState.STREAMING, 30.0)
-        # a power glitch: the sensor falls back to Modbus mode; the driver re-sends the start command
+        # a power glitch: the sensor falls back to Modbus mode; the driver re-sends the start command (the
+        # stall in between can be shorter than a poll: looked up in the driver's state history)
+        t1 = time.monotonic()
         dev.reset()
-        assert wait_for(lambda: sensor.state is SensorState.STALLED, 30.0)
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 30.0)
+        assert wait_for(lambda: transition_time(sensor, SensorState.STALLED, t1) is not None, 30.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING and dev.starts == 2, 30.0)
         assert dev.starts == 2
     finally:
         sensor.stop()
@@ -222,7 +216,7 @@ def test_garbage_gives_the_baud_rate_hint(tmp_path) -> None:
     sensor = RobotiqFT300(dev.url, garbage_window=0.6)
     try:
         sensor.start()
-        assert wait_for(lambda: "in the last" in (sensor.health().last_error or ""), 3.0)
+        assert wait_for(lambda: "in the last" in (sensor.health().last_error or ""))
         msg = sensor.health().last_error
         assert msg.startswith(f"no valid FT 300 frames from {dev.url} in the last 0.6 s (")
         assert "that the device is an FT 300" in msg
@@ -321,10 +315,10 @@ def test_retry_mode_waits_for_a_port_that_appears_later(tmp_path) -> None:
     sensor.start(retry=True)
     dev = None
     try:
-        assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED, 1.0)
+        assert wait_for(lambda: sensor.state is SensorState.DISCONNECTED)
         assert "no such device" in sensor.health().last_error
         dev = FakeFT300(PtyTransport(link), signal="counter").start()
-        assert wait_for(lambda: sensor.state is SensorState.STREAMING, 3.0)
+        assert wait_for(lambda: sensor.state is SensorState.STREAMING)
     finally:
         sensor.stop()
         if dev:
@@ -341,7 +335,7 @@ def test_bias_read_and_samples_since() -> None:
         threading.Timer(0.05, link.write, args=(encode_stream_frames(vals),)).start()
         b = sensor.bias(n=50, timeout=3.0)
         np.testing.assert_allclose(b, vals[:50].mean(axis=0), atol=1e-9)
-        assert wait_for(lambda: sensor.last_seq == 60, 2.0)
+        assert wait_for(lambda: sensor.last_seq == 60)
         w = sensor.latest()
         np.testing.assert_allclose(w.vector, vals[-1] - b, atol=1e-9)
         np.testing.assert_allclose(sensor.latest(raw=True).vector, vals[-1], atol=1e-9)

@@ -8,8 +8,6 @@ spreads like the uniform sampling/poll phases plus the arm's position noise
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -19,6 +17,7 @@ from touchreg.hardware.arm import GuardedMoveConfig, MotionArm, guarded_move
 from touchreg.hardware.contact import ContactConfig
 from touchreg.hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld, expected_overtravel
 from touchreg.hardware.wrench import ForceSensor, SensorState
+from waiting import wait_for
 
 PROBE_RADIUS = 1.5
 POSITION_NOISE = 0.01  # mm, arm repeatability
@@ -233,7 +232,7 @@ def test_realtime_mode_streams_and_guarded_move_works(model, pose) -> None:
     world = SimulatedWorld(model, pose, realtime=True, seed=9)
     try:
         world.sensor.start()
-        time.sleep(0.3)
+        wait_for(lambda: world.sensor.health().frames >= 15, what="15 frames from the simulated sensor")
         h = world.sensor.health()
         assert h.state is SensorState.STREAMING and 60 < h.rate_hz < 140 and h.frames >= 15
         top = surface_spots(model, pose, np.random.default_rng(4), 1, (0.0, 3.0))[0][0]

@@ -38,6 +38,7 @@ from touchreg.hardware.ur import (
     parse_ur_spec,
 )
 from touchreg.hardware.wrench import ForceSensor, SensorState
+from waiting import wait_for
 
 DEADLINE = 30.0  # s: every wait for a condition (loaded machine)
 # The guarded moves' detector: stale after 2 s without a sample instead of 0.1 s. The fake, the adapter and
@@ -49,15 +50,6 @@ T_PART = np.eye(4)
 T_PART[:3, 3] = [400.0, -50.0, 5.0]
 XY = np.array([520.0, -20.0])  # above a flat part of the demo part's top (object x, y = 120, 30)
 TOP = 36.5  # ball-centre z touching the top there (object z 30 + 5 + probe radius 1.5)
-
-
-def wait(pred, timeout: float = DEADLINE, period: float = 0.005) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +139,7 @@ def test_handshake_and_recipe(cell):
     assert conn.version == cell.fake.version and conn.e_series
     assert dict(zip(conn.names, conn.types, strict=True))["actual_TCP_pose"] == "VECTOR6D"
     assert cell.fake.rtde_connections == 1
-    assert wait(lambda: cell.sensor.health().rate_hz > 60)  # 125 Hz nominal
+    assert wait_for(lambda: cell.sensor.health().rate_hz > 60)  # 125 Hz nominal
     assert cell.sensor.state is SensorState.STREAMING and isinstance(cell.sensor, ForceSensor)
     assert isinstance(cell.arm, MotionArm) and cell.arm.state is ArmState.READY
 
@@ -159,7 +151,7 @@ def test_cb3_handshake_drops_outputs_it_lacks(model):
         assert len(hs) == 2 and "safety_status" in hs[0]["names"] and "safety_status" not in hs[1]["names"]
         assert hs[1]["frequency"] == 125.0  # clamped to what a CB3 streams
         assert not c.arm.conn.e_series and c.arm.conn.has_force
-        assert wait(lambda: c.arm.state is ArmState.READY)
+        assert wait_for(lambda: c.arm.state is ArmState.READY)
     finally:
         c.close()
 
@@ -186,10 +178,13 @@ def test_motion_is_bounded(cell):
         cell.arm.start_move(np.array([0.0, 0.0, 1200.0]), 10.0)
     with pytest.raises(HardwareError, match="bad move"):
         cell.arm.start_move(np.array([0.0, np.nan, 1.0]), 10.0)
-    cell.arm.start_move(np.array([0.0, 0.0, 20.0]), 5000.0)  # clamped to max_speed (100 mm/s)
-    assert wait(cell.moving_fast)
+    n = len(cell.fake.statements)
+    cell.arm.start_move(np.array([0.0, 0.0, 200.0]), 5000.0)  # clamped to max_speed (100 mm/s): 2 s up
+    assert wait_for(cell.moving_fast, step=0.005)
     assert cell.fake.speed_mm_s() == pytest.approx(100.0)
-    assert wait(lambda: not cell.arm.is_moving())
+    assert wait_for(lambda: not cell.arm.is_moving())
+    moves = [kw for name, _, kw in cell.fake.statements[n:] if name == "movel"]
+    assert len(moves) == 1 and float(moves[0]["v"]) == pytest.approx(0.1)  # what the arm was told: 0.1 m/s
 
 
 # -- contact -------------------------------------------------------------------------------------------------
@@ -205,7 +200,7 @@ def test_guarded_two_speed_move_stops_on_contact(model):
         assert 0.0 < depth < res.threshold / 20.0 + 1.0 * (0.024 + 0.005 + 0.2), depth
         assert abs(res.position[2] - TOP) < 0.3
         # backed off by 0.5 mm and at rest: the fake reports zero speed and no force
-        assert wait(lambda: not c.arm.is_moving())
+        assert wait_for(lambda: not c.arm.is_moving())
         assert c.fake.speed_mm_s() == 0.0 and np.linalg.norm(c.fake.contact_force()) == 0.0
         # 0.5 mm above where it stopped, which is a little below where it was read (it moved on at 1 mm/s
         # until the stopl ran: allowed 200 ms)
@@ -221,9 +216,9 @@ def test_pressing_gives_the_contact_force_in_the_base_frame(model):
     c = Cell(model, z=TOP + 1.0)
     try:
         c.arm.move_relative(np.array([0.0, 0.0, -1.2]), 1.0)  # 0.2 mm into the top: 4 N at 20 N/mm
-        assert wait(lambda: c.sensor.latest(raw=True).fz > 3.0)
+        assert wait_for(lambda: c.sensor.latest(raw=True).fz > 3.0)
         seq = c.sensor.last_seq
-        assert wait(lambda: c.sensor.last_seq > seq + 30)
+        assert wait_for(lambda: c.sensor.last_seq > seq + 30)
         f = np.mean([w.force for w in c.sensor.samples_since(seq, raw=True)], axis=0) - c.fake.force_bias
         assert np.allclose(f, [0.0, 0.0, 0.2 * 20.0], atol=0.1)
     finally:
@@ -233,13 +228,13 @@ def test_pressing_gives_the_contact_force_in_the_base_frame(model):
 # -- faults --------------------------------------------------------------------------------------------------
 def _start_free_move(cell: Cell) -> None:
     cell.arm.start_move(np.array([60.0, 0.0, 0.0]), 10.0)  # 6 s through free space above the part
-    assert wait(cell.moving_fast) and wait(lambda: cell.arm.state is ArmState.MOVING)
+    assert wait_for(cell.moving_fast, step=0.005) and wait_for(lambda: cell.arm.state is ArmState.MOVING)
 
 
 def _fault_seen(cell: Cell, state: ArmState) -> float:
     """Seconds from now until the arm shows ``state``."""
     t0 = time.monotonic()
-    assert wait(lambda: cell.arm.state is state), cell.arm.state
+    assert wait_for(lambda: cell.arm.state is state), cell.arm.state
     return time.monotonic() - t0
 
 
@@ -256,7 +251,7 @@ def test_protective_stop_mid_guarded_move(model):
 
         th = threading.Thread(target=run)
         th.start()
-        assert wait(c.moving_fast)
+        assert wait_for(c.moving_fast, step=0.005)
         c.fake.protective_stop()
         assert _fault_seen(c, ArmState.PROTECTIVE_STOP) < DEADLINE
         th.join(DEADLINE)
@@ -267,7 +262,7 @@ def test_protective_stop_mid_guarded_move(model):
         with pytest.raises(HardwareError, match="protective stop"):
             c.arm.start_move(np.array([0.0, 0.0, 1.0]), 5.0)
         c.fake.unlock_protective_stop()
-        assert wait(lambda: c.arm.state is ArmState.READY)
+        assert wait_for(lambda: c.arm.state is ArmState.READY)
         c.arm.move_relative(np.array([0.0, 0.0, 2.0]), 20.0)  # moves again once unlocked
     finally:
         c.close()
@@ -304,14 +299,14 @@ def test_emergency_stop(cell):
         cell.arm.start_move(np.array([1.0, 0.0, 0.0]), 5.0)
     assert len(cell.fake.programs) == n  # nothing sent while e-stopped
     cell.fake.release_emergency_stop()
-    assert wait(lambda: cell.arm.state is ArmState.READY)
+    assert wait_for(lambda: cell.arm.state is ArmState.READY)
 
 
 @pytest.mark.parametrize("how", ["stop", "pause"])
 def test_program_stopped_on_the_pendant(cell, how):
     _start_free_move(cell)
     (cell.fake.stop_program if how == "stop" else cell.fake.pause_program)()
-    assert wait(lambda: cell.fake.speed_mm_s() == 0.0)
+    assert wait_for(lambda: cell.fake.speed_mm_s() == 0.0)
 
     def raised() -> bool:
         try:
@@ -321,7 +316,7 @@ def test_program_stopped_on_the_pendant(cell, how):
             return True
         return False
 
-    assert wait(raised)
+    assert wait_for(raised)
     assert ("paused" if how == "pause" else "before its target") in raised.msg
     assert cell.arm.state is ArmState.PROGRAM_STOPPED
     cell.fake.stop_program()
@@ -340,7 +335,7 @@ def test_a_move_stopped_by_another_thread_raises_short_of_its_target(cell):
 
     th = threading.Thread(target=run)
     th.start()
-    assert wait(lambda: cell.arm.state is ArmState.MOVING)
+    assert wait_for(lambda: cell.arm.state is ArmState.MOVING)
     cell.arm.stop()  # as the rig's contact monitor does on a sensor fault
     th.join(DEADLINE)
     assert "short of its target" in str(out.get("error")) and cell.fake.speed_mm_s() == 0.0
@@ -351,7 +346,7 @@ def test_program_that_never_starts(cell):
     cell.fake.program_start_delay = 1e6  # e.g. not in remote control: the controller ignores the program
     cell.arm.start_move(np.array([5.0, 0.0, 0.0]), 10.0)
     with pytest.raises(HardwareError, match="did not run the motion program"):
-        assert wait(lambda: not cell.arm.is_moving())
+        assert wait_for(lambda: not cell.arm.is_moving())
     assert cell.arm.state is ArmState.PROGRAM_NOT_STARTED
 
 
@@ -360,17 +355,17 @@ def test_connection_drop_mid_move_stops_the_arm_and_reconnects(cell):
     cell.fake.drop_connections(refuse=1.0)
     assert _fault_seen(cell, ArmState.CONNECTION_LOST) < DEADLINE
     # the adapter cannot see the arm any more: it stopped it over the script connection
-    assert wait(lambda: cell.fake.speed_mm_s() == 0.0)
+    assert wait_for(lambda: cell.fake.speed_mm_s() == 0.0)
     assert any(p.startswith("stopl") for p in cell.fake.programs)
     with pytest.raises(HardwareError) as ei:
         cell.arm.tip_position()
     assert ei.value.kind is ErrorKind.DISCONNECTED
     assert cell.sensor.state is SensorState.DISCONNECTED
     # back by itself once the controller accepts connections again
-    assert wait(lambda: cell.arm.state is ArmState.READY)
+    assert wait_for(lambda: cell.arm.state is ArmState.READY)
     assert cell.fake.rtde_connections >= 2 and cell.arm.conn.reconnects >= 1
     assert np.allclose(cell.arm.tip_position(), cell.fake.ball_mm(), atol=1e-6)
-    assert wait(lambda: cell.sensor.state is SensorState.STREAMING)
+    assert wait_for(lambda: cell.sensor.state is SensorState.STREAMING)
     assert cell.sensor.health().reconnects >= 1
     cell.arm.move_relative(np.array([-5.0, 0.0, 0.0]), 20.0)
 
@@ -379,9 +374,9 @@ def test_packet_delay_beyond_the_deadline_is_a_lost_connection(cell):
     _start_free_move(cell)
     cell.fake.delay_packets(3.0)  # deadline 1 s
     assert _fault_seen(cell, ArmState.CONNECTION_LOST) < DEADLINE
-    assert wait(lambda: cell.fake.speed_mm_s() == 0.0)  # stopped through the script connection
+    assert wait_for(lambda: cell.fake.speed_mm_s() == 0.0)  # stopped through the script connection
     assert "no RTDE data" in cell.arm.conn.last_error.message
-    assert wait(lambda: cell.arm.state is ArmState.READY)
+    assert wait_for(lambda: cell.arm.state is ArmState.READY)
 
 
 def test_short_packet_delay_keeps_the_controllers_sample_spacing(model):
@@ -393,10 +388,10 @@ def test_short_packet_delay_keeps_the_controllers_sample_spacing(model):
 
 
 def _spacing(cell: Cell) -> None:
-    assert wait(lambda: cell.sensor.last_seq > 10)
+    assert wait_for(lambda: cell.sensor.last_seq > 10)
     seq = cell.sensor.last_seq
     cell.fake.delay_packets(0.3)  # below the 1 s deadline: held, then delivered in one burst
-    assert wait(lambda: cell.sensor.last_seq > seq + 80)
+    assert wait_for(lambda: cell.sensor.last_seq > seq + 80)
     t = np.array([w.t for w in cell.sensor.samples_since(seq, raw=True)])
     dt = np.diff(t)
     assert np.all(dt > 0)
@@ -409,12 +404,12 @@ def _spacing(cell: Cell) -> None:
 @pytest.mark.parametrize("junk", [b"\xde\xad\xbe\xef" * 4, b"\x00\x01U", pack_package(PackageType.DATA_PACKAGE,
                                                                                       b"\x07" + b"\x00" * 8)])
 def test_garbage_on_the_socket_is_a_clear_error_then_reconnects(cell, junk):
-    assert wait(lambda: cell.arm.conn.seq > 5)
+    assert wait_for(lambda: cell.arm.conn.seq > 5)
     cell.fake.send_raw(junk)
-    assert wait(lambda: cell.arm.conn.protocol_errors >= 1)
+    assert wait_for(lambda: cell.arm.conn.protocol_errors >= 1)
     err = cell.arm.conn.last_error
     assert err.kind is ErrorKind.GARBAGE and "not RTDE" in str(err) and "RTDE interface" in str(err)
-    assert wait(lambda: cell.fake.rtde_connections >= 2 and cell.arm.state is ArmState.READY)
+    assert wait_for(lambda: cell.fake.rtde_connections >= 2 and cell.arm.state is ArmState.READY)
 
 
 def _server(reply: bytes | None):

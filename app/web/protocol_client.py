@@ -1,33 +1,42 @@
-"""A minimal viser-protocol client for tests: what a browser tab sends and receives, without the browser.
+"""A minimal viser-protocol client: what a browser tab sends and receives, without the browser.
 
 It speaks the real protocol to the real server (msgpack messages in, zstd-framed msgpack batches out):
 connects with viser's subprotocol, sends a camera message (a client counts as connected after it), and
-records every message the server sends it. Tests use it as a second tab that sends the same messages
-the browser's inputs send (GUI updates, button clicks, gizmo drags, scene clicks), including values
-the browser's widgets would never produce.
+records every message the server sends it. The tests use it as a second tab that sends the same messages
+the browser's inputs send (GUI updates, button clicks, gizmo drags, scene clicks), including values the
+browser's widgets would never produce; ``bench/bench_session.py`` timestamps the frames it receives (the
+browser's view of the server, minus the browser's own parsing and rendering).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import msgspec
 import viser
 import zstandard
 from websockets.sync.client import connect
 
+CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 300.0),
+          "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800,
+          "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 0.0, 1.0)}
+
 
 class ProtocolClient:
-    def __init__(self, port: int) -> None:
+    """``on_frame(t, messages)``, if given, is called in the receiving thread for every frame, with its
+    arrival time (``time.perf_counter()``) and its messages; ``record=False`` keeps no messages."""
+
+    def __init__(self, port: int, on_frame: Callable[[float, list[dict]], None] | None = None,
+                 record: bool = True, host: str = "127.0.0.1") -> None:
         self._z = zstandard.ZstdDecompressor()
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+        self.ws = connect(f"ws://{host}:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
                           open_timeout=10)
         self.received: list[dict] = []
         self.lock = threading.Lock()
-        self.send({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 300.0),
-                   "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800,
-                   "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 0.0, 1.0)})
+        self._on_frame, self._record = on_frame, record
+        self.send(CAMERA)
         self._stop = False
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -43,14 +52,18 @@ class ProtocolClient:
                 continue
             except Exception:  # noqa: BLE001 - closed
                 return
+            t = time.perf_counter()
             if not isinstance(frame, bytes):
                 continue
             n_inner = int.from_bytes(frame[0:8], "little")
             n_comp = int.from_bytes(frame[8:16], "little")
             inner = self._z.decompress(frame[16:16 + n_comp], max_output_size=n_inner)
-            msgs = msgspec.msgpack.decode(inner).get("messages", ())
-            with self.lock:
-                self.received.extend(m for m in msgs if isinstance(m, dict))
+            msgs = [m for m in msgspec.msgpack.decode(inner).get("messages", ()) if isinstance(m, dict)]
+            if self._on_frame is not None:
+                self._on_frame(t, msgs)
+            if self._record:
+                with self.lock:
+                    self.received.extend(msgs)
 
     # -- what a tab's inputs send -----------------------------------------------------------------------------
     def set_value(self, handle, value) -> None:
@@ -91,12 +104,3 @@ class ProtocolClient:
         self._stop = True
         self.ws.close()
         self._thread.join(2.0)
-
-
-def wait_for(pred, timeout: float = 30.0, what: str = "condition") -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
