@@ -118,7 +118,7 @@ def shown_in_page(page, handles, visible: bool) -> bool:
 def changed_after(page, *handles) -> float:
     """Fraction of the 3D view's pixels that change when the scene nodes ``handles`` are hidden (each shot
     once the page has applied the visibility; retried if the canvas was resized in between: the page may
-    still be laying out)."""
+    still be laying out). With no handles: what changes between two frames by itself."""
     def show(visible):
         for h in handles:
             h.visible = visible
@@ -289,7 +289,10 @@ def test_a_suggestion_on_the_far_side_gets_a_pointer(env):
     set_camera(page, client, sug.point - 2.0 * stage.unit * n, stage.model.reference_point)  # part in between
     wait_for(lambda: page.evaluate(has), 15, "the pointer in the browser", app)
     layer = app._pointers[client.client_id][1]
-    assert changed_after(page, layer.arrow) > 0.0005, "the pointer was not rendered"
+    # a thin arrow beside the part: ~300 of the 1.2 M pixels at this camera; at least 100 pixels must change,
+    # and 10 times more than change between two frames by themselves
+    changed, still, n_px = changed_after(page, layer.arrow), changed_after(page), np.prod(shot(page).shape[:2])
+    assert changed * n_px > 100 and changed > 10 * still, f"the pointer was not rendered ({changed}, {still})"
     set_camera(page, client, sug.point + stage.unit * n, sug.point)  # facing the suggestion
     wait_for(lambda: not page.evaluate(has), 15, "the pointer to go once the suggestion is in view", app)
     assert layer.arrow is None and layer.label is None
@@ -305,17 +308,26 @@ def test_a_second_tab_watches_and_cannot_command(env):
     page.set_viewport_size({"width": 480, "height": 360})  # two software-rendered tabs share 2 cores
     t0 = time.monotonic()
     page2 = env["context"].new_page()  # same browser profile: it has the cookie
-    page2.set_viewport_size({"width": 900, "height": 640})
-    page2.goto(page.url, timeout=LOAD_MS)
-    page2.wait_for_selector(CANVAS, timeout=LOAD_MS)
-    wait_for(lambda: page2.get_by_text("Watching").count() > 0, 15, "the second tab to be told it watches")
-    print(f"second tab up after {time.monotonic() - t0:.1f} s")
-    press(page2, "Confirm contact")
-    wait_for(lambda: page2.get_by_text("This tab is watching").count() > 0, 10, "the refusal notification")
-    press(page2, "Undo")
-    wait_for(lambda: sum("watching" in str(a).lower() for a in app.notes) >= 2, 10, "the second refusal")
-    assert len(app.session.contacts) == n
-    page2.close()
+    try:
+        page2.set_viewport_size({"width": 900, "height": 640})
+        page2.goto(page.url, timeout=LOAD_MS)
+        page2.wait_for_selector(CANVAS, timeout=LOAD_MS)
+        wait_for(lambda: page2.get_by_text("Watching").count() > 0, 15, "the second tab to be told it watches")
+        print(f"second tab up after {time.monotonic() - t0:.1f} s")
+        (watcher,) = set(env["server"].get_clients()) - {app.clients.operator_id}
+
+        def refusals() -> int:  # the notifications the server sent to the watching tab
+            return sum(1 for a in app.notes if a[0] == watcher and "watching" in str(a[1]).lower())
+
+        press(page2, "Confirm contact")
+        wait_for(lambda: refusals() >= 1, 20, "the server to refuse the watcher's Confirm", app)
+        # and the tab shows it (it closes after 8 s: waited for in the page, not by polling from here)
+        page2.get_by_text("This tab is watching").first.wait_for(state="attached", timeout=ACTION_MS)
+        press(page2, "Undo")
+        wait_for(lambda: refusals() >= 2, 20, "the server to refuse the watcher's Undo", app)
+        assert len(app.session.contacts) == n
+    finally:
+        page2.close()
 
 
 # -- security (sec): the token flow, the headers and the CSP in a real browser -----------------------------------

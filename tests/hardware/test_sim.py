@@ -237,8 +237,11 @@ def test_realtime_mode_streams_and_guarded_move_works(model, pose) -> None:
         assert h.state is SensorState.STREAMING and 60 < h.rate_hz < 140 and h.frames >= 15
         top = surface_spots(model, pose, np.random.default_rng(4), 1, (0.0, 3.0))[0][0]
         world.arm.teleport(top + 1.0 * UP)
-        r = guarded_move(world.arm, world.sensor, -UP, GuardedMoveConfig(coarse_speed=20.0, fine_speed=2.0,
-                                                                          retract=0.5, back_off=None))
+        # stale after 2 s, not 0.1: a loaded machine starves the real-time sensor thread that long (stale data
+        # detection has its own tests); this one is about streaming in real time and the move working
+        cfg = GuardedMoveConfig(coarse_speed=20.0, fine_speed=2.0, retract=0.5, back_off=None,
+                                contact=ContactConfig(stale_timeout=2.0))
+        r = guarded_move(world.arm, world.sensor, -UP, cfg)
         assert r.ok, r.message
         depth = -world.true_distance(r.position)[0]
         assert 0.0 < depth < 0.3
