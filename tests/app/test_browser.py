@@ -163,9 +163,10 @@ def set_camera(page, client, position, look_at) -> None:
 
 
 def press(page, name: str) -> None:
-    """A real mouse click on a panel button (``force``: no actionability polling, which costs seconds
-    per click when software WebGL keeps the page busy)."""
-    page.get_by_role("button", name=name, exact=True).click(force=True, timeout=ACTION_MS, no_wait_after=True)
+    """A real mouse click on a panel button, once Playwright has seen it visible, enabled, in the same place
+    for two frames and not covered (a forced click at the button's last position was lost under load when
+    the panel re-laid itself out between the measuring and the click)."""
+    page.get_by_role("button", name=name, exact=True).click(timeout=ACTION_MS, no_wait_after=True)
 
 
 def text_of(page, needle: str) -> str:
@@ -255,8 +256,9 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
         wait_for(lambda o=old: np.linalg.norm(np.array(page.evaluate(get_pos)) - o) > 1e-3, 20,
                  "the new suggestion in the browser", app)
         before = np.array(page.evaluate(get_pos))
+    wait_for(lambda: page.get_by_text("contact detected", exact=True).count() > 0, 20, "the badge in the page", app)
     press(page, "Confirm contact")
-    wait_for(lambda: len(app.session.contacts) == 2, 20, "the contact to be added")
+    wait_for(lambda: len(app.session.contacts) == 2, 20, "the contact to be added", app)
     wait_for(lambda: page.get_by_text("Contacts 2").count() > 0, 10, "the status panel to show it")
     wait_for(lambda: np.linalg.norm(np.array(page.evaluate(get_pos)) - before) > 1e-3, 10, "the suggestion to move")
     np.testing.assert_allclose(page.evaluate(get_pos), app.session.view.suggestion.point, atol=1e-3)

@@ -111,7 +111,7 @@ def test_a_killed_run_leaves_no_workers_behind(tmp_path, sig):
         assert len(workers) == 2, proc.stderr.read().decode() if proc.poll() is not None else "no workers"
         time.sleep(2.0)  # both are inside trials now
         proc.send_signal(sig)
-        rc = proc.wait(timeout=30)
+        rc = proc.wait(timeout=180)  # a deadline, not a claim: a loaded machine delays the shutdown
         assert rc != 0 and not out.exists()  # interrupted: no (partial) results written as if complete
         # A worker notices within its watcher's period once it holds the GIL; numba compiling a kernel on first
         # use holds it for tens of seconds on a loaded machine, so the wait is generous (a condition wait).
