@@ -927,9 +927,12 @@ class URArm:
 
         since = time.monotonic()
 
-        def idle() -> bool:  # a package received after now that shows no program running (nor paused)
+        def idle() -> bool:  # a package received after now: no program running (nor paused), the arm still
+            # (still: a program that stopped leaves the arm decelerating, and that motion, seen after the next
+            # program is sent, would count as the next program running; it then "ended" short of its target)
             s = self.conn.state
-            return s is not None and s.t > since and s.runtime_state == RuntimeState.STOPPED
+            return (s is not None and s.t > since and s.runtime_state == RuntimeState.STOPPED
+                    and float(np.linalg.norm(s.tcp_speed[:3])) <= 1e-4)
 
         if not self.conn.wait_for(idle, self.config.start_timeout + self.config.deadline):
             raise HardwareError(f"a program is running on the robot ({self.config.host}) — stop it on the teach "
