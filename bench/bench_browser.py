@@ -63,55 +63,29 @@ document.addEventListener('pointerdown', e => {
 
 
 class CountingClient:
-    """A viser-protocol client that records (arrival time, layer, message type, msgpack bytes) of every message."""
+    """A viser-protocol client (:class:`touchreg.app.web.protocol_client.ProtocolClient`) that records (arrival
+    time, layer, message type, bytes: msgpack plus the arrays it refers to) of every message it is sent."""
 
     def __init__(self, port: int) -> None:
         import msgspec
-        import viser
-        import zstandard
-        from websockets.sync.client import connect
+        from touchreg.app.web.protocol_client import ProtocolClient
 
-        self._enc, self._dec = msgspec.msgpack.encode, msgspec.msgpack.decode
-        self._z = zstandard.ZstdDecompressor()
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                          open_timeout=10)
-        self.ws.send(self._enc({
-            "type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 300.0),
-            "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800,
-            "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 0.0, 1.0)}))
+        self._enc = msgspec.msgpack.encode
         self.log: list[tuple[float, str, str, int]] = []
-        self.wire: list[tuple[float, int]] = []  # (arrival, compressed frame bytes)
+        self.wire: list[tuple[float, int]] = []  # (arrival, frame bytes)
         self.lock = threading.Lock()
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self.client = ProtocolClient(port, on_frame=self._count, record=False)
 
-    def _run(self) -> None:
-        while not self._stop:
-            try:
-                frame = self.ws.recv(timeout=0.5)
-            except TimeoutError:
-                continue
-            except Exception:  # noqa: BLE001 - closed
-                return
-            t = time.perf_counter()
-            if not isinstance(frame, bytes):
-                continue
-            n_inner = int.from_bytes(frame[0:8], "little")
-            n_comp = int.from_bytes(frame[8:16], "little")
-            batch = self._dec(self._z.decompress(frame[16:16 + n_comp], max_output_size=n_inner))
-            sizes = batch.get("binaryBufferLengths", ())  # the arrays travel after the msgpack, uncompressed
-            rows = []
-            for m in batch.get("messages", ()):
-                if not isinstance(m, dict):
-                    continue
-                name = m.get("name")
-                layer = "/" + name.strip("/").split("/")[0] if isinstance(name, str) else "gui"
-                n = len(self._enc(m)) + sum(sizes[i] for i in _binary_indices(m))
-                rows.append((t, layer, str(m.get("type")), n))
-            with self.lock:
-                self.log.extend(rows)
-                self.wire.append((t, len(frame)))
+    def _count(self, t: float, msgs: list[dict]) -> None:
+        sizes = self.client.buffer_lengths  # the arrays travel after the msgpack, uncompressed
+        rows = []
+        for m in msgs:
+            name = m.get("name")
+            layer = "/" + name.strip("/").split("/")[0] if isinstance(name, str) else "gui"
+            rows.append((t, layer, str(m.get("type")), len(self._enc(m)) + sum(sizes[i] for i in _binary_indices(m))))
+        with self.lock:
+            self.log.extend(rows)
+            self.wire.append((t, self.client.frame_bytes))
 
     def between(self, t0: float, t1: float) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = defaultdict(lambda: {"messages": 0, "bytes": 0})
@@ -121,12 +95,11 @@ class CountingClient:
                     out[layer]["messages"] += 1
                     out[layer]["bytes"] += n
             wire = sum(n for t, n in self.wire if t0 <= t < t1)
-        out["(wire, compressed)"] = {"messages": 0, "bytes": wire}
+        out["(wire, frame bytes)"] = {"messages": 0, "bytes": wire}
         return dict(out)
 
     def close(self) -> None:
-        self._stop = True
-        self.ws.close()
+        self.client.close()
 
 
 def _binary_indices(obj):

@@ -3,7 +3,7 @@
 Run both benches side by side under the same load (e.g. the old commit in a ``git worktree`` with its own venv):
 
     git worktree add --detach /tmp/old OLD_COMMIT
-    (cd /tmp/old && python3 -m venv .venv && .venv/bin/pip install -e .)
+    (cd /tmp/old && python3 -m venv .venv && .venv/bin/pip install -e . rtree)   # rtree: the trimesh reference
     (cd /tmp/old && .venv/bin/touchreg bench --json /tmp/old.json) &
     .venv/bin/touchreg bench --json /tmp/new.json; wait
     python bench/compare_bench.py /tmp/old.json /tmp/new.json

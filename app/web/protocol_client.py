@@ -26,7 +26,8 @@ CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position
 
 class ProtocolClient:
     """``on_frame(t, messages)``, if given, is called in the receiving thread for every frame, with its
-    arrival time (``time.perf_counter()``) and its messages; ``record=False`` keeps no messages."""
+    arrival time (``time.perf_counter()``) and its messages (``frame_bytes`` and ``buffer_lengths`` describe
+    that frame meanwhile); ``record=False`` keeps no messages."""
 
     def __init__(self, port: int, on_frame: Callable[[float, list[dict]], None] | None = None,
                  record: bool = True, host: str = "127.0.0.1") -> None:
@@ -36,6 +37,7 @@ class ProtocolClient:
         self.received: list[dict] = []
         self.lock = threading.Lock()
         self._on_frame, self._record = on_frame, record
+        self.frame_bytes, self.buffer_lengths = 0, ()
         self.send(CAMERA)
         self._stop = False
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -58,7 +60,11 @@ class ProtocolClient:
             n_inner = int.from_bytes(frame[0:8], "little")
             n_comp = int.from_bytes(frame[8:16], "little")
             inner = self._z.decompress(frame[16:16 + n_comp], max_output_size=n_inner)
-            msgs = [m for m in msgspec.msgpack.decode(inner).get("messages", ()) if isinstance(m, dict)]
+            batch = msgspec.msgpack.decode(inner)
+            msgs = [m for m in batch.get("messages", ()) if isinstance(m, dict)]
+            # the frame being handed to on_frame: its size on the wire and the sizes of the arrays that travel
+            # after the msgpack (a message's "__binary_index" placeholders index them)
+            self.frame_bytes, self.buffer_lengths = len(frame), tuple(batch.get("binaryBufferLengths", ()))
             if self._on_frame is not None:
                 self._on_frame(t, msgs)
             if self._record:
