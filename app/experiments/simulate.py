@@ -247,14 +247,7 @@ def _pool_results(jobs: list[tuple[Experiment, int]], workers: int):
         futs = {pool.submit(run_one, exp, seed): i for i, (exp, seed) in enumerate(jobs)}
         for fut in as_completed(futs):
             yield futs[fut], fut.result()
-    except BaseException as exc:  # interrupt, kill or a failed trial: stop now rather than finish the queue
-        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
-            # an interrupted run must end: if the pool's shutdown or the interpreter's exit hangs (seen once in CI:
-            # the parent still alive 180 s after Ctrl-C), end the process; every finished trial is already saved
-            code = exc.code if isinstance(exc, SystemExit) and isinstance(exc.code, int) else 130
-            watchdog = threading.Timer(30.0, os._exit, args=(code,))
-            watchdog.daemon = True  # a normal exit does not wait for it
-            watchdog.start()
+    except BaseException:  # interrupt, kill or a failed trial: stop now rather than finish the queue
         _stop_pool(pool)
         raise
     pool.shutdown()

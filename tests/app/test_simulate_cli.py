@@ -101,7 +101,10 @@ def test_a_killed_run_leaves_no_workers_behind(tmp_path, sig):
     proc = subprocess.Popen(
         [sys.executable, "-c", "import sys; from touchreg.app.cli import main; sys.exit(main(sys.argv[1:]))",
          "simulate", "--object", "A", "--trials", "400", "--workers", "2", "--quiet", "--json", str(out)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        # as from a terminal: a job started in the background of a non-interactive shell (a CI script's `&`)
+        # inherits SIGINT ignored, and Python then keeps ignoring it — Ctrl-C could not reach it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 90
         workers: list[int] = []
