@@ -408,6 +408,7 @@ class URConnection:
         self.reconnects = 0
         self.protocol_errors = 0
         self.last_error: HardwareError | None = None
+        self.last_protocol_error: HardwareError | None = None  # kept after a reconnect clears last_error
         self.lost_at: float | None = None  # time.monotonic() when the connection was declared lost
         self.messages: list[tuple[int, str, str]] = []  # text messages from the controller (bounded)
         self.script_bytes_discarded = 0
@@ -561,8 +562,9 @@ class URConnection:
             reader, recipe, names, types = self._handshake(s)
         except RTDEProtocolError as exc:
             s.close()
-            self.protocol_errors += 1
-            raise self._garbage_error(exc) from exc
+            err = self.last_protocol_error = self._garbage_error(exc)
+            self.protocol_errors += 1  # after the error is set: a reader of the count finds it
+            raise err from exc
         except OSError as exc:
             s.close()
             raise HardwareError(f"{self.config.label} closed the connection during the RTDE handshake ({exc}) — "
@@ -622,8 +624,9 @@ class URConnection:
             try:
                 self._read_once()
             except RTDEProtocolError as exc:
-                self.protocol_errors += 1
-                self._lost(self._garbage_error(exc))
+                err = self.last_protocol_error = self._garbage_error(exc)
+                self.protocol_errors += 1  # after the error is set: a reader of the count finds it
+                self._lost(err)
             except (OSError, _PeerClosed) as exc:
                 self._lost(HardwareError(
                     f"lost the RTDE connection to {cfg.host} ({exc}) — check the network cable; reconnecting "

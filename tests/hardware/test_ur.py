@@ -407,7 +407,7 @@ def test_garbage_on_the_socket_is_a_clear_error_then_reconnects(cell, junk):
     assert wait_for(lambda: cell.arm.conn.seq > 5)
     cell.fake.send_raw(junk)
     assert wait_for(lambda: cell.arm.conn.protocol_errors >= 1)
-    err = cell.arm.conn.last_error
+    err = cell.arm.conn.last_protocol_error  # (last_error is cleared once the reconnect delivers data)
     assert err.kind is ErrorKind.GARBAGE and "not RTDE" in str(err) and "RTDE interface" in str(err)
     assert wait_for(lambda: cell.fake.rtde_connections >= 2 and cell.arm.state is ArmState.READY)
 
