@@ -7,10 +7,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 import pytest
+from fake_cell import assert_registered
 from touchreg.app.web import server as webserver
-from touchreg.core.estimate import true_errors
 from touchreg.hardware.ur import URArm, URForceSensor
 
 
@@ -32,16 +31,7 @@ def test_scripted_operator_registers_the_demo_part_human_guided_on_ur_fake(tmp_p
             thread.join(1.0)
         assert not thread.is_alive(), f"still registering after 600 s ({sess.view.n_contacts} contacts)"
         view = sess.view
-        assert view.converged, f"not converged after {view.n_contacts} contacts"
-        T = rig.world.T_robot_object
-        R = T[:3, :3].T
-        et, er = true_errors(view.estimate, R, -R @ T[:3, 3], sess.model.reference_point)
-        assert et <= 1.0 and er <= 1.0, (et, er)
-        # every contact is a ball centre the driver reported at detection: on the true surface, within the
-        # detection travel (~0.06 mm) and the operator's approach angle
-        d = rig.world.true_distance(np.array([c.position for c in view.contacts]))
-        assert np.all(np.abs(d) < 0.5), d
-        assert rig.fake_device.fake.errors == []
+        et, er, d = assert_registered(view, rig, sess.model)
         with capsys.disabled():
             print(f"\nur:fake human-guided: declared converged after {view.n_contacts} contacts, true errors "
                   f"{et:.3f} mm / {er:.3f} deg, contact depth {-d.mean():.3f} +- {d.std():.3f} mm, "

@@ -507,10 +507,10 @@ def test_hardware_rig_ur_spec_errors(demo_session_parts):
 def test_automatic_registration_end_to_end_on_the_fake_cell(tmp_path):
     """The app's path without the browser: hardware_rig("ur:fake") + the scripted operator, automatic mode, demo
     part, until the filter declares convergence; the true errors must then be within the tolerances."""
+    from fake_cell import assert_registered
     from touchreg.app.operator import register
     from touchreg.app.rig import hardware_rig
     from touchreg.app.session import Session, SessionSettings
-    from touchreg.core.estimate import true_errors
 
     sess = Session(SessionSettings(object="demo", mode="auto", particles=3200, seed=0, probe_radius=1.5),
                    log=tmp_path / "s.jsonl")
@@ -520,13 +520,6 @@ def test_automatic_registration_end_to_end_on_the_fake_cell(tmp_path):
     rig.guarded_config = dataclasses.replace(rig.guarded_config, coarse_speed=10.0)
     try:
         view, op = register(sess, rig, max_contacts=40)
-        assert view.converged, f"not converged after {view.n_contacts} contacts"
-        T = rig.world.T_robot_object
-        R = T[:3, :3].T
-        et, er = true_errors(view.estimate, R, -R @ T[:3, 3], sess.model.reference_point)
-        assert et <= 1.0 and er <= 1.0, (et, er)
-        d = rig.world.true_distance(np.array([c.position for c in view.contacts]))
-        assert np.all(np.abs(d) < 0.5), d
-        assert rig.fake_device.fake.errors == []
+        assert_registered(view, rig, sess.model)
     finally:
         rig.stop()
