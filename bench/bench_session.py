@@ -16,7 +16,11 @@ Two ways to confirm, on the same contacts (the same seed gives the same simulate
   auto-confirm steadiness window; people take longer).
 * ``cold``: speculation off and confirm at once: the full filter update + estimate + selection.
 
-Run:  .venv/bin/python bench/bench_session.py [--particles 3200] [--contacts 10] [--reaction 0.5]
+and, after each confirm, the cost of ``--frames`` UI frames (``WebApp.tick``: force readout and plot, contact
+state, the probe, speculation, auto-confirm; the simulated world stepped 1/30 s between them, not timed): the
+app's frame budget is 33 ms at 30 Hz.
+
+Run:  .venv/bin/python bench/bench_session.py [--particles 3200] [--contacts 10] [--reaction 0.5] [--frames 30]
 """
 
 from __future__ import annotations
@@ -78,7 +82,7 @@ def run(args, speculate: bool, tmp: Path) -> dict:
     c0 = op.first_touch()
     app.set_indicated(op.indicate(c0))
     app.start(None, contact=c0).result()
-    server_ms, wire_ms, compute_ms, select_ms, hits = [], [], [], [], 0
+    server_ms, wire_ms, compute_ms, select_ms, tick_ms, hits = [], [], [], [], [], 0
     try:
         for _ in range(args.contacts):
             v = sess.view
@@ -100,12 +104,17 @@ def run(args, speculate: bool, tmp: Path) -> dict:
             if d.suggestion is not None:
                 select_ms.append(1000 * d.suggestion.seconds)
             hits += prepared
+            for _ in range(args.frames):  # the UI frames that follow, the tab idle
+                rig.world.step(1 / 30)
+                t1 = time.perf_counter()
+                app.tick()
+                tick_ms.append(1000 * (time.perf_counter() - t1))
     finally:
         probe.close()
         app.close()
         server.stop()
     return {"server": np.array(server_ms), "wire": np.array(wire_ms), "compute": np.array(compute_ms),
-            "select": np.array(select_ms), "prepared": hits, "n": len(server_ms)}
+            "select": np.array(select_ms), "tick": np.array(tick_ms), "prepared": hits, "n": len(server_ms)}
 
 
 def summary(name: str, a: np.ndarray) -> str:
@@ -125,6 +134,7 @@ def main(argv=None) -> int:
     p.add_argument("--contacts", type=int, default=10)
     p.add_argument("--reaction", type=float, default=0.5, help="seconds from detection to Confirm")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=30, help="UI frames timed after each confirm")
     p.add_argument("--cold", action=argparse.BooleanOptionalAction, default=True, help="also run without speculation")
     args = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="touchreg-bench-"))
@@ -139,6 +149,7 @@ def main(argv=None) -> int:
     print(f"speculative (confirm {args.reaction:g} s after detection; {spec['prepared']}/{spec['n']} prepared in time)")
     print(summary("confirm -> sent", spec["server"]))
     print(summary("confirm -> on the wire", spec["wire"]))
+    print(summary("UI frame (tick)", spec["tick"]))
     if args.cold:
         cold = run(args, False, tmp)
         print("cold (no speculation, confirm at once)")

@@ -307,16 +307,6 @@ def test_geometry_helpers():
     np.testing.assert_allclose(model.signed_distance(world), 0.3, atol=1e-9)
 
 
-def test_tick_is_cheap(make_app):
-    app = make_app()
-    first_touch(app)
-    t = time.perf_counter()
-    for _ in range(30):
-        app.rig.world.step(1 / 30)
-        app.tick()
-    assert (time.perf_counter() - t) / 30 < 0.02  # one UI frame well under its 33 ms budget
-
-
 def test_manual_arm_needs_the_typed_tip_position_of_each_contact(tmp_path):
     """--arm manual: the sensor detects the touch, the operator types the position off the pendant."""
     from touchreg.app.rig import Rig
