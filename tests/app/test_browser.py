@@ -52,14 +52,17 @@ ACTION_MS = 120_000  # Playwright's per-action limit (default 30 s: clicks timed
 LOAD_MS = 300_000  # the first load unpacks and compiles 2.6 MB of viser's client under software WebGL
 
 
-def wait_for(pred, timeout=20.0, what="condition", app=None):
-    """:func:`waiting.wait_for` with the deadline times ``SLOW``; on a timeout, the app's last notifications."""
+def wait_for(pred, timeout=20.0, what="condition", app=None, detail=None):
+    """:func:`waiting.wait_for` with the deadline times ``SLOW``; on a timeout, the app's last notifications
+    and ``detail()``."""
     try:
         return waiting.wait_for(pred, timeout * SLOW, what, step=0.05)
     except AssertionError as exc:
-        if app is None:
+        if app is None and detail is None:
             raise
-        raise AssertionError(f"{exc}; notifications: {app.notes[-3:]}") from None
+        extra = "" if app is None else f"; notifications: {app.notes[-3:]}"
+        extra += "" if detail is None else f"; {detail()}"
+        raise AssertionError(f"{exc}{extra}") from None
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +136,16 @@ def changed_after(page, *handles) -> float:
         if before.shape == after.shape:
             return float(np.mean(np.abs(before - after).max(axis=2) > 0.1))
     raise AssertionError(f"the canvas keeps changing size ({before.shape} vs {after.shape})")
+
+
+def arrow_on_screen(page, points) -> list:
+    """Where the page's own camera projects these scene points (normalized device coordinates: x and y in
+    [-1, 1] are on the canvas, depth in [-1, 1] between the near and far planes)."""
+    return page.evaluate("""pts => { const m = window.__viserMutable, n = m.nodeRefFromName['/pointer'];
+        if (!n || !m.camera) return null; const V = n.position.constructor;
+        return pts.map(p => { const v = new V(p[0], p[1], p[2]).applyMatrix4(n.parent.matrixWorld).project(m.camera);
+                               return [v.x, v.y, v.z].map(a => +a.toFixed(3)); }); }""",
+                         None if points is None else np.asarray(points, float).tolist())
 
 
 def next_frame(page) -> None:
@@ -292,9 +305,18 @@ def test_a_suggestion_on_the_far_side_gets_a_pointer(env):
     wait_for(lambda: page.evaluate(has), 15, "the pointer in the browser", app)
     layer = app._pointers[client.client_id][1]
     # a thin arrow beside the part: ~300 of the 1.2 M pixels at this camera; at least 100 pixels must change,
-    # and 10 times more than change between two frames by themselves
-    changed, still, n_px = changed_after(page, layer.arrow), changed_after(page), np.prod(shot(page).shape[:2])
-    assert changed * n_px > 100 and changed > 10 * still, f"the pointer was not rendered ({changed}, {still})"
+    # and 10 times more than change between two frames by themselves. Measured again until it holds (a busy
+    # tab may still be laying out its new size); on failure, where the page's camera puts the arrow's ends
+    seen = []
+
+    def rendered() -> bool:
+        changed, still, n_px = changed_after(page, layer.arrow), changed_after(page), np.prod(shot(page).shape[:2])
+        seen.append((round(changed * n_px), round(still * n_px)))
+        return changed * n_px > 100 and changed > 10 * still
+
+    wait_for(rendered, 60, "the pointer to be rendered",
+             detail=lambda: f"(changed, still) pixels per try {seen}; arrow ends in the page's view (NDC x, y, "
+             f"depth) {arrow_on_screen(page, layer.segment)}; canvas {shot(page).shape[:2]}")
     set_camera(page, client, sug.point + stage.unit * n, sug.point)  # facing the suggestion
     wait_for(lambda: not page.evaluate(has), 15, "the pointer to go once the suggestion is in view", app)
     assert layer.arrow is None and layer.label is None
