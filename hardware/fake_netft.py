@@ -305,10 +305,10 @@ class FakeNetFT:
             held, self._held = self._held, None
             self._send(data)
             self._send(held)
+            self.n_reordered += 1  # counted once delivered late (one still held when sending stops never arrives)
             return
         if rng.random() < self.reorder_fraction:
             self._held = data
-            self.n_reordered += 1
             return
         self._send(data)
         if rng.random() < self.duplicate_fraction:
