@@ -226,6 +226,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     misses = 0
     select_s = update_s = 0.0
     noise = None
+    warned_at = []  # contact counts at which the posterior failed the outlier-consistency test (the app's warning)
     while True:
         if filt.config.noise is not None:
             noise = filt.noise_posterior()
@@ -237,6 +238,8 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
         p_within.append(unc.p_within)
         n_particles.append(len(filt.particles))
         n = filt.n_contacts
+        if not unc.consistent:
+            warned_at.append(n)
         if m_truth is None and et <= tol_t and er <= tol_r:
             m_truth = n
         if m_declared is None and unc.converged:
@@ -284,6 +287,8 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
         "errors_rotation_deg": errors_r,
         "p_within": p_within,
         "n_particles": n_particles,
+        "warned_at": warned_at,
+        "restarts": filt.restarts,
         "seconds": time.perf_counter() - t_start,
         "update_ms_mean": 1000.0 * update_s / n_up,
         "select_ms_mean": 1000.0 * select_s / n_up,
