@@ -135,8 +135,8 @@ def uncertainty(
     contradicting contacts as outliers (seen: 8 of 24 contacts, 16 units / 6 deg off, p_within 0.97).
     Under the model the number of outliers is ``~ Binomial(T, eps)``; the rule refuses to declare
     while ``P(K >= n_outliers) < consistency_alpha`` (default ``FilterConfig.consistency_alpha`` = 0.05: one
-    outlier never blocks it from 3 contacts on, two block it up to 18 contacts, three up to 41;
-    :meth:`RBPF.consistency`)."""
+    outlier never blocks it (``FilterConfig.min_outliers_lost`` = 2), two block it up to 18 contacts, three up
+    to 41; :meth:`RBPF.is_consistent`)."""
     rng = np.random.default_rng(seed)
     R, b = posterior_samples(filt, n_samples, rng)
     refs = reference_in_robot(R, b, filt.model.reference_point)
@@ -145,9 +145,8 @@ def uncertainty(
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
     ps = filt.particles
     ang_std = float(np.degrees(np.sqrt(np.einsum("jaa->j", ps.cov) / 3.0)) @ ps.weights)
-    alpha = filt.config.consistency_alpha if consistency_alpha is None else consistency_alpha
     n_out, p_value = filt.consistency()
-    consistent = p_value >= alpha
+    consistent = filt.is_consistent(consistency_alpha)
     return Uncertainty(
         float(np.quantile(et, 0.95)),
         float(np.quantile(er, 0.95)),

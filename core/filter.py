@@ -127,6 +127,10 @@ class FilterConfig:
     # the stopping rule, and at most this many restarts per registration (each re-runs every contact).
     consistency_alpha: float = 0.05
     max_restarts: int = 5
+    # The fewest contacts explained as outliers that can mark the filter lost (restart, warning, no declaring):
+    # one alone fails the test at the 2nd contact (p = 0.04 < 0.05), which is no evidence of a lost mode (the
+    # restart already required two).
+    min_outliers_lost: int = 2
     # The contact noise learned from the contacts (touchreg.core.noise): noise-scale hypotheses, or None for the
     # measurement model's fixed noise.
     noise: NoiseGrid | None = None
@@ -495,7 +499,7 @@ class RBPF:
         self.log_likelihood = 0.0
         self.recover = True  # restart when lost (off inside a restart's own run)
         self.restarts = 0
-        self._outliers_at_restart = 1  # restart only when the outlier count exceeds this
+        self._outliers_at_restart = self.config.min_outliers_lost - 1  # restart only when the count exceeds this
         # learned noise: the index of the working hypothesis k* (its scale is config.measurement.noise_scale)
         self.noise_index = None if self.config.noise is None else self.config.noise.index_one
         if self.config.noise is not None and self.config.measurement.noise_scale != 1.0:
@@ -584,7 +588,7 @@ class RBPF:
             if n_out > self._outliers_at_restart and p_value < self.config.consistency_alpha:
                 self.restart()
                 restarted = True
-                self._outliers_at_restart = max(self.consistency()[0], 1)
+                self._outliers_at_restart = max(self.consistency()[0], self.config.min_outliers_lost - 1)
         report = UpdateReport(self.n_contacts, log_marg, inlier, ess, resampled, len(self.particles), restarted)
         self.history.append(report)
         return report
@@ -651,13 +655,28 @@ class RBPF:
 
     def outlier_probabilities(self) -> np.ndarray:
         """(T,) posterior probability that each contact is an outlier, ``1 - sum_j w_j r_jt``, with ``r_jt``
-        the inlier responsibility of particle ``j``'s residual on contact ``t``'s stored plane
-        (``n . (p0 + R_bar u_t) - o``; the planes are re-queried once a point moves, so they are current)."""
+        the inlier responsibility of contact ``t`` under particle ``j``'s leave-one-out predictive: the
+        particle's rotation Gaussian without that contact's information, where the contact is predicted with
+        variance ``S = R + h Sigma_-t h^T`` (its residual on its stored plane, ``n . (p0 + R_bar u_t) - o``,
+        taken back to that cavity; the planes are re-queried once a point moves, so they are current).
+
+        With ``N`` the contact's effective variance in the fit (``R`` over its robust weight), ``h = (R_bar u
+        x n)^T`` and ``q = h Sigma h^T``, the rank-one downdate gives ``r_-t = r N / (N - q)`` and ``h Sigma_-t
+        h^T = q N / (N - q)`` (linear Gaussian algebra at the fitted rotation). Scoring the residual at the fitted
+        rotation with ``R`` alone, as before, called a healthy contact an outlier while the rotation was still
+        wide (10 of 20 registrations on A in human mode at their 3rd contact)."""
         ps = self.particles
+        R = self.config.measurement.variance
         # (J,3,T) points as one matrix product (a batched (T,3)x(3,3) matmul is twice as slow)
-        x = (ps.rotation.reshape(-1, 3) @ self.displacements.T).reshape(len(ps), 3, -1) + ps.anchor[:, :, None]
-        r = np.einsum("jta,jat->jt", ps.plane_n, x) - ps.plane_o
-        return 1.0 - ps.weights @ inlier_responsibility(r, self.config.measurement)
+        v = (ps.rotation.reshape(-1, 3) @ self.displacements.T).reshape(len(ps), 3, -1)  # R_bar u_t
+        n = ps.plane_n.transpose(0, 2, 1)  # (J,3,T)
+        r = np.einsum("jat,jat->jt", n, v + ps.anchor[:, :, None]) - ps.plane_o
+        h = np.cross(v, n, axis=1)  # (J,3,T): d r / d delta
+        q = np.einsum("jat,jab,jbt->jt", h, ps.cov, h)
+        N = ps.noise
+        gain = N / np.maximum(N - q, 1e-12 * N)  # N / (N - q) >= 1
+        r_loo, S = r * gain, R + q * gain
+        return 1.0 - ps.weights @ inlier_responsibility(r_loo, self.config.measurement, S)
 
     def consistency(self) -> tuple[int, float]:
         """(number of contacts the posterior explains as outliers, P(K >= that number) for
@@ -665,6 +684,14 @@ class RBPF:
         allows, i.e. it is most likely a wrong mode (the true pose would explain those contacts)."""
         k = int(np.sum(self.outlier_probabilities() > 0.5))
         return k, outlier_count_pvalue(k, self.n_contacts, self.config.measurement.outlier_prob)
+
+    def is_consistent(self, alpha: float | None = None) -> bool:
+        """The posterior passes the outlier-count test (:meth:`consistency`) at level ``alpha`` (default
+        ``FilterConfig.consistency_alpha``), or explains fewer than ``FilterConfig.min_outliers_lost`` contacts
+        as outliers. The lost-filter guard, the stopping rule and the app's warning all use it."""
+        n_out, p_value = self.consistency()
+        alpha = self.config.consistency_alpha if alpha is None else alpha
+        return n_out < self.config.min_outliers_lost or p_value >= alpha
 
     def restart(self) -> None:
         """Re-run the filter from its prior particles over all contacts and merge the result with the
@@ -730,10 +757,11 @@ def _log_normalized(log_weight: np.ndarray) -> np.ndarray:
     return lw - np.log(np.exp(lw).sum())
 
 
-def inlier_responsibility(residual: np.ndarray, measurement: MeasurementModel) -> np.ndarray:
+def inlier_responsibility(residual: np.ndarray, measurement: MeasurementModel, variance=None) -> np.ndarray:
     """Posterior probability that a contact with this residual came from the inlier term of
-    ``L = (1 - eps) N(d; 0, R) + eps / V`` (0.5 at about 4 sigma with the default model)."""
-    R = measurement.variance
+    ``L = (1 - eps) N(d; 0, R) + eps / V`` (0.5 at about 4 sigma with the default model). ``variance``
+    (broadcast with ``residual``) replaces ``R``: a predictive variance."""
+    R = measurement.variance if variance is None else variance
     log_in = np.log1p(-measurement.outlier_prob) - 0.5 * (LOG_2PI + np.log(R) + residual * residual / R)
     # in / (in + out) as a logistic: one exp instead of logaddexp's two (clipped: no overflow warning)
     return 1.0 / (1.0 + np.exp(np.minimum(measurement.log_outlier_density - log_in, 700.0)))

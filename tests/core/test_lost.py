@@ -76,14 +76,29 @@ def test_outlier_count_pvalue_is_the_binomial_tail():
 
 
 def test_outlier_probabilities_match_exact_residuals(converged, model):
-    """The posterior outlier probability of each contact from the stored planes equals the one from exact
-    closest-point residuals of every particle (tolerance 1e-3: planes are re-queried once a point moves
-    by one noise sigma, so the linearized residual is off by at most ~curvature x sigma^2)."""
+    """The posterior outlier probability of each contact from the stored planes and the rank-one downdate
+    equals a brute-force leave-one-out computation from exact closest-point residuals: per particle and
+    contact, the rotation information without the contact (``inv(Sigma) - h h^T / N``), the cavity mean it
+    implies at the fitted rotation, the residual predicted there and its variance ``R + h Sigma_-t h^T``
+    (tolerance 1e-3: planes are re-queried once a point moves by one noise sigma, so the linearized residual
+    is off by at most ~curvature x sigma^2)."""
     filt = converged[0]
     ps = filt.particles
+    R = filt.config.measurement.variance
     x = ps.anchor[:, None, :] + filt.displacements[None] @ np.swapaxes(ps.rotation, 1, 2)
-    d = model.query(x.reshape(-1, 3)).distance.reshape(x.shape[:2])
-    exact = 1.0 - ps.weights @ inlier_responsibility(d, filt.config.measurement)
+    q = model.query(x.reshape(-1, 3))
+    d = q.distance.reshape(x.shape[:2])
+    v = filt.displacements[None] @ np.swapaxes(ps.rotation, 1, 2)  # (J,T,3) R_bar u_t
+    h = np.cross(v, ps.plane_n)
+    resp = np.empty_like(d)
+    for j in range(len(ps)):
+        info = np.linalg.inv(ps.cov[j])
+        for t in range(filt.n_contacts):
+            cav = np.linalg.inv(info - np.outer(h[j, t], h[j, t]) / ps.noise[j, t])
+            m = cav @ h[j, t] * d[j, t] / ps.noise[j, t]
+            resp[j, t] = inlier_responsibility(d[j, t] + h[j, t] @ m, filt.config.measurement,
+                                               R + h[j, t] @ cav @ h[j, t])
+    exact = 1.0 - ps.weights @ resp
     np.testing.assert_allclose(filt.outlier_probabilities(), exact, atol=1e-3)
     assert filt.consistency() == (0, 1.0)
 
@@ -170,3 +185,35 @@ def test_seed_that_converged_falsely_on_object_a():
     rec = run_trial(model, sc, make_selector("weight-targeted"), TrialSettings(max_contacts=40), 2296626681)
     assert not rec["false_convergence"], (rec["declared_translation_error"], rec["declared_rotation_error_deg"])
     assert rec["declared"] and rec["success"]
+
+
+def test_healthy_registrations_do_not_warn_early():
+    """Object A, human mode, weight-targeted, simulated contacts with no outliers: over the first 4 contacts of
+    12 registrations the posterior fails the outlier-consistency test (the app's "locked onto a wrong pose"
+    warning) at most once in all. Scoring each contact at the fitted rotation with the measurement noise alone
+    (before the leave-one-out predictive of :meth:`RBPF.outlier_probabilities`), a healthy contact's outlier
+    probability was 0.5-0.9 at the 2nd and 3rd contacts, and 10 of 20 such registrations (seeds 1000-1019)
+    failed the test at the 3rd."""
+    from touchreg.core.selection import make_selector
+
+    mesh = objects.make_object("A")
+    model = MeshModel(mesh)
+    spec = objects.OBJECTS["A"]
+    sc = Scenario.for_model(model, "human", center_xy=spec.prior_centre,
+                            auto_faces=objects.accessible_faces(mesh, "automatic"),
+                            human_faces=spec.accessible(mesh, "human"))
+    sel = make_selector("weight-targeted")
+    warned = []
+    for seed in range(12):
+        rng = np.random.default_rng(1000 + seed)
+        world, prior, c0 = draw_world(model, sc, rng)
+        filt = initialize(model, prior, c0, FilterConfig(), rng, first_approach=world.first_approach)
+        while filt.n_contacts < 4:
+            touch = sel.select(filt, sc, rng)
+            c = world.touch(touch)
+            if c is None:
+                continue
+            filt.update(c, world.approach(touch))
+            if not filt.is_consistent():
+                warned.append((seed, filt.n_contacts, filt.consistency()))
+    assert len(warned) <= 1, warned
