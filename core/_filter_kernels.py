@@ -234,9 +234,10 @@ def _iekf_chunk(ci, n_rows, order, anchor, rotation, cov, state_index, disp, dis
             mx = anchor[j, 0] + vx
             my = anchor[j, 1] + vy
             mz = anchor[j, 2] + vz
+            # (the last pass's certificate would never be used: a plain search, the same answer)
             d, nx, ny, nz, k, qx, qy, qz, rad = signed_distance_point(
                 mx, my, mz, k, qx, qy, qz, rad, box, child, count, tri, st_node, st_d, prim_topo, edge_normal,
-                vert_normal, grid, feature_tol, normal_eps, radius)
+                vert_normal, grid, feature_tol, normal_eps, radius, it < last)
             if it == 0:
                 out_d0[row] = d
             # H = n^T (-[v]x) = (v x n)^T
@@ -354,7 +355,8 @@ def iekf_rows_serial(order, anchor, rotation, cov, state_index, disp, disp_index
 # ----------------------------------------------------------------------------------------------------------
 @njit(**_JIT)
 def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
-                     P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width,
+                     P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
+                     facing_width,
                      box, child, count, tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
                      out_cov, out_noise, out_info, st_node, st_d, R, E, tmp, A, L, H, res, W):
     """Batch Gauss-Newton of one particle: ``anchor`` (3,), ``rotation`` (3, 3) and its contact planes
@@ -431,6 +433,10 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
         for a_ in range(3):
             for c_ in range(3):
                 R[a_, c_] = tmp[a_, c_]
+        # converged: a further iteration would re-linearize within |delta| of here and move R by less still
+        # (what follows uses this iteration's linearization, as after the last one)
+        if dlx * dlx + dly * dly + dlz * dlz < step_tol2:
+            break
     for a_ in range(3):
         for c_ in range(3):
             rotation[a_, c_] = R[a_, c_]
@@ -495,7 +501,7 @@ def _gn_scratch(T, stack_size):
 
 @njit(**_JIT)
 def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point,
-                  P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
+                  P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
                   facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
                   feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
     J = anchor.shape[0]
@@ -504,20 +510,22 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
     for j in range(ci * CHUNK, min(J, (ci + 1) * CHUNK)):
         out_log_ev[j], out_requeried[j] = _refine_particle(
             anchor[j], rotation[j], prior_rotation[j], U, approaches, has_approach, plane_n[j], plane_o[j],
-            lin_point[j], P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor,
+            lin_point[j], P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out,
+            facing_floor,
             facing_width, box, child, count, tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps,
             radius, out_cov[j], out_noise[j], out_info[j], *scratch)
 
 
 @njit(**_JIT, parallel=True)
 def refine(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
-           P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box,
+           P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
+           facing_width, box,
            child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
            out_cov, out_noise, out_info, out_log_ev, out_requeried):
     """Batch Gauss-Newton over every particle's contacts; ``rotation`` and the planes are updated in place."""
     for ci in prange((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
-                      lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
+                      lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
                       vert_normal, grid, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
                       out_requeried)
@@ -525,13 +533,14 @@ def refine(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_
 
 @njit(**_JIT)
 def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point, P0,
-                  P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width,
+                  P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
+                  facing_width,
                   box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol,
                   normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
     """Single-threaded twin of :func:`refine`."""
     for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
-                      lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
+                      lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
                       vert_normal, grid, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
                       out_requeried)
@@ -539,7 +548,8 @@ def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach,
 
 @njit(**_JIT)
 def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
-                has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2,
+                R_noise,
                 log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
                 edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     J = anchor.shape[0]
@@ -562,7 +572,8 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
         lp[:, :] = lin_point[j]
         ev, _ = _refine_particle(
             prop_anchor[j], rot, prior_rotation[j], U, approaches, has_approach, pn, po, lp, P0, P0_anchor,
-            logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box, child, count,
+            logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box,
+            child, count,
             tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, c3, nz, i6, *scratch)
         if log_u[j] < ev - log_ev[j]:  # Metropolis-Hastings with the Laplace evidences
             accepted[j] = True
@@ -579,7 +590,8 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
 
 @njit(**_JIT, parallel=True)
 def move(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches, has_approach,
-         plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise, log_eps_in, log_out,
+         plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in,
+         log_out,
          facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
          feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     """One resample-move step for every particle: the batch Gauss-Newton of the proposal ``(prop_anchor,
@@ -589,20 +601,23 @@ def move(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rot
     information and evidence in place; ``accepted`` says which."""
     for ci in prange((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
-                    has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                    has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2,
+                    R_noise,
                     log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
                     edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
 
 
 @njit(**_JIT)
 def move_serial(prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
-                has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2,
+                R_noise,
                 log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
                 edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted):
     """Single-threaded twin of :func:`move`."""
     for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation, prior_rotation, U, approaches,
-                    has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, R_noise,
+                    has_approach, plane_n, plane_o, lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2,
+                    R_noise,
                     log_eps_in, log_out, facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo,
                     edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, cov, noise, info, log_ev, accepted)
 
@@ -670,3 +685,75 @@ def roughen_rows(rows, info, z, h, anchor, rotation):
             for c_ in range(3):
                 rotation[j, a_, c_] = Rn[a_, c_]
     return bad
+
+
+# ----------------------------------------------------------------------------------------------------------
+# one contact, no update: the selection's prescreen (EntropySelector.information_gain)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def _prescreen_block(b, anchor, rotation, cov, disp, approach, R_noise, log_eps_in, log_out, facing_floor,
+                     facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
+                     feature_tol, normal_eps, radius, out_d, out_hsh, out_ll, st_node, st_d):
+    """Row block ``b`` of :func:`prescreen_rows`: displacement ``disp[b]`` under each of the L states."""
+    ux = disp[b, 0]
+    uy = disp[b, 1]
+    uz = disp[b, 2]
+    facing = approach.shape[0] > 0
+    for k in range(anchor.shape[0]):
+        vx = rotation[k, 0, 0] * ux + rotation[k, 0, 1] * uy + rotation[k, 0, 2] * uz
+        vy = rotation[k, 1, 0] * ux + rotation[k, 1, 1] * uy + rotation[k, 1, 2] * uz
+        vz = rotation[k, 2, 0] * ux + rotation[k, 2, 1] * uy + rotation[k, 2, 2] * uz
+        d, nx, ny, nz, _, _, _, _, _ = signed_distance_point(
+            anchor[k, 0] + vx, anchor[k, 1] + vy, anchor[k, 2] + vz, -1, 0.0, 0.0, 0.0, 0.0, box, child, count, tri,
+            st_node, st_d, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, False)
+        # H = (v x n)^T, the predictive variance H Sigma H^T + R and the robust marginal likelihood of d
+        hx = vy * nz - vz * ny
+        hy = vz * nx - vx * nz
+        hz = vx * ny - vy * nx
+        hsh = (hx * (cov[k, 0, 0] * hx + cov[k, 0, 1] * hy + cov[k, 0, 2] * hz)
+               + hy * (cov[k, 1, 0] * hx + cov[k, 1, 1] * hy + cov[k, 1, 2] * hz)
+               + hz * (cov[k, 2, 0] * hx + cov[k, 2, 1] * hy + cov[k, 2, 2] * hz))
+        S = hsh + R_noise
+        log_in = log_eps_in - 0.5 * (math.log(2.0 * math.pi * S) + d * d / S)
+        ll = _logaddexp(log_in, log_out)
+        if facing:  # n . (R a), the approach in object coordinates
+            ax = approach[b, 0]
+            ay = approach[b, 1]
+            az = approach[b, 2]
+            c = (nx * (rotation[k, 0, 0] * ax + rotation[k, 0, 1] * ay + rotation[k, 0, 2] * az)
+                 + ny * (rotation[k, 1, 0] * ax + rotation[k, 1, 1] * ay + rotation[k, 1, 2] * az)
+                 + nz * (rotation[k, 2, 0] * ax + rotation[k, 2, 1] * ay + rotation[k, 2, 2] * az))
+            ll += log_facing(c, facing_floor, facing_width) if math.isfinite(c) else math.log(facing_floor + (
+                1.0 - facing_floor))
+        out_d[b, k] = d
+        out_hsh[b, k] = hsh
+        out_ll[b, k] = ll
+
+
+@njit(**_JIT, parallel=True)
+def prescreen_rows(anchor, rotation, cov, disp, approach, R_noise, log_eps_in, log_out, facing_floor, facing_width,
+                   box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol,
+                   normal_eps, radius, out_d, out_hsh, out_ll):
+    """For every displacement ``disp[b]`` (B, 3) and state ``k`` of (anchor, rotation, cov) (L states), with no
+    update: the signed distance ``d`` of ``p0_k + R_k u_b``, ``H Sigma_k H^T`` with ``H = (R_k u_b) x n``, and the
+    robust log-likelihood ``log[(1-eps) N(d; 0, H Sigma H^T + R) + eps/V]`` plus the facing term of
+    ``approach[b]`` (none when ``approach`` is empty), into (B, L) arrays."""
+    for b in prange(disp.shape[0]):
+        st_node = np.empty(stack_size, np.int64)
+        st_d = np.empty(stack_size)
+        _prescreen_block(b, anchor, rotation, cov, disp, approach, R_noise, log_eps_in, log_out, facing_floor,
+                         facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
+                         feature_tol, normal_eps, radius, out_d, out_hsh, out_ll, st_node, st_d)
+
+
+@njit(**_JIT)
+def prescreen_rows_serial(anchor, rotation, cov, disp, approach, R_noise, log_eps_in, log_out, facing_floor,
+                          facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
+                          feature_tol, normal_eps, radius, out_d, out_hsh, out_ll):
+    """Single-threaded twin of :func:`prescreen_rows`."""
+    st_node = np.empty(stack_size, np.int64)
+    st_d = np.empty(stack_size)
+    for b in range(disp.shape[0]):
+        _prescreen_block(b, anchor, rotation, cov, disp, approach, R_noise, log_eps_in, log_out, facing_floor,
+                         facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
+                         feature_tol, normal_eps, radius, out_d, out_hsh, out_ll, st_node, st_d)

@@ -121,6 +121,10 @@ class FilterConfig:
     move_steps: int = 4
     move_scale: float = 1.0  # proposal std in units of the local posterior std of p0
     refine_iterations: int = 3  # batch Gauss-Newton passes over the contact history per update
+    # ... of which a particle stops early once its step |delta| falls below this (rad): the next pass would move
+    # its rotation by less still (measured: after a contact ~90% of the particles stop after 2 of the 3 passes;
+    # 1e-9 rad is 1e-7 mm at a 100 mm lever arm, far below the noise); 0: always all passes
+    refine_tol: float = 1e-9
     reassociate: float = 1.0  # re-query a contact's plane when its point moved this many noise sigmas
     schedule: ParticleSchedule = field(default_factory=ParticleSchedule)
     # Lost filter (RBPF docstring): level of the outlier-count test that triggers a restart and blocks
@@ -296,6 +300,7 @@ def refine_rotations(
     iterations: int = 2,
     reassociate: float = np.inf,
     approaches: np.ndarray | None = None,
+    step_tol: float = 0.0,
 ) -> int:
     """Batch Gauss-Newton re-linearization of every particle's rotation over all its contacts.
 
@@ -307,7 +312,9 @@ def refine_rotations(
     the stored contact planes (robust weights ``R_t`` by IRLS), then
     ``Sigma = (S0^-1 + sum_t H_t^T H_t / R_t)^-1``. Contacts whose predicted point moved more than
     ``reassociate`` from where their plane was taken are re-queried (another facet may now be
-    nearest). Also sets the joint information of (p0, delta) and the Laplace log-evidence
+    nearest). A particle stops iterating once its Gauss-Newton step ``|delta|`` is below ``step_tol``
+    (at most ``iterations``; the covariance and evidence then come from its last linearization, as after
+    the last iteration). Also sets the joint information of (p0, delta) and the Laplace log-evidence
     ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
     (particle, contact) pairs.
     """
@@ -321,7 +328,7 @@ def refine_rotations(
     kernel = model.pick_kernel(FK.refine, FK.refine_serial, J * max(T, 1))
     kernel(ps.anchor, ps.rotation, ps.prior_rotation,
            *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
-                          reassociate, approaches),
+                          reassociate, approaches, step_tol),
            cov, noise, info, log_ev, requeried)
     ps.cov, ps.noise, ps.info, ps.log_evidence = cov, noise, info, log_ev
     return int(requeried.sum())
@@ -336,7 +343,7 @@ def _writable(ps: ParticleSet, names: tuple[str, ...]) -> None:
 
 
 def _history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
-                  reassociate, approaches) -> tuple:
+                  reassociate, approaches, step_tol=0.0) -> tuple:
     """The arguments the batch Gauss-Newton kernels (refine, move) share, from ``U`` to the geometry."""
     U = np.ascontiguousarray(np.asarray(displacements, float).reshape(-1, 3))
     T = len(U)
@@ -350,7 +357,7 @@ def _history_args(ps, displacements, prior_info_rotation, prior_info_anchor, mea
     P0_anchor = np.ascontiguousarray(prior_info_anchor, dtype=float)
     tol2 = float(reassociate) ** 2 if np.isfinite(reassociate) else np.inf
     return (U, approaches, has_approach, ps.plane_n, ps.plane_o, ps.lin_point, P0, P0_anchor,
-            float(np.linalg.slogdet(P0)[1]), int(iterations), tol2, measurement.variance,
+            float(np.linalg.slogdet(P0)[1]), int(iterations), tol2, float(step_tol) ** 2, measurement.variance,
             float(np.log1p(-measurement.outlier_prob)), measurement.log_outlier_density, measurement.facing_floor,
             measurement.facing_width, *model.kernel_args())
 
@@ -368,6 +375,7 @@ def move_anchors(
     reassociate: float = np.inf,
     anchor_region=None,
     approaches: np.ndarray | None = None,
+    step_tol: float = 0.0,
 ) -> float:
     """Metropolis-Hastings move of every anchor (resample-move; Gilks & Berzuini 2001).
 
@@ -378,7 +386,8 @@ def move_anchors(
     The move leaves the posterior invariant, so after a collapse onto a few ancestors the particles
     spread over the true local posterior instead of a kernel of guessed width. ``anchor_region``
     (points -> bool), the support of the uniform anchor prior, rejects proposals that leave it.
-    Compiled as one step per particle (``_filter_kernels.move``: re-solve, accept, write back in place).
+    Compiled as one step per particle (``_filter_kernels.move``: re-solve, accept, write back in place);
+    ``step_tol`` as in :func:`refine_rotations`.
     Returns the acceptance rate.
     """
     J = len(ps)
@@ -392,7 +401,7 @@ def move_anchors(
     kernel = model.pick_kernel(FK.move, FK.move_serial, J * max(len(displacements), 1))
     kernel(prop.anchor, prop.rotation, allowed, log_u, ps.anchor, ps.rotation, ps.prior_rotation,
            *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
-                          reassociate, approaches),
+                          reassociate, approaches, step_tol),
            ps.cov, ps.noise, ps.info, ps.log_evidence, accepted)
     return float(accepted.mean())
 
@@ -555,27 +564,36 @@ class RBPF:
         ps.append_plane(up.plane_normal, up.plane_offset, up.lin_point, up.noise)
         self.contacts.append(contact)
         self.approaches.append(np.full(3, np.nan) if approach is None else approach)
-        refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor,
-                         cfg.measurement, self.model, cfg.refine_iterations, self.reassociate_distance,
-                         self.approach_array)
-
         self.log_likelihood += log_marg
         grid = cfg.noise
-        wider = False
-        if grid is not None and len(grid.scales) > 1:
+        target = cfg.schedule.count(self.n_contacts)
+        if grid is None or len(grid.scales) == 1:
+            # The batch re-linearization changes no weight and draws nothing, and each particle's is its own: so
+            # whether to resample is known before it, and when the set is resampled only the ancestors need it
+            # (the same numbers as re-linearizing every particle and then resampling, for fewer particles).
+            ess = ps.ess()
+            resampled = ess < cfg.ess_threshold * len(ps) or target < len(ps)
+            if resampled:
+                steps = self._move_steps(ps)
+                ancestors = systematic_resample(ps.weights, target, self.rng)
+                unique, copies = np.unique(ancestors, return_inverse=True)
+                ps = ps.take(unique)
+            self._refine(ps)
+            if resampled:
+                self._move(ps.take(copies), steps)
+        else:
+            self._refine(ps)
             k = self.noise_posterior().working_choice()
+            wider = False
             if k != self.noise_index:
                 wider = k > self.noise_index
                 self.set_noise_index(k)
             ps = self.particles
-
-        ess = ps.ess()
-        target = cfg.schedule.count(self.n_contacts)
-        resampled = False
-        # (after a move to a wider noise the set is narrower than its new target: resample-move spreads it)
-        if ess < cfg.ess_threshold * len(ps) or target < len(ps) or wider:
-            self._resample(target)
-            resampled = True
+            ess = ps.ess()
+            # (after a move to a wider noise the set is narrower than its new target: resample-move spreads it)
+            resampled = ess < cfg.ess_threshold * len(ps) or target < len(ps) or wider
+            if resampled:
+                self._resample(target)
         restarted = False
         # Only a contact the predictive calls an outlier can make a consistent posterior inconsistent
         # (and the count test costs a pass over every particle's contacts).
@@ -622,7 +640,8 @@ class RBPF:
         w = ps.weights
         old = np.array(ps.log_evidence, dtype=float)
         refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor, m, self.model,
-                         self.config.refine_iterations, self.reassociate_distance, self.approach_array)
+                         self.config.refine_iterations, self.reassociate_distance, self.approach_array,
+                         self.config.refine_tol)
         dl = ps.log_evidence - old
         top = float(dl.max())
         self.log_likelihood += float(np.log(np.sum(w * np.exp(dl - top)))) + top
@@ -635,18 +654,30 @@ class RBPF:
         """Re-query a stored contact plane once its predicted point moved this far (mesh units)."""
         return self.config.reassociate * float(np.sqrt(self.config.measurement.variance))
 
+    def _refine(self, ps: ParticleSet) -> None:
+        cfg = self.config
+        refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor, cfg.measurement,
+                         self.model, cfg.refine_iterations, self.reassociate_distance, self.approach_array,
+                         cfg.refine_tol)
+
+    def _move_steps(self, ps: ParticleSet) -> int:
+        """Resample-move steps: ``log2(J / ESS)``, at least one, at most ``move_steps``."""
+        return int(np.clip(np.round(np.log2(len(ps) / max(ps.ess(), 1.0))), 1, self.config.move_steps))
+
     def _resample(self, n: int) -> None:
         ps = self.particles
-        steps = int(np.clip(np.round(np.log2(len(ps) / max(ps.ess(), 1.0))), 1, self.config.move_steps))
-        idx = systematic_resample(ps.weights, n, self.rng)
-        new = ps.take(idx)
+        steps = self._move_steps(ps)
+        self._move(ps.take(systematic_resample(ps.weights, n, self.rng)), steps)
+
+    def _move(self, new: ParticleSet, steps: int) -> None:
+        """The resampled set ``new``: equal weights, then ``steps`` resample-move steps; it becomes the filter's."""
         new.log_weight[:] = 0.0
         cfg = self.config
         for _ in range(steps):
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
                                            self.prior_info_anchor, cfg.measurement, self.model, self.rng,
                                            cfg.move_scale, cfg.refine_iterations, self.reassociate_distance,
-                                           self.anchor_region, self.approach_array)
+                                           self.anchor_region, self.approach_array, cfg.refine_tol)
         self.particles = new
 
     def outlier_probabilities(self) -> np.ndarray:

@@ -73,6 +73,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _filter_kernels as FK
 from .entropy import rbpf_entropy
 from .filter import RBPF, contact_update
 from .simulation import Scenario, Touch, random_candidates
@@ -135,7 +136,11 @@ class EntropySelector:
     proxy_only: bool = False  # the information-gain proxy is the whole score (no hypothetical updates)
     proxy_within: bool = False  # include the within-particle rotation spread in the proxy
     proxy: str = "mi"  # cheap score: "mi" (Gaussian mutual information) | "weight" (one-pass eq. 2, weight)
-    passes: int | None = None  # IEKF passes of the hypothetical updates (None: the filter's)
+    # IEKF passes of the hypothetical updates (None: the filter's). One: each hypothetical contact is linearized once,
+    # at the particle's prediction. Against the filter's three: half the time of the updates, the same candidate
+    # in 80-100% of selections, scores correlated > 0.97, and the same contacts to truth in paired trials
+    # (docs/performance.md, "Fewer passes in the selection").
+    passes: int | None = 1
     last: SelectionResult | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -261,23 +266,20 @@ class EntropySelector:
         R = filt.config.measurement.variance
         info = np.zeros((P, C))
         if hit.any():
-            uh = u[hit]  # (B,3)
-            v = np.einsum("kab,nb->nka", ps.rotation[sub], uh)  # (B,L,3) lever arms R u
-            q = filt.model.query((ps.anchor[sub][None] + v).reshape(-1, 3))
-            d = q.distance.reshape(len(uh), L)
-            mean = d @ w_sub
-            var = ((d - mean[:, None]) ** 2) @ w_sub
-            H = np.cross(v, q.normal.reshape(len(uh), L, 3))  # (R u) x n
-            HSH = np.einsum("nka,kab,nkb->nk", H, ps.cov[sub], H)
+            uh = np.ascontiguousarray(u[hit])  # (B,3)
+            meas = filt.config.measurement
+            a = np.zeros((0, 3))
+            if self.proxy == "weight" and _uses_approaches(filt):  # the filter's facing term, as in contact_update
+                a = np.ascontiguousarray(expected_approaches(filt, scenario, candidates, draws)[hit])  # (B,3) robot
+            # per row (b, k): d_k of q's contact p0_k + R_k u_b, H Sigma_k H^T with H = (R_k u_b) x n, and the robust
+            # likelihood log[(1-eps) N(d; 0, H Sigma H^T + R) + eps/V] (+ facing), compiled in one pass
+            d, HSH, log_lik = np.empty((3, len(uh), L))
+            kernel = filt.model.pick_kernel(FK.prescreen_rows, FK.prescreen_rows_serial, len(uh) * L)
+            kernel(np.ascontiguousarray(ps.anchor[sub]), np.ascontiguousarray(ps.rotation[sub]),
+                   np.ascontiguousarray(ps.cov[sub]), uh, a, R, float(np.log1p(-meas.outlier_prob)),
+                   meas.log_outlier_density, meas.facing_floor, meas.facing_width, *filt.model.kernel_args(), d, HSH,
+                   log_lik)
             if self.proxy == "weight":
-                meas = filt.config.measurement
-                S = HSH + R
-                log_in = np.log1p(-meas.outlier_prob) - 0.5 * (np.log(2 * np.pi * S) + d * d / S)
-                log_lik = np.logaddexp(log_in, meas.log_outlier_density)
-                if _uses_approaches(filt):  # the filter's facing term, as in contact_update
-                    a = expected_approaches(filt, scenario, candidates, draws)[hit]  # (B,3) robot frame
-                    cos = np.einsum("nka,kab,nb->nk", q.normal.reshape(len(uh), L, 3), ps.rotation[sub], a)
-                    log_lik = log_lik + meas.log_facing(cos)
                 lw = np.log(w_sub)[None] + log_lik
                 w_new = np.exp(lw - lw.max(axis=1, keepdims=True))
                 w_new /= w_new.sum(axis=1, keepdims=True)
@@ -287,6 +289,8 @@ class EntropySelector:
                 # determinant lemma, log|Sigma'| = log|Sigma| - log(1 + H Sigma H^T / R))
                 info[hit] = (H_w0 - H_w1) + np.sum(w_new * 0.5 * np.log1p(HSH / R), axis=1)
             else:
+                mean = d @ w_sub
+                var = ((d - mean[:, None]) ** 2) @ w_sub
                 if self.proxy_within:
                     var = var + HSH @ w_sub
                 info[hit] = 0.5 * np.log1p(var / R)

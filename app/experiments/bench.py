@@ -165,7 +165,8 @@ def run_case(model, scenario: Scenario, method: str, J: int, touches: int, seed:
     # The contained-kernel accounting (rows x passes + rays) describes Algorithm 1 as the paper runs it,
     # not the prescreened variants.
     kernel = kernel and method in PAPER_METHODS
-    out = CaseResult(name or "mesh", scenario.mode, method, J, int(model.n_faces), passes=config.iekf_passes)
+    passes = sel.passes if sel.passes is not None else config.iekf_passes  # of the hypothetical updates
+    out = CaseResult(name or "mesh", scenario.mode, method, J, int(model.n_faces), passes=passes)
     max_misses = 5 * touches + 10
     warm = True
     while len(out.update_s) < touches:

@@ -208,3 +208,80 @@ def test_certified_nearest_primitive_reuse_is_exact():
             assert abs(d1 - ref.distance[0]) < 1e-12 and np.allclose([nx, ny, nz], ref.normal[0], atol=1e-9)
             reused += f < 1 and k1 == k and tuple(cert[:3]) == (qx, qy, qz)
     assert reused > 300  # most certificates are usable (non-zero radius)
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
+def test_update_refines_only_the_resampled_ancestors_exactly(obj, mode):
+    """A resampling update re-linearizes only the ancestors it keeps: bit for bit what re-linearizing every particle
+    and then resampling gives (the order the filter had before), for the same random draws."""
+    filt, (c, approach), _ = filter_after(obj, mode, 5)
+    filt.config = FilterConfig(schedule=ParticleSchedule(600, 300))  # the count falls: this update resamples
+    ref = filt.snapshot()
+    ref.rng = np.random.default_rng(11)
+    filt.rng = np.random.default_rng(11)
+    report = filt.update(c, approach)
+    assert report.resampled and len(filt.particles) == 300
+    # the reference order: contact update, every particle re-linearized, then resample-move
+    ps, cfg = ref.particles, ref.config
+    up = contact_update(ps.anchor, ps.rotation, ps.cov, np.broadcast_to(c - ref.c0, ps.anchor.shape), ref.model,
+                        cfg.measurement, cfg.iekf_passes, approach / np.linalg.norm(approach))
+    ps.rotation, ps.cov = up.rotation, up.cov
+    ps.log_weight = ps.log_weight + up.log_likelihood
+    ps.log_weight -= ps.log_weight.max()
+    ps.append_plane(up.plane_normal, up.plane_offset, up.lin_point, up.noise)
+    ref.contacts.append(np.asarray(c, float))
+    ref.approaches.append(approach / np.linalg.norm(approach))
+    ref._refine(ps)
+    ref._resample(300)
+    for f in ("anchor", "rotation", "cov", "log_weight", "info", "plane_n", "plane_o", "lin_point", "noise",
+              "log_evidence"):
+        assert np.array_equal(getattr(filt.particles, f), getattr(ref.particles, f)), f
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
+def test_refine_stops_a_converged_particle_within_its_tolerance(obj, mode):
+    """The Gauss-Newton early stop (``step_tol``): the same rotations, covariances and evidences as all the passes to
+    far below the noise, and fewer passes (it is faster only if some particles stop)."""
+    filt, _, rng = filter_after(obj, mode, 6)
+    ps = filt.particles
+    p_all, p_tol = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
+    args = (filt.displacements, filt.prior_info_rotation, filt.prior_info_anchor, filt.config.measurement,
+            filt.model, 3, filt.reassociate_distance, filt.approach_array)
+    refine_rotations(p_all, *args, step_tol=0.0)
+    refine_rotations(p_tol, *args, step_tol=1e-9)
+    # the rotation error between the two (rad)
+    dR = np.einsum("jab,jcb->jac", p_tol.rotation, p_all.rotation)
+    angle = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert angle.max() < 1e-7
+    assert _close(p_tol.cov, p_all.cov, rel=1e-6, abs_=1e-12)
+    assert _close(p_tol.log_evidence, p_all.log_evidence, rel=1e-8, abs_=1e-6)
+    assert not np.array_equal(p_tol.cov, p_all.cov)  # some particles did stop early
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
+def test_prescreen_kernel_matches_numpy(obj, mode):
+    """``prescreen_rows`` (the selection's one-pass score) against its equations in numpy: closest-point query,
+    ``H = (R u) x n``, ``H Sigma H^T``, the robust likelihood with the facing term."""
+    filt, (c, approach), rng = filter_after(obj, mode, 4)
+    ps, meas, model = filt.particles, filt.config.measurement, filt.model
+    sub = rng.choice(len(ps), 64)
+    u = np.ascontiguousarray(np.stack([c - filt.c0 + rng.normal(0, 2.0, 3) for _ in range(30)]))
+    a = np.ascontiguousarray(np.broadcast_to(approach / np.linalg.norm(approach), u.shape))
+    out = np.empty((3, len(u), len(sub)))
+    A, R, S = (np.ascontiguousarray(x[sub]) for x in (ps.anchor, ps.rotation, ps.cov))
+    FK.prescreen_rows_serial(A, R, S, u, a, meas.variance, float(np.log1p(-meas.outlier_prob)),
+                             meas.log_outlier_density, meas.facing_floor, meas.facing_width, *model.kernel_args(),
+                             *out)
+    v = np.einsum("kab,nb->nka", R, u)
+    q = model.query((A[None] + v).reshape(-1, 3))
+    d = q.distance.reshape(len(u), len(sub))
+    n = q.normal.reshape(len(u), len(sub), 3)
+    H = np.cross(v, n)
+    HSH = np.einsum("nka,kab,nkb->nk", H, S, H)
+    var = HSH + meas.variance
+    log_in = np.log1p(-meas.outlier_prob) - 0.5 * (np.log(2 * np.pi * var) + d * d / var)
+    ll = np.logaddexp(log_in, meas.log_outlier_density) + meas.log_facing(np.einsum("nka,kab,nb->nk", n, R, a))
+    # (the query points are the same sums in another order: round-off apart)
+    assert _close(out[0], d, rel=1e-12, abs_=1e-12)
+    assert _close(out[1], HSH, rel=1e-12, abs_=1e-15)
+    assert _close(out[2], ll, rel=1e-12, abs_=1e-12)
