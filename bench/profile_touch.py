@@ -4,9 +4,11 @@
 
 Runs the bench's registration loop (``app.experiments.bench.run_case``: J held, one untimed warm-up touch, then
 ``--touches`` contacts of select -> touch -> update) at one numba thread, with the stages wrapped in
-``time.perf_counter`` timers (the module attributes the filter and the selector call through, so nothing else
-changes). Prints, per case, the median per touch of the update and the selection and the mean ms per touch of
-each stage (stages nest: e.g. ``refine kernel`` is inside ``refine_rotations``).
+``time.process_time`` timers (CPU time of this process: on a shared machine it moves less with the load than wall
+time; the module attributes the filter and the selector call through are wrapped, so nothing else changes).
+Prints, per case, the bench's own wall-clock medians of the update and the selection, and the mean CPU ms per touch
+of each stage (stages nest: e.g. ``kernel refine`` is inside ``refine_rotations``). Runs on older commits too
+(stages they lack are left out): ``cd OLD && .venv/bin/python NEW/bench/profile_touch.py``.
 """
 
 from __future__ import annotations
@@ -31,15 +33,17 @@ ACTIVE = [True]
 
 
 def _wrap(module, attr: str, label: str) -> None:
-    fn = getattr(module, attr)
+    fn = getattr(module, attr, None)
+    if fn is None:  # a stage an older commit does not have
+        return
 
     @functools.wraps(fn)
     def timed(*a, **k):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         try:
             return fn(*a, **k)
         finally:
-            TIMES[label] += time.perf_counter() - t0
+            TIMES[label] += time.process_time() - t0
 
     setattr(module, attr, timed)
 
@@ -50,6 +54,7 @@ STAGES = [
     (F, "contact_update", "contact_update (IEKF rows)"),
     (F, "refine_rotations", "refine_rotations"),
     (F.RBPF, "_resample", "resample-move"),
+    (F.RBPF, "_move", "resample-move"),
     (F, "move_anchors", "move_anchors"),
     (F, "roughen", "roughen"),
     (FK, "refine_serial", "kernel refine"),
