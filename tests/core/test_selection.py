@@ -97,7 +97,7 @@ def test_scores_equal_per_candidate_evaluation(model):
                     continue
                 a = expected_approaches(filt, sc, [cand], res.draws[m, c][None, None])
                 H = hypothetical_entropies(ps.anchor[Y], ps.rotation[Y], ps.cov[Y], w, u[0], model,
-                                           filt.config.measurement, filt.config.iekf_passes, "kde",
+                                           filt.config.measurement, sel.passes, "kde",
                                            approach=a[0], sigma=0.4)
                 assert res.draw_entropy[m, c] == pytest.approx(H[0], abs=1e-4)
         assert np.allclose(res.draw_entropy.mean(axis=1)[np.isfinite(res.expected_entropy)],
