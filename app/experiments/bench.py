@@ -16,9 +16,9 @@ Figures:
   beforehand, not timed); ``kernel_vs_trimesh_ratio`` = kernel queries/s / trimesh queries/s; the
   unsigned distances of the two must agree (max abs difference printed).
 * overhead ratio: selection time / the kernel time it contains, where the contained kernel time is
-  (time of ``MeshModel.query`` on that selection's hypothetical rows) x ``iekf_passes`` (one query per
-  IEKF pass of ``contact_update``) + in the auto mode the time of ``MeshModel.raycast`` on its M*C rays;
-  median over touches. Everything else (the IEKF algebra, entropies, top-K, bookkeeping) is overhead.
+  (time of ``MeshModel.query`` on that selection's hypothetical rows) x the selection's IEKF passes (one query
+  per pass of ``contact_update``; ``passes`` in each row) + in the auto mode the time of ``MeshModel.raycast`` on
+  its M*C rays; median over touches. Everything else (the IEKF algebra, entropies, top-K, bookkeeping) is overhead.
 * scaling: the per-touch total (kde, auto) on object A for several J, and on object A's surface
   resampled on finer grids (about 1k, 10k, 100k faces) at the main J.
 """
@@ -90,7 +90,7 @@ class CaseResult:
             "update_ms_p50": _ms(upd, 50), "update_ms_p90": _ms(upd, 90),
             "select_ms_p50": _ms(sel, 50), "select_ms_p90": _ms(sel, 90),
             "total_ms_p50": _ms(tot, 50), "total_ms_p90": _ms(tot, 90),
-            "rows_p50": float(np.median(self.rows)) if self.rows else None,
+            "rows_p50": float(np.median(self.rows)) if self.rows else None, "passes": self.passes,
             "kernel_ms_p50": None, "overhead_ratio": None,
         }
         if self.query_s:
@@ -499,7 +499,7 @@ figures (ms per touch: median and 90th percentile over the timed touches):
   select    selector.select_with_scores: Algorithm 1 (M = 10 candidates x C = 5 draws, K = J/10)
   total     update + select of the same touch
   kernel    the kernel time a selection contains: MeshModel.query on its hypothetical rows p0_k + R_k u
-            (one query per IEKF pass, so x iekf_passes = 3) + in the auto mode MeshModel.raycast on its
+            (one query per IEKF pass of the selection: x its passes, 1) + in the auto mode MeshModel.raycast on its
             M*C descent rays
   overhead  select / kernel (median over touches): everything in the selection that is not a mesh query
   kernel_vs_trimesh_ratio  MeshModel.query queries/s over trimesh.proximity.closest_point queries/s on

@@ -47,7 +47,8 @@ def test_json_has_the_required_figures(doc):
                 "total_ms_p90", "kernel_ms_p50", "overhead_ratio", "query_ms_p50"):
         assert _positive(row[key]), key
     assert row["update_ms_p50"] <= row["update_ms_p90"] and row["total_ms_p50"] <= row["total_ms_p90"]
-    assert row["kernel_ms_p50"] >= 3 * row["query_ms_p50"]  # x iekf_passes (3), + rays in the auto mode
+    # x the selection's IEKF passes, + rays in the auto mode
+    assert row["passes"] == 1 and row["kernel_ms_p50"] >= row["passes"] * row["query_ms_p50"]
     # hypothetical rows: K = 40 particles per hit draw, at most M * C = 50 draws
     assert row["rows_p50"] % 40 == 0 and 0 < row["rows_p50"] <= 50 * 40
     assert doc["objects"]["A"]["modes"]["auto"]["kde"]["total_ms_p50"] == row["total_ms_p50"]
