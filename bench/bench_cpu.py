@@ -4,9 +4,9 @@
 
 At one numba thread (the bench's default) the work of a touch runs on this process's one thread, so its CPU time
 (``time.process_time``) is what the touch costs, while the wall clock also counts the time other jobs hold the
-core: at load 15 on 2 cores a touch's wall time was ~10x its quiet figure and moved by 20% between two identical
-runs. Every timer of the bench (``time.perf_counter``) reads ``time.process_time`` here; nothing else changes.
-The script uses only the ``touchreg`` command line, so it times an older commit's install the same way:
+core: at load 17 on 2 cores a touch's wall time was ~10x its quiet figure. Every timer of the bench
+(``time.perf_counter``) reads ``time.process_time`` here; nothing else changes. The script uses only the
+``touchreg`` command line, so it times an older commit's install the same way:
 
     (cd OLD && .venv/bin/python NEW/bench/bench_cpu.py --json old.json) & .venv/bin/python bench/bench_cpu.py \\
         --json new.json; wait; python bench/compare_bench.py old.json new.json
