@@ -229,6 +229,17 @@ def _unload(arm: MotionArm, sensor: ForceSensor, det: ContactDetector, d: np.nda
             return
 
 
+def _retract_abort(det: ContactDetector) -> _Abort:
+    """What stopped the coarse detector between its contact and the end of the retract, said as it was."""
+    ev = det.abort
+    if ev is not None and ev.kind is ContactEventKind.OVERFORCE:
+        f = float(np.linalg.norm(ev.wrench[:3]))
+        return _Abort("overforce", f"the force reached {f:.0f} N (limit {det.config.f_max:g} N) before the arm "
+                                   "stopped after the coarse contact — lower the coarse speed, or check what "
+                                   "delays the stop (a busy computer polls the sensor late)", ev)
+    return _Abort("stale", "force data went stale while retracting — check the sensor", ev)
+
+
 def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
                  config: GuardedMoveConfig | None = None, clock: Clock | None = None) -> GuardedMoveResult:
     """Move the tip along ``direction`` until contact; two-speed by default (coarse, retract, fine).
@@ -266,7 +277,7 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
                 if det.state is DetectorState.ARMED:
                     break
                 if det.state is DetectorState.ABORTED:
-                    raise _Abort("stale", "force data went stale while retracting — check the sensor")
+                    raise _retract_abort(det)
             else:
                 raise _Abort("no_release", "the probe stays loaded after retracting — is it stuck, or is "
                                            "the sensor drifting? Re-tare and retry")

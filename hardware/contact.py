@@ -120,6 +120,7 @@ class ContactDetector:
         self._filt: deque[float] = deque(maxlen=max(1, self.config.filter_taps))
         self.peak_force = 0.0
         self.onset: ContactEvent | None = None
+        self.abort: ContactEvent | None = None  # what put the detector in ABORTED (overforce or stale)
 
     def skip_to(self, seq: int) -> None:
         """Ignore samples up to ``seq`` (e.g. ``sensor.last_seq`` when a new approach starts)."""
@@ -254,7 +255,8 @@ class ContactDetector:
 
     def _abort(self, kind: ContactEventKind, w: Wrench, s: float, dv: np.ndarray) -> ContactEvent:
         self.state = DetectorState.ABORTED
-        return ContactEvent(kind, w.t, w.t, w.seq, s, dv.copy())
+        self.abort = ContactEvent(kind, w.t, w.t, w.seq, s, dv.copy())
+        return self.abort
 
     def check_stale(self, now: float) -> ContactEvent | None:
         """STALE abort if the newest sample fed is older than ``stale_timeout`` at time ``now``."""
@@ -262,7 +264,8 @@ class ContactDetector:
             return None
         if now - self._last_t > self.config.stale_timeout:
             self.state = DetectorState.ABORTED
-            return ContactEvent(ContactEventKind.STALE, now, now, -1, float("nan"), np.full(6, np.nan))
+            self.abort = ContactEvent(ContactEventKind.STALE, now, now, -1, float("nan"), np.full(6, np.nan))
+            return self.abort
         return None
 
     def poll(self, sensor: ForceSensor, now: float | None = None) -> list[ContactEvent]:

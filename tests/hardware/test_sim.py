@@ -216,6 +216,23 @@ def test_aborts_no_contact_overforce_and_stale(model, pose) -> None:
     assert world.true_distance(world.arm.true_tip_position())[0] > 4.0  # stopped within ~0.1 mm of travel
 
 
+def test_a_late_stop_after_the_coarse_contact_is_an_overforce_and_unloads(model, pose) -> None:
+    """A host that polls the sensor late (here every 0.25 s, at 20 units/s onto a 20 N/unit contact) stops the
+    coarse approach after the force passed the limit. That is reported as the overforce it was, and the probe is
+    unloaded; it was reported as stale data, and the arm stayed where it was, still pressing."""
+    world = SimulatedWorld(model, pose, seed=8)
+    world.sensor.start()
+    top = surface_spots(model, pose, np.random.default_rng(2), 1, (0.0, 3.0))[0][0]
+    world.arm.teleport(top + 3 * UP)
+    late = GuardedMoveConfig(coarse_speed=20.0, poll_period=0.25)
+    r = guarded_move(world.arm, world.sensor, -UP, late)
+    assert not r.ok and r.reason == "overforce", (r.reason, r.message)
+    assert "before the arm stopped after the coarse contact" in r.message and "limit 40 N" in r.message
+    assert not world.arm.is_moving()
+    world.step(0.2)
+    assert world.true_distance(world.arm.true_tip_position())[0] > 0.3  # backed off: the probe is unloaded
+
+
 def test_protective_stop_without_a_guard(model, pose) -> None:
     world = SimulatedWorld(model, pose, arm=SimArmConfig(protective_stop_force=100.0))
     world.sensor.start()
