@@ -155,6 +155,10 @@ class GuardedMoveConfig:
     back_off: float | None = 0.5  # after the final contact, unload the probe by this much (None: stay)
     bias_timeout: float = 2.0
     contact: ContactConfig = ContactConfig()
+    # The arm's own stop on force during an approach, where it has one (``supports_stop_force``: the simulated
+    # arm). A host that polls late (a busy computer) cannot then push the probe past the detector's f_max; at
+    # the app's coarse speed the detector stops the arm at ~12-16 N, so this never ends a timely approach.
+    controller_stop_force: float | None = 30.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,7 +197,10 @@ def _bias(sensor: ForceSensor, det: ContactDetector, clock: Clock, cfg: GuardedM
 def _approach(arm: MotionArm, sensor: ForceSensor, det: ContactDetector, d: np.ndarray, speed: float,
               travel: float, clock: Clock, cfg: GuardedMoveConfig) -> tuple[np.ndarray, ContactEvent] | None:
     """Move along ``d`` until the detector fires (returns tip position and onset) or ``travel`` is done."""
-    arm.start_move(d * travel, speed)
+    if cfg.controller_stop_force is not None and getattr(arm, "supports_stop_force", False):
+        arm.start_move(d * travel, speed, stop_force=cfg.controller_stop_force)
+    else:
+        arm.start_move(d * travel, speed)
     try:
         while True:
             clock.sleep(cfg.poll_period)

@@ -234,6 +234,7 @@ class SimulatedArm:
     """A motion-capable arm in the simulated world (implements :class:`~touchreg.hardware.arm.MotionArm`)."""
 
     supports_motion = True
+    supports_stop_force = True  # start_move(..., stop_force=F): the controller ends the move at |F| (no host poll)
 
     def __init__(self, world: SimulatedWorld, start: np.ndarray, config: SimArmConfig) -> None:
         self.world = world
@@ -243,6 +244,8 @@ class SimulatedArm:
         self._t0 = world.time
         self._t1 = world.time
         self.protective_stop = False
+        self._stop_force: float | None = None  # this move's own stop on force (start_move(stop_force=...))
+        self.force_stopped = False  # the last move ended on it
         self._R = np.eye(3)  # robot-from-flange: the wrist orientation
 
     @property
@@ -285,7 +288,10 @@ class SimulatedArm:
     def is_moving(self) -> bool:
         return self.world.time < self._t1
 
-    def start_move(self, delta: np.ndarray, speed: float) -> None:
+    def start_move(self, delta: np.ndarray, speed: float, stop_force: float | None = None) -> None:
+        """Move by ``delta`` at ``speed``; with ``stop_force`` the arm ends the move itself at the first sample
+        whose contact force exceeds it (a controller-side guard, on the simulated clock: however late the
+        host polls, the probe is not pushed further)."""
         delta = np.asarray(delta, dtype=float).reshape(3)
         speed = float(speed)
         if not (speed > 0 and np.all(np.isfinite(delta))):
@@ -301,6 +307,13 @@ class SimulatedArm:
             else:
                 self._vel, self._t1 = delta / dist * speed, now + dist / speed
             self.protective_stop = False
+            self._stop_force = None if stop_force is None else float(stop_force)
+            self.force_stopped = False
+
+    def _halt_at(self, t: float) -> None:
+        """End the current move at time ``t`` (under the world lock): positions after ``t`` stay at p(t)."""
+        if t < self._t1:
+            self._t1 = max(float(t), self._t0)
 
     def move_to(self, target: np.ndarray, speed: float) -> None:
         self.move_relative(np.asarray(target, float) - self.true_tip_position(), speed)
@@ -405,6 +418,12 @@ class SimulatedForceSensor(BufferedSensor):
         w, cfg, rng = self.world, self.world.sensor_config, self.world.rng
         arm = w.arm
         f = w.contact_force(arm.positions_at(ts), arm.velocities_at(ts))
+        if arm._stop_force is not None and arm.is_moving():
+            over = np.linalg.norm(f, axis=1) > arm._stop_force
+            if over.any():
+                arm._halt_at(float(ts[int(np.argmax(over))]))
+                arm.force_stopped = True
+                f = w.contact_force(arm.positions_at(ts), arm.velocities_at(ts))
         if arm.config.protective_stop_force is not None:
             over = np.linalg.norm(f, axis=1) > arm.config.protective_stop_force
             if over.any() and arm.is_moving():

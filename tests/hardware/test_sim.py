@@ -8,6 +8,8 @@ spreads like the uniform sampling/poll phases plus the arm's position noise
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -216,21 +218,42 @@ def test_aborts_no_contact_overforce_and_stale(model, pose) -> None:
     assert world.true_distance(world.arm.true_tip_position())[0] > 4.0  # stopped within ~0.1 mm of travel
 
 
-def test_a_late_stop_after_the_coarse_contact_is_an_overforce_and_unloads(model, pose) -> None:
-    """A host that polls the sensor late (here every 0.25 s, at 20 units/s onto a 20 N/unit contact) stops the
-    coarse approach after the force passed the limit. That is reported as the overforce it was, and the probe is
-    unloaded; it was reported as stale data, and the arm stayed where it was, still pressing."""
+def test_a_late_host_is_stopped_by_the_arm_and_without_that_is_an_overforce(model, pose) -> None:
+    """A host that polls the sensor late (here every 0.25 s, at 20 units/s onto a 20 N/unit contact) would stop
+    the coarse approach only after the force passed the detector's 40 N limit. With the arm's own stop on force
+    (``controller_stop_force``, 30 N) the move ends there and the touch completes; without it, that is reported
+    as the overforce it was and the probe is unloaded (it was reported as stale data, and the arm stayed, still
+    pressing)."""
+    late = GuardedMoveConfig(coarse_speed=20.0, poll_period=0.25)
+    top = surface_spots(model, pose, np.random.default_rng(2), 1, (0.0, 3.0))[0][0]
+    results = {}
+    for guard in (None, 30.0):  # the same world twice: the same samples, the same late polls
+        world = SimulatedWorld(model, pose, seed=8)
+        world.sensor.start()
+        world.arm.teleport(top + 3 * UP)
+        r = guarded_move(world.arm, world.sensor, -UP, dataclasses.replace(late, controller_stop_force=guard))
+        world.step(0.2)
+        results[guard] = (r, world.arm.force_stopped, world.true_distance(world.arm.true_tip_position())[0])
+    r, _, clearance = results[None]
+    assert not r.ok and r.reason == "overforce", (r.reason, r.message)
+    assert "before the arm stopped after the coarse contact" in r.message and "limit 40 N" in r.message
+    assert clearance > 0.3  # backed off: the probe is unloaded
+    r, stopped, _ = results[30.0]
+    assert r.ok, (r.reason, r.message)
+    assert r.peak_force < 40.0
+
+
+def test_the_arms_stop_on_force_ends_the_move_at_the_first_sample_over_it(model, pose) -> None:
     world = SimulatedWorld(model, pose, seed=8)
     world.sensor.start()
     top = surface_spots(model, pose, np.random.default_rng(2), 1, (0.0, 3.0))[0][0]
-    world.arm.teleport(top + 3 * UP)
-    late = GuardedMoveConfig(coarse_speed=20.0, poll_period=0.25)
-    r = guarded_move(world.arm, world.sensor, -UP, late)
-    assert not r.ok and r.reason == "overforce", (r.reason, r.message)
-    assert "before the arm stopped after the coarse contact" in r.message and "limit 40 N" in r.message
-    assert not world.arm.is_moving()
-    world.step(0.2)
-    assert world.true_distance(world.arm.true_tip_position())[0] > 0.3  # backed off: the probe is unloaded
+    world.arm.teleport(top + 1 * UP)
+    world.arm.start_move(-5 * UP, 20.0, stop_force=30.0)
+    world.step(1.0)  # one late look, as a starved host gets
+    assert world.arm.force_stopped and not world.arm.is_moving()
+    f = np.linalg.norm(world.contact_force(world.arm.true_tip_position()[None]), axis=1)[0]
+    # stopped at the first 100 Hz sample over 30 N: at most one sample period (0.2 units, 4 N) past it
+    assert 30.0 < f < 34.5, f
 
 
 def test_protective_stop_without_a_guard(model, pose) -> None:
