@@ -23,6 +23,13 @@ hypothetical contact ``c`` from the FIRST contact ``c_0``, robot frame). For a p
   ``origin = R_q a + b_q = p0_q + R_q (a - c_0)``, ``direction = R_q (0, 0, -1)``; its first hit ``x``
   (ball centre) at distance ``t`` is the expected contact, ``c = a - t z_R``, so
   ``u = (o_x, o_y, h - t)``.
+* automatic along the normal (``Scenario.approach = "normal"``, beyond the paper): ``Gamma_m`` is a straight
+  approach planned under the most probable particle (:func:`touchreg.core.simulation.normal_candidates`): start
+  ``a`` (robot frame, a stand-off ``h`` out along the outward normal of a sampled surface point) and unit direction
+  ``d`` (the inward normal). Under ``q`` the ray is ``origin = p0_q + R_q (a - c_0)``, ``direction = R_q d``; its
+  first hit at distance ``t`` gives ``c = a + t d``, ``u = (a - c_0) + t d``, and the approach is ``d`` for every
+  ``q``. A vertical descent is the special case ``a - c_0 = (o_x, o_y, h)``, ``d = -z_R``
+  (:func:`straight_approaches`; an all-vertical candidate list keeps the descent code as it was).
 * human-guided (Sec. IV-C): ``Gamma_m`` is a point on the probe-accessible surface (object frame); the
   operator's ball centre is ``g = closest(Gamma_m) + r n``. If ``q`` is right, the robot-frame contact is
   ``c = R_q^T (g - b_q)``; the paper's "motion from the current position" is
@@ -37,8 +44,9 @@ candidate is taken. Misses never reach ``contact_update``.
 
 All ``M * C`` hypothetical updates go through ``contact_update`` in one call of ``M*C*K`` rows and the
 entropies through one batched estimator call (rows of missed draws are left out of both). When the
-filter is told approach directions, the hypothetical contacts carry theirs too (``-z_R`` for a descent,
-``-R_q^T n(Gamma_m)`` for the operator), so the facing term weighs them as it will weigh the real one.
+filter is told approach directions, the hypothetical contacts carry theirs too (``-z_R`` for a descent, ``d``
+for a straight approach, ``-R_q^T n(Gamma_m)`` for the operator), so the facing term weighs them as it will
+weigh the real one.
 
 Kernel width. ``sigma`` defaults to the measurement scale ``sqrt(sigma_f^2 + sigma_z^2)`` (0.32 with the
 paper's noise). Measured (24-48 paired trials, ``--stop truth``): on B auto 0.5x-4x gave 29-35 contacts
@@ -75,7 +83,7 @@ import numpy as np
 
 from .entropy import rbpf_entropy
 from .filter import RBPF, contact_update
-from .simulation import Scenario, Touch, random_candidates
+from .simulation import Scenario, Touch, touch_candidates
 
 # Position estimators of the paper (Table I columns) and the variants beyond it. "random" lives in
 # simulation.RandomSelector.
@@ -153,7 +161,7 @@ class EntropySelector:
     def select_with_scores(self, filt: RBPF, scenario: Scenario, rng: np.random.Generator) -> SelectionResult:
         """Algorithm 1: random candidates of the scenario's mode, scored; the result keeps the scores."""
         t0 = time.perf_counter()
-        candidates = random_candidates(filt.model, scenario, self.M * self.pool, rng)
+        candidates = touch_candidates(filt, scenario, self.M * self.pool, rng)
         proxy = None
         if self.pool > 1 or self.proxy_only:
             pre = self.information_gain(filt, scenario, candidates, rng)
@@ -326,6 +334,16 @@ def expected_displacements(
     M, C = q.shape
     p0 = ps.anchor[q]  # (M,C,3)
     Rq = ps.rotation[q]  # (M,C,3,3)
+    if scenario.mode == "auto" and any(t.direction is not None for t in candidates):
+        a_minus_c0, d = straight_approaches(filt, candidates)  # (M,3) each, robot frame
+        origin = p0 + np.einsum("mcab,mb->mca", Rq, a_minus_c0)
+        direction = np.einsum("mcab,mb->mca", Rq, d)  # R_q d
+        rays = model.raycast(origin.reshape(-1, 3), direction.reshape(-1, 3))
+        hit = rays.hit.reshape(M, C)
+        t = np.where(hit, rays.t.reshape(M, C), 0.0)
+        u = a_minus_c0[:, None, :] + t[..., None] * d[:, None, :]  # c - c_0 = (a - c_0) + t d
+        u[~hit] = 0.0
+        return u, hit, rays.points.reshape(M, C, 3)
     if scenario.mode == "auto":
         offs = np.array([t.xy_offset for t in candidates], float)  # (M,2)
         h = model.scale
@@ -348,6 +366,16 @@ def expected_displacements(
     return u, hit, np.broadcast_to(g[:, None, :], (M, C, 3)).copy()
 
 
+def straight_approaches(filt: RBPF, candidates: list[Touch]) -> tuple[np.ndarray, np.ndarray]:
+    """Automatic candidates as straight approaches, robot frame: ``a - c_0`` (M,3) from the first contact and the
+    unit direction (M,3); a vertical descent is ``a - c_0 = (o_x, o_y, h)``, ``d = -z_R``."""
+    h = filt.model.scale
+    a = np.array([np.asarray(t.start, float) - filt.c0 if t.direction is not None
+                  else [t.xy_offset[0], t.xy_offset[1], h] for t in candidates], float)
+    d = np.array([t.direction if t.direction is not None else (0.0, 0.0, -1.0) for t in candidates], float)
+    return a, d
+
+
 def _uses_approaches(filt: RBPF) -> bool:
     a = getattr(filt, "approaches", None)
     return a is not None and bool(np.isfinite(np.asarray(a, float)).any())
@@ -355,9 +383,12 @@ def _uses_approaches(filt: RBPF) -> bool:
 
 def expected_approaches(filt: RBPF, scenario: Scenario, candidates: list[Touch], q: np.ndarray) -> np.ndarray:
     """Direction the probe moves into each hypothetical contact (robot frame, unit), (M, C, 3): ``-z_R`` for
-    a descent; for the operator, into the surface at ``Gamma_m`` under ``q``'s rotation,
+    a descent, the planned direction ``d`` of a straight approach; for the operator, into the surface at
+    ``Gamma_m`` under ``q``'s rotation,
     ``-R_q^T n(Gamma_m)`` (as :meth:`touchreg.core.simulation.World.approach` does under the truth)."""
     M, C = q.shape
+    if scenario.mode == "auto" and any(t.direction is not None for t in candidates):
+        return np.broadcast_to(straight_approaches(filt, candidates)[1][:, None, :], (M, C, 3)).copy()
     if scenario.mode == "auto":
         return np.broadcast_to(np.array([0.0, 0.0, -1.0]), (M, C, 3)).copy()
     normal = filt.model.query(np.array([t.surface_point for t in candidates], float)).normal  # (M,3)

@@ -4,7 +4,9 @@ Pure: a trial is a function of the mesh model, the scenario, the selector and a 
 
 Robot frame. The simulated robot reports ball-centre positions ``c`` in its own frame; the hidden truth
 is object-from-robot ``x_O = R* x_R + b*``. In the automatic mode the probe descends along the robot's
--z axis; in the human-guided mode the operator touches a chosen surface point from any direction.
+-z axis (``Scenario.approach = "vertical"``, the paper's set-up) or, with ``approach = "normal"``, moves along
+the inward surface normal of a candidate point from a stand-off on its accessible side (:func:`normal_candidates`);
+in the human-guided mode the operator touches a chosen surface point from any direction.
 Every simulated contact carries isotropic Gaussian noise (``Scenario.noise``, 0.1 in the paper) and, optionally, a
 constant offset ``Scenario.bias`` along the approach (a contact detector with latency reports the probe that far
 past the true contact).
@@ -13,7 +15,7 @@ past the true contact).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -44,6 +46,9 @@ class Truth(Pose):
         return self.apply(c_robot)
 
 
+APPROACHES = ("vertical", "normal")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Everything about a simulated experiment except the touch-selection method."""
@@ -59,6 +64,11 @@ class Scenario:
     auto_angle_deg: float = 10.0  # truth angles uniform in +- this (auto)
     human_angle_deg: tuple[float, float, float] = (20.0, 20.0, 180.0)
     human_z_halfwidth: float = 10.0
+    approach: str = "vertical"  # automatic touches: "vertical" descents (the paper) | "normal" (normal_candidates)
+
+    def __post_init__(self) -> None:
+        if self.approach not in APPROACHES:
+            raise ValueError(f"unknown approach {self.approach!r}; choose from {', '.join(APPROACHES)}")
 
     @staticmethod
     def for_model(model, mode: str, center_xy=None, auto_faces=None, human_faces=None, **kw) -> Scenario:
@@ -78,11 +88,15 @@ class Scenario:
 
 @dataclass(frozen=True)
 class Touch:
-    """A touch to make: an automatic x-y offset (robot frame, from the first contact) or a surface point
-    (object frame) for the operator."""
+    """A touch to make: an automatic x-y offset (robot frame, from the first contact; a vertical descent), an
+    automatic straight approach (``start`` and unit ``direction``, robot frame; ``target`` the object-frame ball
+    centre it aims at under the pose it was planned with), or a surface point (object frame) for the operator."""
 
     xy_offset: np.ndarray | None = None
     surface_point: np.ndarray | None = None
+    start: np.ndarray | None = None
+    direction: np.ndarray | None = None
+    target: np.ndarray | None = None
 
 
 class Selector(Protocol):
@@ -100,6 +114,74 @@ def random_candidates(model, scenario: Scenario, m: int, rng: np.random.Generato
     return [Touch(surface_point=p) for p in pts]
 
 
+def touch_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Generator) -> list[Touch]:
+    """``m`` random candidate touches of the scenario's mode and approach (automatic normal approaches need the
+    filter: they are planned under its most probable particle)."""
+    if scenario.mode == "auto" and scenario.approach == "normal":
+        return normal_candidates(filt, scenario, m, rng)
+    return random_candidates(filt.model, scenario, m, rng)
+
+
+def reference_pose(filt: RBPF) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, b)`` of the highest-weight particle (object-from-robot, ``x_O = R x_R + b``): the pose a normal
+    approach is planned and checked under."""
+    ps = filt.particles
+    j = int(np.argmax(ps.log_weight))
+    R = ps.rotation[j]
+    return R, ps.anchor[j] - R @ filt.c0
+
+
+def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarray, normal: np.ndarray,
+                          standoff: float, tol: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Straight approaches along the inward normal to object-frame ball centres ``target`` (N,3) with outward
+    normals ``normal`` (N,3), planned under the pose ``(R, b)``: the robot-frame start ``target_R + standoff n_R``,
+    the direction ``-n_R``, and whether the approach is accessible (N,) bool. Accessible means, under that pose:
+
+    * the probe never moves upward (``n_R,z >= 0``): an approach from below cannot come through the table;
+    * the ball centre at the target is at least the probe radius above the support plane (the table the part
+      sits on: the plane through its lowest vertex), so the whole path, which descends, is above it too;
+    * the straight path from the start to the target is free: the probe ball cast from the start along the
+      direction first touches the part at the target (within ``tol``), not through another face or the part.
+
+    The stand-off is the part's diagonal, as for a vertical descent: the start is outside the part under any
+    pose near this one."""
+    target, normal = np.atleast_2d(target), np.atleast_2d(normal)
+    tol = 1e-4 * model.scale if tol is None else tol
+    g = (target - b) @ R  # R^T (x_O - b): ball centre, robot frame
+    n_R = normal @ R
+    start = g + standoff * n_R
+    direction = -n_R
+    support = float(np.min((model.vertices @ R)[:, 2] - (b @ R)[2]))
+    ok = (n_R[:, 2] >= 0.0) & (g[:, 2] >= support + model.probe_radius)
+    if ok.any():
+        rays = model.raycast(target[ok] + standoff * normal[ok], -normal[ok])
+        ok[ok] = rays.hit & (np.abs(rays.t - standoff) <= tol)
+    return start, direction, ok
+
+
+def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Generator,
+                      rounds: int = 20) -> list[Touch]:
+    """``m`` automatic touches along the inward surface normal: points uniform on the scenario's ``human_faces``
+    (everything but the faces that look down), kept if, under the most probable particle, their robot-frame ball
+    centre lies in the automatic touch region (x-y within ``touch_halfwidth`` of the first contact, as the
+    vertical descents) and the approach is accessible (:func:`accessible_approaches`). Should too few be found in
+    ``rounds`` batches, vertical descents fill the list (always accessible)."""
+    model = filt.model
+    R, b = reference_pose(filt)
+    out: list[Touch] = []
+    for _ in range(rounds):
+        pts, faces = model.sample_surface(4 * m, rng, face_mask=scenario.human_faces)
+        n = model.face_normals[faces]
+        target = pts + model.probe_radius * n
+        start, direction, ok = accessible_approaches(model, R, b, target, n, model.scale)
+        near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
+        for i in np.flatnonzero(ok & near)[: m - len(out)]:
+            out.append(Touch(start=start[i], direction=direction[i], target=target[i]))
+        if len(out) == m:
+            return out
+    return out + random_candidates(model, replace(scenario, approach="vertical"), m - len(out), rng)
+
+
 @dataclass
 class RandomSelector:
     """The baseline of every table: a uniformly random touch."""
@@ -107,7 +189,7 @@ class RandomSelector:
     name: str = "random"
 
     def select(self, filt: RBPF, scenario: Scenario, rng: np.random.Generator) -> Touch:
-        return random_candidates(filt.model, scenario, 1, rng)[0]
+        return touch_candidates(filt, scenario, 1, rng)[0]
 
 
 class World:
@@ -137,9 +219,19 @@ class World:
             return None
         return self.truth.to_robot(hit.points[0])
 
+    def straight(self, start: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+        """Exact ball-centre contact of a straight approach from robot-frame ``start`` along ``direction``."""
+        hit = self.model.raycast(self.truth.to_object(start)[None], (self.truth.R @ direction)[None])
+        if not hit.hit[0]:
+            return None
+        return self.truth.to_robot(hit.points[0])
+
     def approach(self, t: Touch) -> np.ndarray:
-        """Direction the probe moves into the contact (robot frame): -z for a descent; for the operator,
-        into the surface along its normal (what the F/T force direction tells the app)."""
+        """Direction the probe moves into the contact (robot frame): -z for a descent, the planned direction of a
+        straight approach; for the operator, into the surface along its normal (what the F/T force direction
+        tells the app)."""
+        if t.direction is not None:
+            return np.asarray(t.direction, float)
         if t.xy_offset is not None:
             return np.array([0.0, 0.0, -1.0])
         q = self.model.query(np.asarray(t.surface_point)[None])
@@ -147,6 +239,10 @@ class World:
 
     def touch(self, t: Touch) -> np.ndarray | None:
         """The measured contact (robot frame, with noise) for a touch, or None for no contact."""
+        if t.direction is not None:
+            d = np.asarray(t.direction, float)
+            c = self.straight(np.asarray(t.start, float), d)
+            return None if c is None else self._noisy(c, d)
         if t.xy_offset is not None:
             c = self.descend(self.c0_true[:2] + t.xy_offset)
             return None if c is None else self._noisy(c, np.array([0.0, 0.0, -1.0]))

@@ -21,7 +21,7 @@ import numpy as np
 
 from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
 from ...core.noise import NoiseGrid
-from ...core.simulation import TrialSettings, run_trial, summarize
+from ...core.simulation import APPROACHES, TrialSettings, run_trial, summarize
 from ..catalogue import METHODS, add_units_argument, get_model, get_scenario, make_selector
 
 
@@ -39,6 +39,7 @@ class Experiment:
     units: str | None = None  # the mesh file's unit (--units); models are in mm
     contact_noise: float = 0.1  # the simulated contacts' isotropic noise (std, mesh units)
     contact_bias: float = 0.0  # their constant offset along the approach
+    approach: str = "vertical"  # automatic touches: vertical descents (the paper) or along the surface normal
 
 
 _MODELS: dict = {}
@@ -48,6 +49,8 @@ def run_one(exp: Experiment, seed: int) -> dict:
     model = get_model(exp.object, exp.probe_radius, exp.units)
     scenario = get_scenario(exp.object, model, exp.mode)
     selector = make_selector(exp.method, exp.selector_options)
+    if exp.approach != scenario.approach:
+        scenario = replace(scenario, approach=exp.approach)
     if exp.hardware == "none":
         if (scenario.noise, scenario.bias) != (exp.contact_noise, exp.contact_bias):
             scenario = replace(scenario, noise=exp.contact_noise, bias=exp.contact_bias)
@@ -319,6 +322,7 @@ def add_parser(sub) -> None:
                    help="contacts from a Gaussian draw (none) or through the simulated cell or the UR driver and "
                         "its fake (touchreg table --help); automatic mode only")
     add_noise_arguments(p)
+    add_approach_argument(p)
     p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
     add_scheduler_argument(p)
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
@@ -357,6 +361,21 @@ def add_noise_arguments(p, default=None) -> None:
     p.add_argument("--noise-model", choices=NOISE_MODELS, default=dflt("noise_model"),
                    help="fixed: the model noise as given; learned: noise-scale hypotheses weighted by the contacts "
                         f"(docs/design.md, Estimator; default {d['noise_model']})")
+
+
+def add_approach_argument(p, default=None) -> None:
+    """``--approach``: how automatic touches move into the part (``default``: e.g. argparse.SUPPRESS)."""
+    p.add_argument("--approach", choices=APPROACHES, default="vertical" if default is None else default,
+                   help="automatic mode: vertical descents (the paper's set-up, default) or along the inward surface "
+                        "normal of each candidate point from its accessible side (docs/design.md, Approach)")
+
+
+def approach_problem(approach: str, hardware: str) -> str | None:
+    """Why an approach cannot run with this contact source (None: it can)."""
+    if approach != "vertical" and hardware != "none":
+        return (f"--approach {approach} runs with the Gaussian contacts only (--hardware none): the cell's "
+                "automatic touches are guarded descents")
+    return None
 
 
 def add_scheduler_argument(p) -> None:
@@ -418,9 +437,13 @@ def main(args: argparse.Namespace) -> int:
         print(f"touchreg simulate: with --hardware {args.hardware} the contact error comes out of the cell; "
               "--contact-noise and --contact-bias set the Gaussian draw only (--hardware none)", file=sys.stderr)
         return 2
+    problem = approach_problem(args.approach, args.hardware)
+    if problem:
+        print(f"touchreg simulate: {problem}", file=sys.stderr)
+        return 2
     exp = Experiment(args.object, args.mode, args.method, settings_from_args(args), args.probe_radius,
                      hardware=args.hardware, units=args.units, contact_noise=args.contact_noise,
-                     contact_bias=args.contact_bias)
+                     contact_bias=args.contact_bias, approach=args.approach)
     seeds = trial_seeds(args.seed, args.trials)
     t0 = time.perf_counter()
     workers = min(args.workers, args.trials)
@@ -442,7 +465,7 @@ def main(args: argparse.Namespace) -> int:
                 "tol_translation": args.tol_translation, "tol_rotation_deg": args.tol_rotation,
                 "max_contacts": args.max_contacts, "seed": args.seed, "workers": workers,
                 "contact_noise": args.contact_noise, "contact_bias": args.contact_bias,
-                "scheduler": args.scheduler}
+                "approach": args.approach, "scheduler": args.scheduler}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"trials": trials, "summary": summary, "meta": meta}, indent=1))
         print(f"wrote {args.json}")

@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 
 from ...core.filter import ParticleSchedule
-from ...core.simulation import summarize
+from ...core.simulation import APPROACHES, summarize
 from ..catalogue import METHODS, get_model
 from ..meshes import MESH_UNITS
 from .cell import HARDWARE
@@ -50,8 +50,10 @@ from .simulate import (
     NOISE_DEFAULTS,
     ClusterError,
     Experiment,
+    add_approach_argument,
     add_noise_arguments,
     add_scheduler_argument,
+    approach_problem,
     check_scheduler,
     default_workers,
     run_trials,
@@ -112,6 +114,7 @@ SETTING_DEFAULTS: dict[str, object] = {
     "hardware": "none",
     "units": None,
     **NOISE_DEFAULTS,
+    "approach": "vertical",
 }
 SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
 RUN_FILE = "table1_run.json"  # the settings, written before the first trial
@@ -150,6 +153,7 @@ def add_parser(sub) -> None:
     p.add_argument("--units", choices=tuple(MESH_UNITS), default=S,
                    help="the unit of the mesh files in --objects (converted to mm; default: taken as mm)")
     add_noise_arguments(p, S)
+    add_approach_argument(p, S)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -157,12 +161,13 @@ def add_parser(sub) -> None:
 def build_jobs(objects: list[str], modes: list[str], methods: list[str], settings, trials: int,
                seed: int, options: dict | None = None, hardware: str = "none",
                units: str | None = None, contact_noise: float = NOISE_DEFAULTS["contact_noise"],
-               contact_bias: float = NOISE_DEFAULTS["contact_bias"]) -> list[tuple[Experiment, int]]:
+               contact_bias: float = NOISE_DEFAULTS["contact_bias"],
+               approach: str = "vertical") -> list[tuple[Experiment, int]]:
     """All (experiment, seed) jobs, seed-major so the progress bar's ETA sees every cell early."""
     seeds = trial_seeds(seed, trials)
     opts = dict(options or {})
     cells = [Experiment(o, mo, me, settings, selector_options={} if me == "random" else opts, hardware=hardware,
-                        units=units, contact_noise=contact_noise, contact_bias=contact_bias)
+                        units=units, contact_noise=contact_noise, contact_bias=contact_bias, approach=approach)
              for o in objects for mo in modes for me in methods]
     return [(exp, s) for s in seeds for exp in cells]
 
@@ -216,6 +221,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
     )
     if meta["stop"] == "truth":
         lines.append("With `--stop truth` trials end at the truth criterion, so few or no declarations are seen.")
+    if meta.get("approach", "vertical") != "vertical":
+        lines += ["", f"Automatic touches approach along the inward surface normal (--approach {meta['approach']}; "
+                      "the paper's are vertical descents)."]
     hardware = meta.get("hardware", "none")
     for mode in dict.fromkeys(r["mode"] for r in rows):
         mrows = [r for r in rows if r["mode"] == mode]
@@ -387,7 +395,7 @@ def read_run_file(out: Path) -> dict:
     try:
         run = json.loads(path.read_text())
         # a run started before a setting existed ran with its default (hardware, units and the noise came later)
-        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS}
+        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS, "approach": "vertical"}
         missing = set(SETTING_DEFAULTS) - set(run["settings"])
         if run.get("format") != 1 or set(run["settings"]) - set(SETTING_DEFAULTS) or missing - set(later):
             raise ValueError("unknown format")
@@ -439,6 +447,11 @@ def _invalid(s: dict) -> str | None:
             NOISE_DEFAULTS["contact_noise"], NOISE_DEFAULTS["contact_bias"]):
         return (f"with --hardware {s['hardware']} the contact error comes out of the cell; --contact-noise and "
                 "--contact-bias set the Gaussian draw only (--hardware none)")
+    if s["approach"] not in APPROACHES:
+        return f"unknown approach {s['approach']!r}; choose from {', '.join(APPROACHES)}"
+    problem = approach_problem(s["approach"], s["hardware"])
+    if problem:
+        return problem
     try:
         for o in s["objects"]:
             get_model(o, units=s["units"])
@@ -499,7 +512,8 @@ def main(args: argparse.Namespace) -> int:
             return 2
     settings = settings_from_args(argparse.Namespace(**s))
     jobs = build_jobs(s["objects"], s["modes"], s["methods"], settings, s["trials"], s["seed"],
-                      s["selector_options"], s["hardware"], s["units"], s["contact_noise"], s["contact_bias"])
+                      s["selector_options"], s["hardware"], s["units"], s["contact_noise"], s["contact_bias"],
+                      s["approach"])
     keys = [_trial_key(exp, seed) for exp, seed in jobs]
     if not resuming:
         write_run_file(out, s, command, trial_fingerprint())
@@ -537,7 +551,7 @@ def main(args: argparse.Namespace) -> int:
         "tol_rotation_deg": s["tol_rotation"], "workers": workers, "scheduler": args.scheduler,
         "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
         "hardware": s["hardware"], "units": s["units"],
-        **{k: s[k] for k in NOISE_DEFAULTS},
+        **{k: s[k] for k in NOISE_DEFAULTS}, "approach": s["approach"],
     }
     rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"], s["hardware"])
     for p in write_outputs(out, rows, records, meta):
