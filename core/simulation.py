@@ -153,8 +153,8 @@ def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarra
     direction = -n_R
     support = float(np.min((model.vertices @ R)[:, 2] - (b @ R)[2]))
     ok = (n_R[:, 2] >= 0.0) & (g[:, 2] >= support + model.probe_radius)
-    if ok.any():
-        rays = model.raycast(target[ok] + standoff * normal[ok], -normal[ok])
+    if ok.any():  # the ray stops at the target's distance: no farther hit matters
+        rays = model.raycast(target[ok] + standoff * normal[ok], -normal[ok], standoff + tol)
         ok[ok] = rays.hit & (np.abs(rays.t - standoff) <= tol)
     return start, direction, ok
 
@@ -170,12 +170,13 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
     R, b = reference_pose(filt)
     out: list[Touch] = []
     for _ in range(rounds):
-        pts, faces = model.sample_surface(4 * m, rng, face_mask=scenario.human_faces)
+        pts, faces = model.sample_surface(2 * m, rng, face_mask=scenario.human_faces)
         n = model.face_normals[faces]
         target = pts + model.probe_radius * n
-        start, direction, ok = accessible_approaches(model, R, b, target, n, model.scale)
         near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
-        for i in np.flatnonzero(ok & near)[: m - len(out)]:
+        target, n = target[near], n[near]  # (the region first: the path check casts a ray per point)
+        start, direction, ok = accessible_approaches(model, R, b, target, n, model.scale)
+        for i in np.flatnonzero(ok)[: m - len(out)]:
             out.append(Touch(start=start[i], direction=direction[i], target=target[i]))
         if len(out) == m:
             return out
