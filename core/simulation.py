@@ -141,7 +141,9 @@ def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarra
     * the ball centre at the target is at least the probe radius above the support plane (the table the part
       sits on: the plane through its lowest vertex), so the whole path, which descends, is above it too;
     * the straight path from the start to the target is free: the probe ball cast from the start along the
-      direction first touches the part at the target (within ``tol``), not through another face or the part.
+      direction first touches the part at the target (within ``tol``), not through another face or the part;
+    * the start is reachable straight down from above the part (the travel an arm makes: up to a safe height,
+      across, down to the start): the ball cast upward from the start touches nothing.
 
     The stand-off is the part's diagonal, as for a vertical descent: the start is outside the part under any
     pose near this one."""
@@ -154,8 +156,10 @@ def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarra
     support = float(np.min((model.vertices @ R)[:, 2] - (b @ R)[2]))
     ok = (n_R[:, 2] >= 0.0) & (g[:, 2] >= support + model.probe_radius)
     if ok.any():  # the ray stops at the target's distance: no farther hit matters
-        rays = model.raycast(target[ok] + standoff * normal[ok], -normal[ok], standoff + tol)
-        ok[ok] = rays.hit & (np.abs(rays.t - standoff) <= tol)
+        start_o = target[ok] + standoff * normal[ok]  # the start, object frame
+        rays = model.raycast(start_o, -normal[ok], standoff + tol)
+        up = model.raycast(start_o, R[:, 2], 2.0 * model.scale)  # robot +z, object frame
+        ok[ok] = rays.hit & (np.abs(rays.t - standoff) <= tol) & ~up.hit
     return start, direction, ok
 
 

@@ -84,6 +84,13 @@ def test_the_accessibility_rule_refuses_the_support_side_and_a_blocked_path():
     _, direction, ok = accessible_approaches(model, R, b, targets, normals, model.scale)
     assert ok.tolist() == [True, False, False, True]
     assert direction[2, 2] > 0  # the base would be approached upward, through the table
+    # a roof over the part (a plate held high above it): the path to the side face is free, but its start cannot
+    # be reached from above
+    roof = trimesh.creation.box(extents=(600.0, 600.0, 2.0))
+    roof.apply_translation((0.0, 0.0, 80.0))
+    roofed = MeshModel(trimesh.util.concatenate([base, roof]))
+    _, _, ok = accessible_approaches(roofed, R, b, targets[3:], normals[3:], model.scale)
+    assert not ok[0]
     # tilted: the support plane follows the part (its lowest vertex), and a side face that now looks down is
     # refused while the one that looks up stays accessible
     R = euler_zyx_matrix(np.radians([0.0, 10.0, 0.0]))  # rotation about y
