@@ -47,11 +47,19 @@ def object_name(spec: str) -> str | None:
     return None
 
 
-def get_scenario(spec: str, model, mode: str) -> Scenario:
+def get_scenario(spec: str, model, mode: str, approach: str = "vertical",
+                 approach_standoff: float | None = None) -> Scenario:
     """Scenario for a shipped object (its prior centre) or any mesh (bounding-box centre); the faces a
-    descending probe or an operator can touch come from the mesh (occlusion-aware)."""
+    descending probe or an operator can touch come from the mesh (occlusion-aware). ``approach``: how automatic
+    touches move in (``vertical`` descents, the paper's, or along the surface ``normal``, starting
+    ``approach_standoff`` out; None: the part's diagonal)."""
+    import dataclasses
+
     import trimesh
 
+    if approach != "vertical" or approach_standoff is not None:
+        return dataclasses.replace(get_scenario(spec, model, mode), approach=approach,
+                                   approach_standoff=approach_standoff)
     key = (spec, id(model), mode)
     if key not in _SCENARIOS:
         mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)

@@ -14,7 +14,9 @@ filter anything but what a person would:
 3. until the session says converged (or ``max_contacts``). A suggestion that cannot be reached (the
    approach path is blocked) or whose approach finds nothing is skipped and a new one asked for.
 
-Automatic mode (paper Sec. IV-B): guarded descents along the robot's -z at the selected x-y positions.
+Automatic mode (paper Sec. IV-B): guarded descents along the robot's -z at the selected x-y positions, or, with
+the session's ``approach = "normal"``, guarded moves along the selected straight approaches (from a start reached
+straight down from the safe height).
 
 The same code runs without a browser (tests: a stepped simulation, the :class:`Session` directly) and
 live in the web app (``touchreg serve --scripted-operator``: real-time simulation, through the app's own
@@ -192,6 +194,21 @@ class ScriptedOperator:
             return None
         return res.position
 
+    def approach_along(self, start, direction, z_safe: float) -> np.ndarray | None:
+        """Automatic mode, ``--approach normal``: travel to the planned ``start`` (up to ``z_safe``, across, straight
+        down: the selection checked that drop and the path under its planning pose) and make a guarded move along
+        ``direction`` (robot frame), up to twice the part's diagonal (the start is one diagonal out)."""
+        start = np.asarray(start, float)
+        if self.rig.workspace is not None and not self.rig.workspace.contains(start):
+            return None  # the rig would refuse the move: skip to the next suggestion
+        self.travel_to(start, z_safe=max(z_safe, float(start[2])))
+        self.stats.touches += 1
+        res = self.rig.guarded(np.asarray(direction, float), max_travel=2.0 * self.model.scale)
+        if not res.ok:
+            self.stats.misses += 1
+            return None
+        return res.position
+
     def travel_to(self, target: np.ndarray, z_safe: float | None = None) -> None:
         """Back off from the surface, up to the safe height, across, and down to ``target`` (free moves).
 
@@ -234,7 +251,10 @@ class ScriptedOperator:
             else:
                 if z_auto is None:
                     z_auto = self.auto_height(view.contacts[0].position)
-                contact = self.descend_at(sug.robot_xy, z_auto)
+                if sug.touch.direction is not None:
+                    contact = self.approach_along(sug.touch.start, sug.touch.direction, z_auto)
+                else:
+                    contact = self.descend_at(sug.robot_xy, z_auto)
             if self.stop_event.is_set():
                 break
             if contact is None:

@@ -65,6 +65,7 @@ class Scenario:
     human_angle_deg: tuple[float, float, float] = (20.0, 20.0, 180.0)
     human_z_halfwidth: float = 10.0
     approach: str = "vertical"  # automatic touches: "vertical" descents (the paper) | "normal" (normal_candidates)
+    approach_standoff: float | None = None  # normal approaches start this far out (None: the part's diagonal)
 
     def __post_init__(self) -> None:
         if self.approach not in APPROACHES:
@@ -179,7 +180,8 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
         target = pts + model.probe_radius * n
         near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
         target, n = target[near], n[near]  # (the region first: the path check casts a ray per point)
-        start, direction, ok = accessible_approaches(model, R, b, target, n, model.scale)
+        standoff = model.scale if scenario.approach_standoff is None else scenario.approach_standoff
+        start, direction, ok = accessible_approaches(model, R, b, target, n, standoff)
         for i in np.flatnonzero(ok)[: m - len(out)]:
             out.append(Touch(start=start[i], direction=direction[i], target=target[i]))
         if len(out) == m:

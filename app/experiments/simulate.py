@@ -47,10 +47,8 @@ _MODELS: dict = {}
 
 def run_one(exp: Experiment, seed: int) -> dict:
     model = get_model(exp.object, exp.probe_radius, exp.units)
-    scenario = get_scenario(exp.object, model, exp.mode)
+    scenario = get_scenario(exp.object, model, exp.mode, exp.approach)
     selector = make_selector(exp.method, exp.selector_options)
-    if exp.approach != scenario.approach:
-        scenario = replace(scenario, approach=exp.approach)
     if exp.hardware == "none":
         if (scenario.noise, scenario.bias) != (exp.contact_noise, exp.contact_bias):
             scenario = replace(scenario, noise=exp.contact_noise, bias=exp.contact_bias)

@@ -35,6 +35,9 @@ from .model import (
 )
 
 # What an action may change, saved before it and put back if it fails.
+# Automatic normal approaches start a quarter of the part's diagonal out: outside the part under the prior's poses
+# and inside the rig's default workspace (the part's box plus 35% of its size, app/rig.default_workspace).
+APPROACH_STANDOFF = 0.25
 _STATE = ("settings", "model", "mesh_spec", "scenario", "features", "_selector", "filt", "prior", "indicated_point",
           "contacts", "rejected", "_history", "derived", "_skips")
 
@@ -137,7 +140,8 @@ class Session:
         spec = str(spec).strip()
         try:
             model = get_model(spec, self.settings.probe_radius, self.settings.units)
-            scenario = get_scenario(spec, model, self.settings.mode)
+            scenario = get_scenario(spec, model, self.settings.mode, self.settings.approach,
+                                    APPROACH_STANDOFF * model.scale)
         except MeshLoadError:
             raise
         except ValueError as exc:  # core.geometry.MeshError and friends
@@ -174,13 +178,14 @@ class Session:
                            for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "noise_model",
                                      "probe_radius"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
-                if (new.mode, new.probe_radius, new.units) != (self.settings.mode, self.settings.probe_radius,
-                                                               self.settings.units):
+                if (new.mode, new.probe_radius, new.units, new.approach) != (
+                        self.settings.mode, self.settings.probe_radius, self.settings.units, self.settings.approach):
                     if self.mesh_spec is not None:
                         from ..catalogue import get_model, get_scenario
 
                         self.model = get_model(self.mesh_spec, new.probe_radius, new.units)
-                        self.scenario = get_scenario(self.mesh_spec, self.model, new.mode)
+                        self.scenario = get_scenario(self.mesh_spec, self.model, new.mode, new.approach,
+                                                     APPROACH_STANDOFF * self.model.scale)
                 if new.method != self.settings.method or new.selector_options != self.settings.selector_options:
                     self._selector = None
                 self.settings = new
@@ -415,6 +420,16 @@ class Session:
         if touch.surface_point is not None:
             q = model.query(np.asarray(touch.surface_point, float)[None])
             point, normal, robot_xy = q.closest[0], q.normal[0], None
+        elif touch.direction is not None:  # a straight approach: where it meets the part under the estimate
+            robot_xy = None
+            origin = est.to_object(np.asarray(touch.start, float))
+            hit = model.raycast(origin[None], (est.rotation @ np.asarray(touch.direction, float))[None])
+            if hit.hit[0]:
+                q = model.query(hit.points[:1])
+                point, normal = q.closest[0], q.normal[0]
+            else:  # expected to miss under the estimate: show the point it was planned for
+                q = model.query(np.asarray(touch.target, float)[None])
+                point, normal = q.closest[0], q.normal[0]
         else:
             c0 = filt.c0
             robot_xy = c0[:2] + np.asarray(touch.xy_offset, float)

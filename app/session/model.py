@@ -18,7 +18,7 @@ from ...core.estimate import PoseEstimate, Residuals, Uncertainty
 from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
 from ...core.noise import NoiseGrid
 from ...core.selection import DEFAULT_METHOD
-from ...core.simulation import Touch
+from ...core.simulation import APPROACHES, Touch
 
 
 class SessionError(RuntimeError):
@@ -101,6 +101,9 @@ class SessionSettings:
     max_contacts: int = 100
     units: str | None = None  # the mesh file's unit (--units mm|cm|m|in); the model is in mm. None: taken as mm
     noise_model: str = "fixed"  # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise)
+    # automatic touches: along the inward surface normal (a 6-axis arm's guarded move takes any direction) or the
+    # paper's vertical descents (docs/design.md, Approach); the human-guided mode ignores it
+    approach: str = "normal"
 
     def __post_init__(self) -> None:
         from ..catalogue import METHODS, make_selector
@@ -119,6 +122,8 @@ class SessionSettings:
             if name == "particle_floor" and value is None:
                 continue
             object.__setattr__(self, name, _checked(name, value, limit))
+        if self.approach not in APPROACHES:
+            raise SettingsError(f"approach must be one of {', '.join(APPROACHES)}, got {self.approach!r}")
         if self.noise_model not in NOISE_MODELS:
             raise SettingsError(f"noise_model must be one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
         if not isinstance(self.selector_options, dict):
@@ -147,9 +152,9 @@ class SessionSettings:
     @classmethod
     def from_dict(cls, d: dict) -> SessionSettings:
         """Settings from a dict (a log's): unknown keys are ignored (older or newer logs); a log from before the
-        noise model was a setting ran with the fixed one."""
+        noise model was a setting ran with the fixed one, from before the approach with vertical descents."""
         names = set(cls.names())
-        return cls(**{"noise_model": "fixed", **{k: v for k, v in d.items() if k in names}})
+        return cls(**{"noise_model": "fixed", "approach": "vertical", **{k: v for k, v in d.items() if k in names}})
 
     def changed(self, **changes) -> SessionSettings:
         """A validated copy with ``changes``; an unknown name is an error."""
@@ -185,9 +190,10 @@ class Suggestion:
     """The next touch to make, ready to draw.
 
     ``point``/``normal``: the surface point to touch and its outward normal, object frame (human mode:
-    the selected candidate; auto mode: where the descent at ``robot_xy`` is expected to hit under the
-    current estimate). ``candidates``: the points Algorithm 1 scored (object frame), ``scores`` their
-    expected entropies (eq. 2), or None when the selector does not report them.
+    the selected candidate; auto mode: where the descent at ``robot_xy``, or the straight approach of
+    ``touch.start`` / ``touch.direction`` (robot frame), is expected to hit under the current estimate).
+    ``candidates``: the points Algorithm 1 scored (object frame), ``scores`` their expected entropies (eq. 2), or
+    None when the selector does not report them.
     """
 
     touch: Touch
@@ -205,6 +211,8 @@ class Suggestion:
                 "robot_xy": None if self.robot_xy is None else floats(self.robot_xy),
                 "surface_point": None if self.touch.surface_point is None else floats(self.touch.surface_point),
                 "xy_offset": None if self.touch.xy_offset is None else floats(self.touch.xy_offset),
+                "start": None if self.touch.start is None else floats(self.touch.start),
+                "direction": None if self.touch.direction is None else floats(self.touch.direction),
                 "method": self.method, "ms": round(1000 * self.seconds, 2)}
 
 

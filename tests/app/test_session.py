@@ -262,7 +262,7 @@ def test_display_particles_are_the_heaviest_with_probe_axes(tmp_path):
 
 
 def test_auto_mode_suggests_robot_xy_from_the_first_contact(tmp_path):
-    sess = _session(tmp_path, mode="auto")
+    sess = _session(tmp_path, mode="auto", approach="vertical")  # the paper's descents (normal: test_approach_app)
     rng = np.random.default_rng(1)
     world, _, c0 = draw_world(sess.model, sess.scenario, rng)
     sess.start(c0, None)

@@ -1,0 +1,68 @@
+"""The app's automatic mode along the surface normal (``SessionSettings.approach``, default ``normal``): the
+suggestion is a straight approach, the scripted operator drives the simulated arm's guarded move along it, and old
+logs keep the vertical descents they ran with."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from touchreg.app.operator import register
+from touchreg.app.rig import simulated_rig
+from touchreg.app.session import Session, SessionSettings, parse_log
+from touchreg.app.session.actions import APPROACH_STANDOFF
+from touchreg.app.session.model import SettingsError
+from touchreg.core.estimate import true_errors
+from touchreg.core.simulation import draw_world, reference_pose
+
+
+def test_the_approach_setting():
+    assert SessionSettings().approach == "normal"
+    with pytest.raises(SettingsError, match="approach must be one of vertical, normal"):
+        SessionSettings(approach="sideways")
+    # a log from before the setting ran vertical descents; a new one keeps what it had
+    old = {k: v for k, v in SessionSettings(mode="auto").to_dict().items() if k != "approach"}
+    assert SessionSettings.from_dict(old).approach == "vertical"
+    assert SessionSettings.from_dict(SessionSettings(approach="normal").to_dict()).approach == "normal"
+
+
+def test_an_automatic_suggestion_is_a_straight_approach(tmp_path):
+    sess = Session(SessionSettings(object="demo", mode="auto", particles=400, seed=2), log=tmp_path / "s.jsonl")
+    assert sess.scenario.approach == "normal"
+    world, _, c0 = draw_world(sess.model, sess.scenario, np.random.default_rng(3))
+    sess.start(c0, None)
+    sug = sess.view.suggestion
+    t = sug.touch
+    assert sug.robot_xy is None and t.xy_offset is None
+    assert np.isclose(np.linalg.norm(t.direction), 1.0) and t.direction[2] <= 0  # never upward
+    # the start is the app's stand-off out along the outward normal of the planned point (robot frame)
+    R, b = reference_pose(sess.filt)
+    np.testing.assert_allclose(t.start - (t.target - b) @ R, -APPROACH_STANDOFF * sess.model.scale * t.direction,
+                               atol=1e-9 * sess.model.scale)
+    js = sug.to_json()
+    assert js["start"] == pytest.approx(list(t.start)) and js["direction"] == pytest.approx(list(t.direction))
+    assert abs(sess.model.query(sug.point[None]).distance[0]) < 1e-6 and np.isclose(np.linalg.norm(sug.normal), 1)
+    # switching to vertical before the next suggestion gives the paper's descents again
+    sess.update_settings(approach="vertical")
+    assert sess.scenario.approach == "vertical"
+    sug = sess.view.suggestion
+    np.testing.assert_allclose(sug.robot_xy, c0[:2] + sug.touch.xy_offset)
+
+
+def test_scripted_automatic_registration_along_the_normal(tmp_path):
+    """The demo part, automatic mode, normal approaches through the simulated arm and F/T sensor: declared
+    converged with the true errors within the tolerances, every contact on the true surface, every touch a guarded
+    move along its planned direction (seed 0, not searched: seeds 0-2 declared in 12, 33 and 20 contacts)."""
+    sess = Session(SessionSettings(object="demo", mode="auto", seed=0, probe_radius=1.0), log=tmp_path / "s.jsonl")
+    rig = simulated_rig(sess.model, sess.scenario, seed=0, realtime=False).start()
+    view, op = register(sess, rig, max_contacts=40)
+    assert view.converged, f"not converged after {view.n_contacts} contacts"
+    T = rig.world.T_robot_object
+    R = T[:3, :3].T
+    et, er = true_errors(view.estimate, R, -R @ T[:3, 3], sess.model.reference_point)
+    assert et <= 1.0 and er <= 1.0, (et, er)
+    d = rig.world.true_distance(np.array([c.position for c in view.contacts]))
+    assert np.all(np.abs(d) < 0.5), d
+    assert op.stats.touches == view.n_contacts - 1 + op.stats.misses
+    assert op.stats.skipped == 0  # no start outside the rig's workspace, no approach that found nothing
+    log = parse_log(tmp_path / "s.jsonl")
+    assert len(log.contacts) == view.n_contacts
