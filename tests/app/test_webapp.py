@@ -233,6 +233,7 @@ def test_sensor_fault_is_shown_and_no_contact_is_lost(make_app):
 def test_automatic_mode_descends_at_the_selected_xy(make_app):
     app = make_app(obj="A", mode="human", particles=400)
     sess = app.session
+    sess.update_settings(approach="vertical")  # the paper's descents (the app's default: along the normal, below)
     human_truth = app.rig.world.T_robot_object.copy()
     suggested = []
 
@@ -255,6 +256,32 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
     got = np.array([c.position[:2] for c in sess.contacts[1:4]])
     np.testing.assert_allclose(got, np.array(suggested[:3]), atol=0.1)  # descents along -z at those x-y
     assert all(c.source == "auto" for c in sess.contacts)  # logged as the automatic mode's
+
+
+def test_automatic_mode_approaches_along_the_selected_normal(make_app):
+    app = make_app(obj="A", mode="human", particles=400)
+    sess = app.session
+    assert sess.settings.approach == "normal"
+    planned = []
+    real = sess.add_contact
+
+    def spy(position, source="operator", wrench=None):
+        planned.append(sess.view.suggestion.touch)
+        out = real(position, source, wrench)
+        if len(sess.contacts) >= 4:
+            app.commands.motion_stop.set()
+        return out
+
+    sess.add_contact = spy
+    th = app.run_auto(None)
+    th.join(60)
+    assert not th.is_alive()
+    assert sess.settings.mode == "auto" and len(sess.contacts) >= 4
+    for c, t in zip(sess.contacts[1:4], planned[:3], strict=True):
+        assert t.direction is not None and t.direction[2] <= 0
+        v = c.position - t.start
+        assert v @ t.direction > 0 and np.linalg.norm(np.cross(v, t.direction)) < 0.1  # on the planned line
+        assert abs(float(app.rig.world.true_distance(c.position)[0])) < 0.5  # at the true surface
 
 
 def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
