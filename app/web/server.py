@@ -73,6 +73,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=PACKAGE_DOC, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
     p.add_argument("--mode", choices=("human", "auto"), default="human")
+    p.add_argument("--approach", choices=("normal", "vertical"), default="normal",
+                   help="automatic mode: guarded moves along the inward surface normal (default) or the paper's "
+                        "vertical descents (docs/design.md, Approach)")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
     p.add_argument("--ft", default="sim",
@@ -132,7 +135,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
-                                   units=args.units)
+                                   units=args.units, approach=args.approach)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:

@@ -66,3 +66,18 @@ def test_scripted_automatic_registration_along_the_normal(tmp_path):
     assert op.stats.skipped == 0  # no start outside the rig's workspace, no approach that found nothing
     log = parse_log(tmp_path / "s.jsonl")
     assert len(log.contacts) == view.n_contacts
+
+
+@pytest.mark.parametrize("flag", [[], ["--approach", "vertical"]], ids=["default", "vertical"])
+def test_serve_takes_the_approach(flag, tmp_path):
+    import argparse
+
+    from touchreg.app.web import server
+
+    p = argparse.ArgumentParser(prog="touchreg")
+    server.add_parser(p.add_subparsers(dest="command"))
+    args = p.parse_args(["serve", "--object", "A", "--mode", "auto", "--particles", "100", "--seed", "1",
+                         "--log", str(tmp_path / "s.jsonl"), *flag])
+    sess = server._session(args, "random")
+    want = flag[-1] if flag else "normal"
+    assert sess.settings.approach == want and sess.scenario.approach == want
