@@ -46,7 +46,8 @@ class Truth(Pose):
         return self.apply(c_robot)
 
 
-APPROACHES = ("vertical", "normal")
+# "normal-wide": normal approaches to any accessible point of the part, not only within the descents' touch region
+APPROACHES = ("vertical", "normal", "normal-wide")
 
 
 @dataclass(frozen=True)
@@ -118,7 +119,7 @@ def random_candidates(model, scenario: Scenario, m: int, rng: np.random.Generato
 def touch_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Generator) -> list[Touch]:
     """``m`` random candidate touches of the scenario's mode and approach (automatic normal approaches need the
     filter: they are planned under its most probable particle)."""
-    if scenario.mode == "auto" and scenario.approach == "normal":
+    if scenario.mode == "auto" and scenario.approach != "vertical":
         return normal_candidates(filt, scenario, m, rng)
     return random_candidates(filt.model, scenario, m, rng)
 
@@ -169,8 +170,9 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
     """``m`` automatic touches along the inward surface normal: points uniform on the scenario's ``human_faces``
     (everything but the faces that look down), kept if, under the most probable particle, their robot-frame ball
     centre lies in the automatic touch region (x-y within ``touch_halfwidth`` of the first contact, as the
-    vertical descents) and the approach is accessible (:func:`accessible_approaches`). Should too few be found in
-    ``rounds`` batches, vertical descents fill the list (always accessible)."""
+    vertical descents; anywhere on the part for ``approach = "normal-wide"``) and the approach is accessible
+    (:func:`accessible_approaches`). Should too few be found in ``rounds`` batches, vertical descents fill the list
+    (always accessible)."""
     model = filt.model
     R, b = reference_pose(filt)
     out: list[Touch] = []
@@ -178,8 +180,9 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
         pts, faces = model.sample_surface(2 * m, rng, face_mask=scenario.human_faces)
         n = model.face_normals[faces]
         target = pts + model.probe_radius * n
-        near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
-        target, n = target[near], n[near]  # (the region first: the path check casts a ray per point)
+        if scenario.approach == "normal":  # the region first: the path check casts a ray per point
+            near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
+            target, n = target[near], n[near]
         standoff = model.scale if scenario.approach_standoff is None else scenario.approach_standoff
         start, direction, ok = accessible_approaches(model, R, b, target, n, standoff)
         for i in np.flatnonzero(ok)[: m - len(out)]:

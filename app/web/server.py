@@ -73,7 +73,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=PACKAGE_DOC, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
     p.add_argument("--mode", choices=("human", "auto"), default="human")
-    p.add_argument("--approach", choices=("normal", "vertical"), default="normal",
+    p.add_argument("--approach", choices=("normal", "vertical", "normal-wide"), default="normal",
                    help="automatic mode: guarded moves along the inward surface normal (default) or the paper's "
                         "vertical descents (docs/design.md, Approach)")
     p.add_argument("--method", default=DEFAULT_METHOD,
