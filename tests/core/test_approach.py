@@ -186,3 +186,17 @@ def test_a_registration_with_normal_approaches_makes_contacts_on_the_surface(sel
         assert abs(model.query(world.truth.to_object(c)[None]).distance[0]) < 1e-9 * model.scale
         filt.update(c, world.approach(t))
     assert normals >= 3
+
+
+def test_normal_wide_candidates_reach_beyond_the_descents_touch_region():
+    model = MeshModel(heightfield_solid(n=6, spacing=10.0, seed=3))
+    filt, sc, _, rng = _small_filter(model, "normal-wide")
+    cands = normal_candidates(filt, sc, 60, rng)
+    assert all(t.direction is not None for t in cands)
+    R, b = reference_pose(filt)
+    target = np.array([t.target for t in cands])
+    g = (target - b) @ R
+    outside = np.any(np.abs(g - filt.c0)[:, :2] > sc.touch_halfwidth, axis=1)
+    assert outside.any() and not outside.all()
+    _, _, ok = accessible_approaches(model, R, b, target, model.query(target).normal, model.scale)
+    assert ok.all()
