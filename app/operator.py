@@ -15,8 +15,8 @@ filter anything but what a person would:
    approach path is blocked) or whose approach finds nothing is skipped and a new one asked for.
 
 Automatic mode (paper Sec. IV-B): guarded descents along the robot's -z at the selected x-y positions, or, with
-the session's ``approach = "normal"``, guarded moves along the selected straight approaches (from a start reached
-straight down from the safe height).
+the session's ``approach = "normal-wide"`` or ``"normal"``, guarded moves along the selected straight approaches
+(from a start reached straight down from the safe height).
 
 The same code runs without a browser (tests: a stepped simulation, the :class:`Session` directly) and
 live in the web app (``touchreg serve --scripted-operator``: real-time simulation, through the app's own

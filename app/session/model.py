@@ -101,9 +101,10 @@ class SessionSettings:
     max_contacts: int = 100
     units: str | None = None  # the mesh file's unit (--units mm|cm|m|in); the model is in mm. None: taken as mm
     noise_model: str = "fixed"  # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise)
-    # automatic touches: along the inward surface normal (a 6-axis arm's guarded move takes any direction) or the
-    # paper's vertical descents (docs/design.md, Approach); the human-guided mode ignores it
-    approach: str = "normal"
+    # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
+    # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
+    # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
+    approach: str = "normal-wide"
 
     def __post_init__(self) -> None:
         from ..catalogue import METHODS, make_selector

@@ -73,8 +73,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=PACKAGE_DOC, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
     p.add_argument("--mode", choices=("human", "auto"), default="human")
-    p.add_argument("--approach", choices=("normal", "vertical", "normal-wide"), default="normal",
-                   help="automatic mode: guarded moves along the inward surface normal (default) or the paper's "
+    p.add_argument("--approach", choices=("normal-wide", "normal", "vertical"), default="normal-wide",
+                   help="automatic mode: guarded moves along the inward surface normal to any accessible point "
+                        "(normal-wide, default) or within the descents' touch region (normal), or the paper's "
                         "vertical descents (docs/design.md, Approach)")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")

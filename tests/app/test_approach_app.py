@@ -16,7 +16,7 @@ from touchreg.core.simulation import draw_world, reference_pose
 
 
 def test_the_approach_setting():
-    assert SessionSettings().approach == "normal"
+    assert SessionSettings().approach == "normal-wide"
     with pytest.raises(SettingsError, match="approach must be one of vertical, normal"):
         SessionSettings(approach="sideways")
     # a log from before the setting ran vertical descents; a new one keeps what it had
@@ -27,7 +27,7 @@ def test_the_approach_setting():
 
 def test_an_automatic_suggestion_is_a_straight_approach(tmp_path):
     sess = Session(SessionSettings(object="demo", mode="auto", particles=400, seed=2), log=tmp_path / "s.jsonl")
-    assert sess.scenario.approach == "normal"
+    assert sess.scenario.approach == "normal-wide"
     world, _, c0 = draw_world(sess.model, sess.scenario, np.random.default_rng(3))
     sess.start(c0, None)
     sug = sess.view.suggestion
@@ -51,7 +51,7 @@ def test_an_automatic_suggestion_is_a_straight_approach(tmp_path):
 def test_scripted_automatic_registration_along_the_normal(tmp_path):
     """The demo part, automatic mode, normal approaches through the simulated arm and F/T sensor: declared
     converged with the true errors within the tolerances, every contact on the true surface, every touch a guarded
-    move along its planned direction (seed 0, not searched: seeds 0-2 declared in 12, 33 and 20 contacts)."""
+    move along its planned direction (seed 0, not searched: seeds 0-2 declared in 7, 9 and 9 contacts)."""
     sess = Session(SessionSettings(object="demo", mode="auto", seed=0, probe_radius=1.0), log=tmp_path / "s.jsonl")
     rig = simulated_rig(sess.model, sess.scenario, seed=0, realtime=False).start()
     view, op = register(sess, rig, max_contacts=40)
@@ -79,5 +79,5 @@ def test_serve_takes_the_approach(flag, tmp_path):
     args = p.parse_args(["serve", "--object", "A", "--mode", "auto", "--particles", "100", "--seed", "1",
                          "--log", str(tmp_path / "s.jsonl"), *flag])
     sess = server._session(args, "random")
-    want = flag[-1] if flag else "normal"
+    want = flag[-1] if flag else "normal-wide"
     assert sess.settings.approach == want and sess.scenario.approach == want

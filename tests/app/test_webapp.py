@@ -261,7 +261,7 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
 def test_automatic_mode_approaches_along_the_selected_normal(make_app):
     app = make_app(obj="A", mode="human", particles=400)
     sess = app.session
-    assert sess.settings.approach == "normal"
+    assert sess.settings.approach == "normal-wide"
     planned = []
     real = sess.add_contact
 
