@@ -15,6 +15,7 @@ come from one run.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import sys
 
@@ -24,7 +25,8 @@ CAP = 100
 
 
 def load(path: str) -> tuple[dict, dict[tuple, dict]]:
-    with open(path) as f:
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
         data = json.load(f)
     return data["meta"], {(t["object"], t["mode"], t["method"], t["seed"]): t for t in data["trials"]}
 
