@@ -147,8 +147,9 @@ def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarra
     * the start is reachable straight down from above the part (the travel an arm makes: up to a safe height,
       across, down to the start): the ball cast upward from the start touches nothing.
 
-    The stand-off is the part's diagonal, as for a vertical descent: the start is outside the part under any
-    pose near this one."""
+    The trials use the part's diagonal as ``standoff``, the same as a vertical descent's start height, so the start
+    is outside the part under any pose near this one. The app uses a quarter of it, to stay inside the rig's
+    workspace."""
     target, normal = np.atleast_2d(target), np.atleast_2d(normal)
     tol = 1e-4 * model.scale if tol is None else tol
     g = (target - b) @ R  # R^T (x_O - b): ball centre, robot frame
