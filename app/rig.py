@@ -127,11 +127,14 @@ class _LimitedArm:
                 delta = delta * t
         return delta, min(float(speed), self._rig.max_speed)
 
-    def start_move(self, delta, speed) -> None:
+    def start_move(self, delta, speed, stop_force: float | None = None) -> None:
         d, v = self._limit(delta, speed)
         with self._rig._motion_lock:
             self._check()
-            self._rig.arm.start_move(d, v)
+            if stop_force is None:
+                self._rig.arm.start_move(d, v)
+            else:  # only offered when the arm has it (supports_stop_force, read through __getattr__)
+                self._rig.arm.start_move(d, v, stop_force=stop_force)
 
     def move_relative(self, delta, speed) -> None:
         self.start_move(delta, speed)

@@ -471,9 +471,9 @@ def test_stop_wins_in_any_phase_of_a_guarded_move_while_the_worker_is_busy(tmp_p
     real_start, real_stop = arm.start_move, arm.stop
     halted = {"n": None}
 
-    def start_move(delta, speed):
+    def start_move(delta, speed, **kw):
         starts.append((len(starts), np.asarray(delta, float).copy()))
-        real_start(delta, speed)
+        real_start(delta, speed, **kw)
 
     def stop():
         real_stop()
