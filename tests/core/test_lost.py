@@ -167,6 +167,16 @@ def test_lost_filter_restarts_and_finds_the_true_pose(converged, model):
     assert declared is not None and declared[0] <= 1.0 and declared[1] <= 1.0, declared
 
 
+def object_a(mode: str) -> tuple[MeshModel, Scenario]:
+    """Object A as ``core.objects`` builds it, with its prior centre and touchable faces, in ``mode``."""
+    mesh = objects.make_object("A")
+    model = MeshModel(mesh)
+    spec = objects.OBJECTS["A"]
+    return model, Scenario.for_model(model, mode, center_xy=spec.prior_centre,
+                                     auto_faces=objects.accessible_faces(mesh, "automatic"),
+                                     human_faces=spec.accessible(mesh, "human"))
+
+
 def test_seed_that_converged_falsely_on_object_a():
     """Object A, automatic mode, weight-targeted selection, trial seed 2296626681 (trial 12 of
     ``touchreg simulate --seed 0``): the filter lost the true mode by contact 12 and declared at
@@ -176,12 +186,7 @@ def test_seed_that_converged_falsely_on_object_a():
     the fix it declared at contact 19 with 34 units / 22 deg of error; after it, correctly at 16."""
     from touchreg.core.selection import make_selector
 
-    mesh = objects.make_object("A")
-    model = MeshModel(mesh)
-    spec = objects.OBJECTS["A"]
-    sc = Scenario.for_model(model, "auto", center_xy=spec.prior_centre,
-                            auto_faces=objects.accessible_faces(mesh, "automatic"),
-                            human_faces=spec.accessible(mesh, "human"))
+    model, sc = object_a("auto")
     rec = run_trial(model, sc, make_selector("weight-targeted"), TrialSettings(max_contacts=40), 2296626681)
     assert not rec["false_convergence"], (rec["declared_translation_error"], rec["declared_rotation_error_deg"])
     assert rec["declared"] and rec["success"]
@@ -196,12 +201,7 @@ def test_healthy_registrations_do_not_warn_early():
     failed the test at the 3rd."""
     from touchreg.core.selection import make_selector
 
-    mesh = objects.make_object("A")
-    model = MeshModel(mesh)
-    spec = objects.OBJECTS["A"]
-    sc = Scenario.for_model(model, "human", center_xy=spec.prior_centre,
-                            auto_faces=objects.accessible_faces(mesh, "automatic"),
-                            human_faces=spec.accessible(mesh, "human"))
+    model, sc = object_a("human")
     sel = make_selector("weight-targeted")
     warned = []
     for seed in range(12):
