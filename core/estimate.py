@@ -145,8 +145,8 @@ def uncertainty(
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
     ps = filt.particles
     ang_std = float(np.degrees(np.sqrt(np.einsum("jaa->j", ps.cov) / 3.0)) @ ps.weights)
-    n_out, p_value = filt.consistency()
-    consistent = filt.is_consistent(consistency_alpha)
+    n_out, p_value = counts = filt.consistency()
+    consistent = filt.is_consistent(consistency_alpha, counts)
     return Uncertainty(
         float(np.quantile(et, 0.95)),
         float(np.quantile(er, 0.95)),

@@ -602,8 +602,9 @@ class RBPF:
         # Only a contact the predictive calls an outlier can make a consistent posterior inconsistent
         # (and the count test costs a pass over every particle's contacts).
         if self.recover and inlier < 0.5 and self.restarts < self.config.max_restarts:
-            n_out, p_value = self.consistency()
-            if n_out > self._outliers_at_restart and p_value < self.config.consistency_alpha:
+            counts = self.consistency()
+            # (the count exceeds the one at the last restart, itself at least min_outliers_lost - 1)
+            if counts[0] > self._outliers_at_restart and not self.is_consistent(counts=counts):
                 self.restart()
                 restarted = True
                 self._outliers_at_restart = max(self.consistency()[0], self.config.min_outliers_lost - 1)
@@ -716,11 +717,13 @@ class RBPF:
         k = int(np.sum(self.outlier_probabilities() > 0.5))
         return k, outlier_count_pvalue(k, self.n_contacts, self.config.measurement.outlier_prob)
 
-    def is_consistent(self, alpha: float | None = None) -> bool:
+    def is_consistent(self, alpha: float | None = None, counts: tuple[int, float] | None = None) -> bool:
         """The posterior passes the outlier-count test (:meth:`consistency`) at level ``alpha`` (default
         ``FilterConfig.consistency_alpha``), or explains fewer than ``FilterConfig.min_outliers_lost`` contacts
-        as outliers. The lost-filter guard, the stopping rule and the app's warning all use it."""
-        n_out, p_value = self.consistency()
+        as outliers. The lost-filter guard, the stopping rule and the app's warning all use it. ``counts``: the
+        result of :meth:`consistency` when the caller has it already (it is a pass over every particle's
+        contacts)."""
+        n_out, p_value = self.consistency() if counts is None else counts
         alpha = self.config.consistency_alpha if alpha is None else alpha
         return n_out < self.config.min_outliers_lost or p_value >= alpha
 
