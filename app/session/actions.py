@@ -34,12 +34,19 @@ from .model import (
     wrench_tuple,
 )
 
-# What an action may change, saved before it and put back if it fails.
 # Automatic normal approaches start a quarter of the part's diagonal out: outside the part under the prior's poses
 # and inside the rig's default workspace (the part's box plus 35% of its size, app/rig.default_workspace).
 APPROACH_STANDOFF = 0.25
+# What an action may change, saved before it and put back if it fails.
 _STATE = ("settings", "model", "mesh_spec", "scenario", "features", "_selector", "filt", "prior", "indicated_point",
           "contacts", "rejected", "_history", "derived", "_skips")
+
+
+def _scenario(spec: str, model, settings: SessionSettings):
+    """The simulation scenario of ``spec``'s model in the settings' mode and approach (the app's stand-off)."""
+    from ..catalogue import get_scenario
+
+    return get_scenario(spec, model, settings.mode, settings.approach, APPROACH_STANDOFF * model.scale)
 
 
 class Session:
@@ -135,13 +142,12 @@ class Session:
     def load_mesh(self, spec: str) -> None:
         """Load the object model (a shipped name or a mesh file). Raises ``MeshLoadError`` with a one-line
         message on bad input, leaving the session as it was."""
-        from ..catalogue import get_model, get_scenario
+        from ..catalogue import get_model
 
         spec = str(spec).strip()
         try:
             model = get_model(spec, self.settings.probe_radius, self.settings.units)
-            scenario = get_scenario(spec, model, self.settings.mode, self.settings.approach,
-                                    APPROACH_STANDOFF * model.scale)
+            scenario = _scenario(spec, model, self.settings)
         except MeshLoadError:
             raise
         except ValueError as exc:  # core.geometry.MeshError and friends
@@ -181,11 +187,10 @@ class Session:
                 if (new.mode, new.probe_radius, new.units, new.approach) != (
                         self.settings.mode, self.settings.probe_radius, self.settings.units, self.settings.approach):
                     if self.mesh_spec is not None:
-                        from ..catalogue import get_model, get_scenario
+                        from ..catalogue import get_model
 
                         self.model = get_model(self.mesh_spec, new.probe_radius, new.units)
-                        self.scenario = get_scenario(self.mesh_spec, self.model, new.mode, new.approach,
-                                                     APPROACH_STANDOFF * self.model.scale)
+                        self.scenario = _scenario(self.mesh_spec, self.model, new)
                 if new.method != self.settings.method or new.selector_options != self.settings.selector_options:
                     self._selector = None
                 self.settings = new
@@ -424,12 +429,9 @@ class Session:
             robot_xy = None
             origin = est.to_object(np.asarray(touch.start, float))
             hit = model.raycast(origin[None], (est.rotation @ np.asarray(touch.direction, float))[None])
-            if hit.hit[0]:
-                q = model.query(hit.points[:1])
-                point, normal = q.closest[0], q.normal[0]
-            else:  # expected to miss under the estimate: show the point it was planned for
-                q = model.query(np.asarray(touch.target, float)[None])
-                point, normal = q.closest[0], q.normal[0]
+            # (expected to miss under the estimate: show the point it was planned for)
+            q = model.query(hit.points[:1] if hit.hit[0] else np.asarray(touch.target, float)[None])
+            point, normal = q.closest[0], q.normal[0]
         else:
             c0 = filt.c0
             robot_xy = c0[:2] + np.asarray(touch.xy_offset, float)

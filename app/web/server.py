@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ...core.selection import DEFAULT_METHOD
+from ...core.simulation import APPROACHES
 from ...hardware.errors import HardwareError
 from ..catalogue import METHODS, add_units_argument
 from ..meshes import MeshLoadError
@@ -73,7 +74,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=PACKAGE_DOC, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--object", default="demo", help="A, B, C, demo, or a mesh file (STL/OBJ/PLY/GLB/OFF)")
     p.add_argument("--mode", choices=("human", "auto"), default="human")
-    p.add_argument("--approach", choices=("normal-wide", "normal", "vertical"), default="normal-wide",
+    p.add_argument("--approach", choices=APPROACHES, default=SessionSettings.approach,
                    help="automatic mode: guarded moves along the inward surface normal to any accessible point "
                         "(normal-wide, default) or within the descents' touch region (normal), or the paper's "
                         "vertical descents (docs/design.md, Approach)")
