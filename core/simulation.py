@@ -176,6 +176,7 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
     (always accessible)."""
     model = filt.model
     R, b = reference_pose(filt)
+    standoff = model.scale if scenario.approach_standoff is None else scenario.approach_standoff
     out: list[Touch] = []
     for _ in range(rounds):
         pts, faces = model.sample_surface(2 * m, rng, face_mask=scenario.human_faces)
@@ -184,7 +185,6 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
         if scenario.approach == "normal":  # the region first: the path check casts a ray per point
             near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
             target, n = target[near], n[near]
-        standoff = model.scale if scenario.approach_standoff is None else scenario.approach_standoff
         start, direction, ok = accessible_approaches(model, R, b, target, n, standoff)
         for i in np.flatnonzero(ok)[: m - len(out)]:
             out.append(Touch(start=start[i], direction=direction[i], target=target[i]))

@@ -233,12 +233,12 @@ def test_a_late_host_is_stopped_by_the_arm_and_without_that_is_an_overforce(mode
         world.arm.teleport(top + 3 * UP)
         r = guarded_move(world.arm, world.sensor, -UP, dataclasses.replace(late, controller_stop_force=guard))
         world.step(0.2)
-        results[guard] = (r, world.arm.force_stopped, world.true_distance(world.arm.true_tip_position())[0])
-    r, _, clearance = results[None]
+        results[guard] = (r, world.true_distance(world.arm.true_tip_position())[0])
+    r, clearance = results[None]
     assert not r.ok and r.reason == "overforce", (r.reason, r.message)
     assert "before the arm stopped after the coarse contact" in r.message and "limit 40 N" in r.message
     assert clearance > 0.3  # backed off: the probe is unloaded
-    r, stopped, _ = results[30.0]
+    r, _ = results[30.0]
     assert r.ok, (r.reason, r.message)
     assert r.peak_force < 40.0
 
