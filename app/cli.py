@@ -14,7 +14,7 @@ import sys  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="touchreg", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    from . import meshes, replay, sensor_cli
+    from . import cell_noise, meshes, replay, sensor_cli
     from .experiments import bench, demo, figures, simulate, table
     from .web import server
 
@@ -27,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     meshes.add_parser(sub)
     sensor_cli.add_parser(sub)
     bench.add_parser(sub)
+    cell_noise.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         # The main job with no arguments: the web app on the demo part with simulated hardware.

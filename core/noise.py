@@ -209,3 +209,71 @@ def noise_posterior(weights: np.ndarray, log_evidence: np.ndarray, log_prior: np
     if K > 1:
         pair /= pair.sum()
     return NoisePosterior(np.asarray(sigma, float), prob, int(working), pair, delta, cov)
+
+
+@dataclass(frozen=True)
+class PooledNoise:
+    """A cell's contact noise from the residuals of its past registrations (docs/design.md, "Cell noise").
+
+    Model. Registration ``i`` fitted ``p`` pose parameters (6: anchor and rotation) to ``n_i`` contacts with iid
+    ``N(0, sigma^2)`` errors; locally the fit is linear least squares, so its residual sum of squares is
+    ``SS_i ~ sigma^2 chi2(n_i - p)`` and, the registrations being independent, ``sum_i SS_i ~ sigma^2 chi2(nu)``
+    with ``nu = sum_i (n_i - p)``. Hence ``sigma_hat^2 = sum_i SS_i / nu`` (unbiased for ``sigma^2``) and the
+    one-sided upper bound ``sigma^2 <= sum_i SS_i / chi2_{1-confidence}(nu)``. The residuals are taken at the
+    filter's estimate rather than at the least-squares fit; where the two differ the sum of squares is larger,
+    so both numbers err on the noisy side. A registration with ``n_i <= p`` fits its contacts exactly and
+    carries no information about ``sigma``: it is skipped.
+    """
+
+    sigma: float  # sigma_hat, the pooled estimate (mesh units)
+    upper: float  # one-sided upper confidence bound on sigma
+    lower: float  # one-sided lower confidence bound on sigma
+    confidence: float
+    dof: int  # nu
+    n_contacts: int  # residuals pooled
+    n_registrations: int  # registrations that carried information (n_i > p)
+
+    def feature_sigma(self, sigma_z: float, sigma: float | None = None) -> float:
+        """The measurement model's ``sigma_f`` that makes its total noise ``sqrt(sigma_f^2 + sigma_z^2)`` equal to
+        ``sigma`` (default: the upper bound, so that a cell's model does not claim less noise than its contacts
+        were shown to have); 0 when ``sigma_z`` alone already reaches it."""
+        s = self.upper if sigma is None else float(sigma)
+        return float(np.sqrt(max(s**2 - float(sigma_z) ** 2, 0.0)))
+
+    def to_dict(self) -> dict:
+        return {"sigma": self.sigma, "upper": self.upper, "lower": self.lower, "confidence": self.confidence,
+                "dof": self.dof, "n_contacts": self.n_contacts, "n_registrations": self.n_registrations}
+
+
+def pooled_noise(sum_squares, n_residuals, n_params: int = 6, confidence: float = 0.95) -> PooledNoise:
+    """:class:`PooledNoise` from each registration's residual sum of squares ``SS_i`` and residual count ``n_i``
+    (sequences of equal length). Raises ``ValueError`` when no registration has more than ``n_params`` residuals,
+    or on negative or non-finite input."""
+    from scipy.stats import chi2
+
+    ss = np.asarray(sum_squares, float).reshape(-1)
+    n = np.asarray(n_residuals).reshape(-1)
+    if ss.shape != n.shape:
+        raise ValueError(f"one residual count per sum of squares: got {ss.size} sums and {n.size} counts")
+    if not np.all(np.isfinite(ss)) or np.any(ss < 0):
+        raise ValueError("residual sums of squares must be finite and non-negative")
+    if np.any(n < 0) or not np.all(n == np.round(n)):
+        raise ValueError("residual counts must be non-negative integers")
+    if not 0.5 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0.5, 1), got {confidence}")
+    n = n.astype(np.int64)
+    used = n > n_params
+    dof = int(np.sum(n[used] - n_params))
+    if dof < 1:
+        raise ValueError(f"no registration has more than {n_params} contacts: the residuals of a {n_params}-parameter "
+                         "fit to that few contacts say nothing about the noise")
+    total = float(ss[used].sum())
+    return PooledNoise(
+        sigma=float(np.sqrt(total / dof)),
+        upper=float(np.sqrt(total / chi2.ppf(1.0 - confidence, dof))),
+        lower=float(np.sqrt(total / chi2.ppf(confidence, dof))),
+        confidence=float(confidence),
+        dof=dof,
+        n_contacts=int(n[used].sum()),
+        n_registrations=int(used.sum()),
+    )

@@ -94,6 +94,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="random seed (default: new each run; logged)")
     p.add_argument("--probe-radius", type=float, default=1.0, help="probe ball radius, mesh units (default 1)")
     add_units_argument(p)
+    p.add_argument("--sigma-f", type=float, default=SessionSettings.sigma_f, metavar="S",
+                   help="the model's feature noise (mesh units; default %(default)s; `touchreg cell-noise` measures "
+                        "a cell's)")
+    p.add_argument("--sigma-z", type=float, default=SessionSettings.sigma_z, metavar="S",
+                   help="the model's contact noise (mesh units; default %(default)s)")
     p.add_argument("--tol-translation", type=float, default=1.0)
     p.add_argument("--tol-rotation", type=float, default=1.0, help="degrees")
     p.add_argument("--log", type=Path, default=None, help="session log (JSON lines; default under ~/.local/state)")
@@ -137,6 +142,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
+                                   sigma_f=args.sigma_f, sigma_z=args.sigma_z,
                                    units=args.units, approach=args.approach)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc

@@ -11,7 +11,7 @@ from test_filter import heightfield_solid
 from touchreg.core.estimate import estimate_pose, true_errors
 from touchreg.core.filter import FilterConfig, MeasurementModel, ParticleSchedule, ParticleSet, refine_rotations
 from touchreg.core.geometry import MeshModel
-from touchreg.core.noise import Hypotheses, NoiseGrid, history_terms, hypotheses, noise_posterior
+from touchreg.core.noise import Hypotheses, NoiseGrid, history_terms, hypotheses, noise_posterior, pooled_noise
 from touchreg.core.prior import auto_prior, initialize
 from touchreg.core.rotations import exp_so3, log_so3
 from touchreg.core.simulation import RandomSelector, Scenario, TrialSettings, draw_world, run_trial
@@ -257,3 +257,41 @@ def test_filters_noise_posterior_matches_the_exact_one_with_the_pose_unknown(sig
     sigma = np.sqrt(V)
     assert tv < 0.1, (post.prob.round(3), exact.round(3))
     assert abs(post.sigma_mean - exact @ sigma) < 0.1 * (exact @ sigma)
+
+
+def test_pooled_noise_is_unbiased_and_its_bounds_cover_on_linear_least_squares():
+    """The closed form behind the cell's noise (PooledNoise): residuals of a 6-parameter least-squares fit with iid
+    N(0, sigma^2) errors, 5 "registrations" of 8-15 contacts pooled. Over 4000 replications the mean of
+    sigma_hat^2 / sigma^2 is 1 within 0.03 (its standard error is ~0.005) and each one-sided 95% bound holds in
+    95% +- 1.5% of them (s.e. 0.34%)."""
+    rng = np.random.default_rng(5)
+    sigma, reps = 0.5, 4000
+    ratio, upper_ok, lower_ok = [], 0, 0
+    for _ in range(reps):
+        ss, ns = [], []
+        for n in rng.integers(8, 16, size=5):
+            X = rng.standard_normal((n, 6))
+            y = X @ rng.standard_normal(6) + sigma * rng.standard_normal(n)
+            beta, *_ = np.linalg.lstsq(X, y, rcond=None)
+            ss.append(float(np.sum((y - X @ beta) ** 2)))
+            ns.append(int(n))
+        est = pooled_noise(ss, ns)
+        ratio.append(est.sigma**2 / sigma**2)
+        upper_ok += est.upper >= sigma
+        lower_ok += est.lower <= sigma
+    assert abs(np.mean(ratio) - 1.0) < 0.03
+    assert abs(upper_ok / reps - 0.95) < 0.015 and abs(lower_ok / reps - 0.95) < 0.015
+
+
+def test_pooled_noise_refuses_what_says_nothing_about_the_noise():
+    with pytest.raises(ValueError, match="no registration has more than 6"):
+        pooled_noise([0.3, 0.1], [6, 4])
+    with pytest.raises(ValueError, match="one residual count per"):
+        pooled_noise([0.3, 0.1], [8])
+    with pytest.raises(ValueError, match="finite and non-negative"):
+        pooled_noise([np.nan], [8])
+    est = pooled_noise([2.0, 5.0], [4, 11])  # the first fits its contacts exactly: skipped
+    assert (est.dof, est.n_registrations, est.n_contacts) == (5, 1, 11)
+    assert est.sigma == pytest.approx(1.0) and est.lower < 1.0 < est.upper
+    assert est.feature_sigma(0.1) == pytest.approx(np.sqrt(est.upper**2 - 0.01))
+    assert est.feature_sigma(10.0) == 0.0

@@ -1,0 +1,182 @@
+"""``touchreg cell-noise``: a cell's contact noise from its past registrations, and the model noise to run with.
+
+The filter is only as calibrated as its noise model: with contacts noisier than the model it declares too early
+(docs/results/noise.md: 0.5 against the default 0.32 puts 64-75% of declarations within tolerance), with cleaner
+ones it asks for more touches than it needs. One registration's residuals cannot settle the noise (6 pose
+parameters fitted to 8-15 contacts), but a cell's registrations pool: each one's residuals at its estimate give
+a chi-square estimate of the contacts' noise (``touchreg.core.noise.pooled_noise``, docs/design.md, "Cell noise").
+
+Input: registration exports of ``touchreg serve`` (``--export`` or the *Export* button; a directory is searched
+for them) and ``touchreg table``/``simulate`` output directories (their trial journals). Output: the pooled noise
+with its bounds and the ``--sigma-f`` to give ``touchreg serve`` (the upper bound: a model that claims less noise
+than the contacts have declares falsely; one that claims more only costs touches).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.filter import MeasurementModel
+from ..core.noise import PooledNoise, pooled_noise
+
+N_PARAMS = 6  # the pose: anchor (3) and rotation (3)
+
+
+class CellNoiseError(ValueError):
+    """The inputs hold no usable registration; the message says what was found."""
+
+
+@dataclass(frozen=True)
+class Registration:
+    source: str  # file (and trial) it came from
+    object: str
+    residual_ss: float  # sum of squared residuals of its inlier contacts at its estimate
+    n: int  # inlier contacts
+    model_sigma: float | None  # sqrt(sigma_f^2 + sigma_z^2) it ran with, if known
+    sigma_z: float | None
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(self.residual_ss / self.n)) if self.n else float("nan")
+
+
+def from_export(path: Path, doc: dict) -> Registration:
+    rows = doc.get("contacts")
+    if not isinstance(rows, list):
+        raise CellNoiseError(f"{path}: not a registration export (no contact list)")
+    r = []
+    for i, c in enumerate(rows):
+        if not isinstance(c, dict) or not isinstance(c.get("residual"), (int, float)):
+            raise CellNoiseError(f"{path}: contact {i} has no numeric residual")
+        if not c.get("outlier", False):
+            r.append(float(c["residual"]))
+    r = np.asarray(r, float)
+    if not np.all(np.isfinite(r)):
+        raise CellNoiseError(f"{path}: a contact residual is not finite")
+    s = doc.get("settings") or {}
+    sf, sz = s.get("sigma_f"), s.get("sigma_z")
+    model = float(np.hypot(sf, sz)) if isinstance(sf, (int, float)) and isinstance(sz, (int, float)) else None
+    obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
+    return Registration(str(path), str(obj), float(np.sum(r**2)), len(r), model,
+                        float(sz) if isinstance(sz, (int, float)) else None)
+
+
+def from_table(directory: Path) -> list[Registration]:
+    """The trials of a ``touchreg table`` (journal) or ``simulate --out`` directory that recorded residuals."""
+    settings = {}
+    run = directory / "table1_run.json"
+    if run.exists():
+        settings = json.loads(run.read_text()).get("settings", {})
+    model_noise = settings.get("model_noise", MeasurementModel().sigma_f)
+    sigma_z = MeasurementModel().sigma_z
+    out = []
+    journal = directory / "table1_trials.jsonl"
+    lines = journal.read_text().splitlines() if journal.exists() else []
+    for k, line in enumerate(lines):
+        try:
+            t = json.loads(line)["trial"]
+        except (ValueError, KeyError, TypeError):  # a torn last line of a running table
+            continue
+        if "residual_ss" not in t:
+            continue
+        out.append(Registration(f"{journal}:{k + 1}", str(t.get("object", "?")), float(t["residual_ss"]),
+                                int(t["residual_n"]), float(np.hypot(model_noise, sigma_z)), sigma_z))
+    return out
+
+
+def collect(paths: list[Path]) -> tuple[list[Registration], list[str]]:
+    """Registrations from files and directories, and a line for each file that was skipped."""
+    regs, skipped = [], []
+    for p in paths:
+        if p.is_dir():
+            if (p / "table1_trials.jsonl").exists():
+                regs += from_table(p)
+                continue
+            files = sorted(f for f in p.rglob("*.json") if f.is_file())
+        elif p.is_file():
+            files = [p]
+        else:
+            raise CellNoiseError(f"{p}: no such file or directory")
+        for f in files:
+            try:
+                doc = json.loads(f.read_text())
+            except (OSError, UnicodeDecodeError, ValueError) as exc:
+                skipped.append(f"{f}: not readable JSON ({exc})")
+                continue
+            if not isinstance(doc, dict) or "contacts" not in doc or "T_robot_object" not in doc:
+                if p.is_file():
+                    skipped.append(f"{f}: not a registration export")
+                continue
+            try:
+                regs.append(from_export(f, doc))
+            except CellNoiseError as exc:
+                skipped.append(str(exc))
+    return regs, skipped
+
+
+def estimate(regs: list[Registration], confidence: float = 0.95) -> PooledNoise:
+    if not regs:
+        raise CellNoiseError("no registration found (give exports of touchreg serve, or table output directories)")
+    try:
+        return pooled_noise([r.residual_ss for r in regs], [r.n for r in regs], N_PARAMS, confidence)
+    except ValueError as exc:
+        raise CellNoiseError(f"{len(regs)} registrations, but {exc}") from exc
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("cell-noise", help="a cell's contact noise from its past registrations",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("paths", nargs="+", type=Path, help="registration exports, directories of them, or table dirs")
+    p.add_argument("--object", default=None, help="only the registrations of this part (its spec as exported)")
+    p.add_argument("--confidence", type=float, default=0.95, help="of the one-sided bounds (default 0.95)")
+    p.add_argument("--sigma-z", type=float, default=None,
+                   help="the contact noise the model keeps apart from sigma_f (default: the registrations', else 0.1)")
+    p.add_argument("--json", type=Path, default=None, help="also write the estimate here")
+    p.add_argument("--verbose", action="store_true", help="one line per registration")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        regs, skipped = collect(args.paths)
+        for s in skipped:
+            print(f"skipped {s}", file=sys.stderr)
+        if args.object is not None:
+            regs = [r for r in regs if r.object == args.object]
+        est = estimate(regs, args.confidence)
+    except CellNoiseError as exc:
+        print(f"touchreg cell-noise: {exc}", file=sys.stderr)
+        return 2
+    if args.verbose:
+        for r in regs:
+            print(f"  {r.source}  {r.object}  {r.n} contacts  rms {r.rms:.3f}")
+    known_z = {r.sigma_z for r in regs if r.sigma_z is not None}
+    sigma_z = args.sigma_z if args.sigma_z is not None else (known_z.pop() if len(known_z) == 1
+                                                              else MeasurementModel().sigma_z)
+    c = 100 * est.confidence
+    print(f"{len(regs)} registrations ({est.n_registrations} with more than {N_PARAMS} contacts), "
+          f"{est.n_contacts} residuals, {est.dof} degrees of freedom")
+    print(f"contact noise sigma {est.sigma:.3f} (one-sided {c:g}% bounds {est.lower:.3f} .. {est.upper:.3f})")
+    models = sorted({round(r.model_sigma, 6) for r in regs if r.model_sigma is not None})
+    if len(models) == 1:
+        m = models[0]
+        verdict = ("noisier than the model: its declarations may be over-confident" if est.lower > m else
+                   "cleaner than the model: it asks for more touches than needed" if est.upper < m else
+                   "consistent with the model")
+        print(f"the registrations ran with a model noise of {m:.3f}: the contacts are {verdict}")
+    # (the app's settings take sigma_f >= 0.01; below that only the total matters and 0.01 adds 0.5% to it at 0.1)
+    sf = max(est.feature_sigma(sigma_z), 0.01)
+    print(f"run with: touchreg serve --sigma-f {sf:.3f} --sigma-z {sigma_z:g}  (total {est.upper:.3f}, the upper "
+          "bound)")
+    if est.dof < 20:
+        print(f"few degrees of freedom ({est.dof}): the bounds are wide; more registrations narrow them")
+    if args.json is not None:
+        args.json.write_text(json.dumps({**est.to_dict(), "sigma_z": sigma_z, "sigma_f": sf,
+                                         "registrations": len(regs)}, indent=1) + "\n")
+    return 0

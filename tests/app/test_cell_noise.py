@@ -1,0 +1,81 @@
+"""``touchreg cell-noise``: the contact noise pooled from the app's exports and from table runs.
+
+The registrations are real ones: sessions driven by core.simulation's world with a known contact noise (0.5, the
+noise at which the default model's declarations are over-confident), exported as an operator would.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from touchreg.app.cli import main as cli
+from touchreg.app.session import Session, SessionSettings
+from touchreg.core.simulation import draw_world
+
+SIGMA = 0.5
+
+
+def _exported_registrations(directory, n_sessions=6, max_contacts=20):
+    """Registrations to the app's declaration (as an operator stops), each exported."""
+    for k in range(n_sessions):
+        sess = Session(SessionSettings(object="demo", particles=400, seed=10 + k, method="random"),
+                       log=directory / f"s{k}.jsonl")
+        world, prior, c0 = draw_world(sess.model, replace(sess.scenario, noise=SIGMA), np.random.default_rng(k))
+        sess.start(c0, prior.center)
+        while sess.view.suggestion is not None and len(sess.contacts) < max_contacts:
+            c = None
+            while c is None:
+                c = world.touch(sess.view.suggestion.touch)
+            sess.add_contact(c)
+        sess.export(directory / "exports" / f"reg{k}.json")
+        sess.close()
+
+
+def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
+    _exported_registrations(tmp_path)
+    (tmp_path / "exports" / "notes.json").write_text("{not json")  # skipped, said so
+    out = tmp_path / "noise.json"
+    assert cli(["cell-noise", str(tmp_path / "exports"), "--confidence", "0.99", "--json", str(out)]) == 0
+    text = capsys.readouterr()
+    est = json.loads(out.read_text())
+    assert est["registrations"] == 6 and est["dof"] >= 6 * 2
+    assert est["lower"] <= SIGMA <= est["upper"]
+    assert "notes.json: not readable JSON" in text.err
+    assert "ran with a model noise of 0.316" in text.out and "noisier than the model" in text.out
+    assert est["sigma_f"] == pytest.approx(np.sqrt(est["upper"] ** 2 - 0.1**2))
+    assert f"--sigma-f {est['sigma_f']:.3f} --sigma-z 0.1" in text.out
+
+
+def test_cell_noise_from_a_table_run(tmp_path, capsys):
+    d = tmp_path / "t"
+    assert cli(["table", "--trials", "3", "--objects", "A", "--modes", "human", "--methods", "random",
+                "--stop", "declared", "--contact-noise", str(SIGMA), "--workers", "1", "--quiet",
+                "--out", str(d)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "noise.json"
+    assert cli(["cell-noise", str(d), "--verbose", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.count("table1_trials.jsonl:") == 3 and "3 registrations" in text
+    est = json.loads(out.read_text())
+    assert 0.2 < est["sigma"] < 1.0 and est["lower"] < est["sigma"] < est["upper"]
+
+
+def test_cell_noise_says_what_is_missing(tmp_path, capsys):
+    assert cli(["cell-noise", str(tmp_path / "nowhere")]) == 2
+    assert "no such file or directory" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert cli(["cell-noise", str(tmp_path / "empty")]) == 2
+    assert "no registration found" in capsys.readouterr().err
+    doc = {"T_robot_object": np.eye(4).tolist(), "contacts": [{"residual": 0.1, "outlier": False}] * 5,
+           "settings": {"sigma_f": 0.3, "sigma_z": 0.1}}
+    (tmp_path / "few.json").write_text(json.dumps(doc))
+    assert cli(["cell-noise", str(tmp_path / "few.json")]) == 2
+    assert "no registration has more than 6 contacts" in capsys.readouterr().err
+    doc["contacts"] = [{"residual": "x"}] * 8
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    assert cli(["cell-noise", str(tmp_path / "bad.json")]) == 2
+    err = capsys.readouterr().err
+    assert "contact 0 has no numeric residual" in err and "no registration found" in err
