@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from touchreg.app.cli import main as cli
 from touchreg.app.session import Session, SessionSettings
+from touchreg.app.web.text import status
 from touchreg.core.simulation import draw_world
 
 SIGMA = 0.5
@@ -30,6 +31,8 @@ def _exported_registrations(directory, n_sessions=6, max_contacts=20):
             while c is None:
                 c = world.touch(sess.view.suggestion.touch)
             sess.add_contact(c)
+        line = [x for x in status(sess.view, []).split("\n\n") if x.startswith("**contact residuals**")]
+        assert len(line) == 1 and f"over {int((~sess.view.derived.residuals.outlier).sum())} contacts" in line[0]
         sess.export(directory / "exports" / f"reg{k}.json")
         sess.close()
 
