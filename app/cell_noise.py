@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.filter import MeasurementModel
-from ..core.noise import PooledNoise, pooled_noise
+from ..core.noise import PooledNoise, pooled_noise_of
 
 N_PARAMS = 6  # the pose: anchor (3) and rotation (3)
 
@@ -36,14 +36,17 @@ class CellNoiseError(ValueError):
 class Registration:
     source: str  # file (and trial) it came from
     object: str
-    residual_ss: float  # sum of squared residuals of its inlier contacts at its estimate
-    n: int  # inlier contacts
+    residuals: np.ndarray  # of its contacts at its estimate (signed distances, mesh units)
     model_sigma: float | None  # sqrt(sigma_f^2 + sigma_z^2) it ran with, if known
     sigma_z: float | None
 
     @property
+    def n(self) -> int:
+        return len(self.residuals)
+
+    @property
     def rms(self) -> float:
-        return float(np.sqrt(self.residual_ss / self.n)) if self.n else float("nan")
+        return float(np.sqrt(np.mean(self.residuals**2))) if self.n else float("nan")
 
 
 def from_export(path: Path, doc: dict) -> Registration:
@@ -54,8 +57,7 @@ def from_export(path: Path, doc: dict) -> Registration:
     for i, c in enumerate(rows):
         if not isinstance(c, dict) or not isinstance(c.get("residual"), (int, float)):
             raise CellNoiseError(f"{path}: contact {i} has no numeric residual")
-        if not c.get("outlier", False):
-            r.append(float(c["residual"]))
+        r.append(float(c["residual"]))  # (its "outlier" flag is against the model's noise: pooled_noise_of cuts)
     r = np.asarray(r, float)
     if not np.all(np.isfinite(r)):
         raise CellNoiseError(f"{path}: a contact residual is not finite")
@@ -63,7 +65,7 @@ def from_export(path: Path, doc: dict) -> Registration:
     sf, sz = s.get("sigma_f"), s.get("sigma_z")
     model = float(np.hypot(sf, sz)) if isinstance(sf, (int, float)) and isinstance(sz, (int, float)) else None
     obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
-    return Registration(str(path), str(obj), float(np.sum(r**2)), len(r), model,
+    return Registration(str(path), str(obj), r, model,
                         float(sz) if isinstance(sz, (int, float)) else None)
 
 
@@ -83,10 +85,10 @@ def from_table(directory: Path) -> list[Registration]:
             t = json.loads(line)["trial"]
         except (ValueError, KeyError, TypeError):  # a torn last line of a running table
             continue
-        if "residual_ss" not in t:
+        if "residuals" not in t:
             continue
-        out.append(Registration(f"{journal}:{k + 1}", str(t.get("object", "?")), float(t["residual_ss"]),
-                                int(t["residual_n"]), float(np.hypot(model_noise, sigma_z)), sigma_z))
+        out.append(Registration(f"{journal}:{k + 1}", str(t.get("object", "?")), np.asarray(t["residuals"], float),
+                                float(np.hypot(model_noise, sigma_z)), sigma_z))
     return out
 
 
@@ -124,7 +126,7 @@ def estimate(regs: list[Registration], confidence: float = 0.95) -> PooledNoise:
     if not regs:
         raise CellNoiseError("no registration found (give exports of touchreg serve, or table output directories)")
     try:
-        return pooled_noise([r.residual_ss for r in regs], [r.n for r in regs], N_PARAMS, confidence)
+        return pooled_noise_of([r.residuals for r in regs], N_PARAMS, confidence)
     except ValueError as exc:
         raise CellNoiseError(f"{len(regs)} registrations, but {exc}") from exc
 

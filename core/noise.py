@@ -245,6 +245,33 @@ class PooledNoise:
                 "dof": self.dof, "n_contacts": self.n_contacts, "n_registrations": self.n_registrations}
 
 
+def pooled_noise_of(residuals, n_params: int = 6, confidence: float = 0.95, clip: float = 4.0) -> PooledNoise:
+    """:func:`pooled_noise` from each registration's residuals (a sequence of 1-D arrays), leaving out those beyond
+    ``clip`` times the pooled estimate, iterated to a fixed point from a robust start (the median absolute
+    residual): a touch off the part (a fixture, a cable) is not contact noise. The cut is relative to the estimate,
+    not to the model's noise: a cut at 4 model sigmas removes the tails of contacts noisier than the model and
+    biases the estimate low (at 1.56x the model's noise the cut is at 2.6 sigma: -9% in variance), at 4 sigmas of
+    their own it removes 0.006% of Gaussian residuals."""
+    rs = [np.asarray(r, float).reshape(-1) for r in residuals]
+    if any(not np.all(np.isfinite(r)) for r in rs):
+        raise ValueError("residuals must be finite")
+    # the iteration starts from a robust scale, the residuals' median absolute value (1.4826 MAD of a normal, inflated
+    # by N / nu for the fitted parameters): started from the plain estimate, two large outliers among 40 residuals
+    # inflate it enough to keep themselves
+    flat = np.concatenate(rs) if rs else np.zeros(0)
+    dof = sum(max(len(r) - n_params, 0) for r in rs if len(r) > n_params)
+    scale = 1.4826 * float(np.median(np.abs(flat))) * np.sqrt(len(flat) / max(dof, 1)) if len(flat) else 0.0
+    keep = [np.abs(r) <= clip * scale if scale > 0 else np.ones(len(r), bool) for r in rs]
+    for _ in range(50):
+        ss = [np.sum(r[k] ** 2) for r, k in zip(rs, keep, strict=True)]
+        est = pooled_noise(ss, [int(k.sum()) for k in keep], n_params, confidence)
+        new = [np.abs(r) <= clip * est.sigma for r in rs]
+        if all(np.array_equal(a, b) for a, b in zip(new, keep, strict=True)):
+            break
+        keep = new
+    return est
+
+
 def pooled_noise(sum_squares, n_residuals, n_params: int = 6, confidence: float = 0.95) -> PooledNoise:
     """:class:`PooledNoise` from each registration's residual sum of squares ``SS_i`` and residual count ``n_i``
     (sequences of equal length). Raises ``ValueError`` when no registration has more than ``n_params`` residuals,

@@ -375,9 +375,8 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     if m_declared is not None:
         false_conv = bool(declared_errors[0] > tol_t or declared_errors[1] > tol_r)
     n_up = max(filt.n_contacts - 1, 1)
-    # the residuals at the final estimate, outliers left out: what the cell's noise is pooled from (core.noise)
+    # the residuals at the final estimate: what a cell's noise is pooled from (core.noise.pooled_noise_of)
     res = contact_residuals(filt, est)
-    inlier = ~res.outlier
     return {
         "seed": int(seed),
         "mode": scenario.mode,
@@ -402,8 +401,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
         "seconds": time.perf_counter() - t_start,
         "update_ms_mean": 1000.0 * update_s / n_up,
         "select_ms_mean": 1000.0 * select_s / n_up,
-        "residual_ss": float(np.sum(res.distance[inlier] ** 2)),
-        "residual_n": int(inlier.sum()),
+        "residuals": res.distance.tolist(),
     } | ({} if noise is None else {"noise_sigma_mean": noise.sigma_mean, "noise_sigma_std": noise.sigma_std,
                                    "noise_sigma_working": float(noise.sigma[noise.working])})
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...core.noise import pooled_noise_of
 from ...hardware.wrench import SensorState
 from ..session import View
 
@@ -68,12 +69,11 @@ def status(v: View, holes: list[dict]) -> str:
         f"**P(error ≤ {u.tol_translation:g}, ≤ {u.tol_rotation_deg:g}°)** {u.p_within:.3f} — "
         + ("**converged ✓**" if u.converged else "not converged"),
     ]
-    res = d.residuals
-    inl = ~res.outlier
-    if inl.sum() > 6:  # (6 pose parameters: fewer residuals than that say nothing about the noise)
-        rms = float(np.sqrt(np.sum(res.distance[inl] ** 2) / (inl.sum() - 6)))
-        lines.append(f"**contact residuals** {rms:.3f} rms over {int(inl.sum())} contacts, 6 fitted (the model's noise "
-                     f"{np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}; `touchreg cell-noise` pools a cell's exports)")
+    if len(d.residuals.distance) > 6:  # (6 pose parameters: fewer residuals than that say nothing about the noise)
+        own = pooled_noise_of([d.residuals.distance])
+        lines.append(f"**contact residuals** {own.sigma:.3f} rms over {own.n_contacts} contacts, 6 fitted (the "
+                     f"model's noise {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}; `touchreg cell-noise` pools a cell's "
+                     "exports)")
     if d.noise is not None:
         lines.append(f"**contact noise** {d.noise['sigma_mean']:.3f} ± {d.noise['sigma_std']:.3f} (learned; the "
                      f"model's {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f})")

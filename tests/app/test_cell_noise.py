@@ -14,6 +14,7 @@ import pytest
 from touchreg.app.cli import main as cli
 from touchreg.app.session import Session, SessionSettings
 from touchreg.app.web.text import status
+from touchreg.core.noise import pooled_noise_of
 from touchreg.core.simulation import draw_world
 
 SIGMA = 0.5
@@ -32,7 +33,8 @@ def _exported_registrations(directory, n_sessions=6, max_contacts=20):
                 c = world.touch(sess.view.suggestion.touch)
             sess.add_contact(c)
         line = [x for x in status(sess.view, []).split("\n\n") if x.startswith("**contact residuals**")]
-        assert len(line) == 1 and f"over {int((~sess.view.derived.residuals.outlier).sum())} contacts" in line[0]
+        own = pooled_noise_of([sess.view.derived.residuals.distance])
+        assert len(line) == 1 and f"{own.sigma:.3f} rms over {own.n_contacts} contacts" in line[0]
         sess.export(directory / "exports" / f"reg{k}.json")
         sess.close()
 
@@ -72,7 +74,7 @@ def test_cell_noise_says_what_is_missing(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert cli(["cell-noise", str(tmp_path / "empty")]) == 2
     assert "no registration found" in capsys.readouterr().err
-    doc = {"T_robot_object": np.eye(4).tolist(), "contacts": [{"residual": 0.1, "outlier": False}] * 5,
+    doc = {"T_robot_object": np.eye(4).tolist(), "contacts": [{"residual": 0.1, "outlier": False}] * 6,
            "settings": {"sigma_f": 0.3, "sigma_z": 0.1}}
     (tmp_path / "few.json").write_text(json.dumps(doc))
     assert cli(["cell-noise", str(tmp_path / "few.json")]) == 2

@@ -11,7 +11,15 @@ from test_filter import heightfield_solid
 from touchreg.core.estimate import estimate_pose, true_errors
 from touchreg.core.filter import FilterConfig, MeasurementModel, ParticleSchedule, ParticleSet, refine_rotations
 from touchreg.core.geometry import MeshModel
-from touchreg.core.noise import Hypotheses, NoiseGrid, history_terms, hypotheses, noise_posterior, pooled_noise
+from touchreg.core.noise import (
+    Hypotheses,
+    NoiseGrid,
+    history_terms,
+    hypotheses,
+    noise_posterior,
+    pooled_noise,
+    pooled_noise_of,
+)
 from touchreg.core.prior import auto_prior, initialize
 from touchreg.core.rotations import exp_so3, log_so3
 from touchreg.core.simulation import RandomSelector, Scenario, TrialSettings, draw_world, run_trial
@@ -295,3 +303,19 @@ def test_pooled_noise_refuses_what_says_nothing_about_the_noise():
     assert est.sigma == pytest.approx(1.0) and est.lower < 1.0 < est.upper
     assert est.feature_sigma(0.1) == pytest.approx(np.sqrt(est.upper**2 - 0.01))
     assert est.feature_sigma(10.0) == 0.0
+
+
+def test_pooled_noise_of_residuals_leaves_out_touches_off_the_part():
+    """Two far-off contacts (a fixture) among Gaussian residuals: cut at 4 sigma_hat they do not count, and the
+    estimate is the one of the Gaussian residuals alone; without them nothing is cut."""
+    rng = np.random.default_rng(2)
+    rs = [0.5 * rng.standard_normal(n) for n in (9, 12, 11, 10)]
+    clean = pooled_noise_of(rs)
+    assert clean == pooled_noise([np.sum(r**2) for r in rs], [len(r) for r in rs])
+    rs[1] = np.append(rs[1], 6.0)
+    rs[3] = np.append(rs[3], -9.0)
+    cut = pooled_noise_of(rs)
+    assert (cut.dof, cut.n_contacts) == (clean.dof, clean.n_contacts)
+    assert (cut.sigma, cut.upper, cut.lower) == pytest.approx((clean.sigma, clean.upper, clean.lower), rel=1e-12)
+    with pytest.raises(ValueError, match="finite"):
+        pooled_noise_of([np.array([0.1, np.inf])])
