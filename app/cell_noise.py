@@ -39,6 +39,7 @@ class Registration:
     residuals: np.ndarray  # of its contacts at its estimate (signed distances, mesh units)
     model_sigma: float | None  # sqrt(sigma_f^2 + sigma_z^2) it ran with, if known
     sigma_z: float | None
+    setup: tuple = ()  # (object, mode, method, sigma_f, sigma_z, approach, probe_radius, units): what to simulate
 
     @property
     def n(self) -> int:
@@ -65,8 +66,9 @@ def from_export(path: Path, doc: dict) -> Registration:
     sf, sz = s.get("sigma_f"), s.get("sigma_z")
     model = float(np.hypot(sf, sz)) if isinstance(sf, (int, float)) and isinstance(sz, (int, float)) else None
     obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
-    return Registration(str(path), str(obj), r, model,
-                        float(sz) if isinstance(sz, (int, float)) else None)
+    setup = (s.get("object", obj), s.get("mode"), s.get("method"), sf, sz, s.get("approach", "vertical"),
+             s.get("probe_radius", 0.0), s.get("units"))
+    return Registration(str(path), str(obj), r, model, float(sz) if isinstance(sz, (int, float)) else None, setup)
 
 
 def from_table(directory: Path) -> list[Registration]:
@@ -87,8 +89,10 @@ def from_table(directory: Path) -> list[Registration]:
             continue
         if "residuals" not in t:
             continue
+        setup = (str(t.get("object", "?")), t.get("mode"), t.get("method"), model_noise, sigma_z,
+                 settings.get("approach", "vertical"), 0.0, settings.get("units"))
         out.append(Registration(f"{journal}:{k + 1}", str(t.get("object", "?")), np.asarray(t["residuals"], float),
-                                float(np.hypot(model_noise, sigma_z)), sigma_z))
+                                float(np.hypot(model_noise, sigma_z)), sigma_z, setup))
     return out
 
 
@@ -131,6 +135,33 @@ def estimate(regs: list[Registration], confidence: float = 0.95) -> PooledNoise:
         raise CellNoiseError(f"{len(regs)} registrations, but {exc}") from exc
 
 
+def simulated_bias(regs: list[Registration], sigma: float, n: int, workers: int, seed: int = 0,
+                   progress: bool = True) -> tuple[float, PooledNoise]:
+    """``b = sigma_hat_sim / sigma``: the pooled estimate over ``n`` simulated registrations of the registrations' part
+    and settings (the most common set-up among them) with contacts of noise ``sigma``, over ``sigma``. The estimate's
+    bias depends on the part and the noise: where the touches the selection picks lie near edges, a contact pushed
+    into the part is nearer the adjacent face than its own, and residuals understate the noise (object C at 0.5:
+    b = 0.79); with contacts much cleaner than the model the estimate's own error adds (A, C at 0.1: b = 1.2-1.3)."""
+    from ..core.filter import FilterConfig
+    from ..core.simulation import TrialSettings
+    from .experiments.simulate import Experiment, run_trials, trial_seeds
+
+    setups = [r.setup for r in regs if r.setup and r.setup[1] in ("human", "auto") and r.setup[2]]
+    if not setups:
+        raise CellNoiseError("the registrations do not say their part, mode and method: cannot simulate them")
+    from collections import Counter
+
+    obj, mode, method, sf, sz, approach, radius, units = Counter(setups).most_common(1)[0][0]
+    meas = MeasurementModel(sigma_f=float(sf), sigma_z=float(sz))
+    exp = Experiment(obj, mode, method, TrialSettings(config=FilterConfig(measurement=meas)),
+                     probe_radius=float(radius or 0.0), units=units, contact_noise=float(sigma),
+                     approach=approach or "vertical")
+    recs = run_trials([(exp, s) for s in trial_seeds(seed, n)], workers, label=f"simulating {obj} at {sigma:.3f}",
+                      progress=progress)
+    sim = pooled_noise_of([np.asarray(r["residuals"], float) for r in recs], N_PARAMS)
+    return sim.sigma / float(sigma), sim
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("cell-noise", help="a cell's contact noise from its past registrations",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -139,6 +170,10 @@ def add_parser(sub) -> None:
     p.add_argument("--confidence", type=float, default=0.95, help="of the one-sided bounds (default 0.95)")
     p.add_argument("--sigma-z", type=float, default=None,
                    help="the contact noise the model keeps apart from sigma_f (default: the registrations', else 0.1)")
+    p.add_argument("--simulate", type=int, default=0, metavar="N",
+                   help="also measure the estimate's bias on N simulated registrations of the same part and settings "
+                        "at the estimated noise, and correct for it (e.g. 30; docs/results/noise.md)")
+    p.add_argument("--workers", type=int, default=2, help="processes for --simulate (default 2)")
     p.add_argument("--json", type=Path, default=None, help="also write the estimate here")
     p.add_argument("--verbose", action="store_true", help="one line per registration")
     p.set_defaults(func=main)
@@ -172,13 +207,27 @@ def main(args: argparse.Namespace) -> int:
                    "cleaner than the model: it asks for more touches than needed" if est.upper < m else
                    "consistent with the model")
         print(f"the registrations ran with a model noise of {m:.3f}: the contacts are {verdict}")
+    upper, extra = est.upper, {}
+    if args.simulate:
+        if args.simulate < 5:
+            print("touchreg cell-noise: --simulate needs at least 5 registrations to measure a bias", file=sys.stderr)
+            return 2
+        try:
+            b, sim = simulated_bias(regs, est.sigma, args.simulate, args.workers)
+        except CellNoiseError as exc:
+            print(f"touchreg cell-noise: {exc}", file=sys.stderr)
+            return 2
+        upper = est.upper / b
+        extra = {"bias": b, "sigma_corrected": est.sigma / b, "upper_corrected": upper, "simulated": sim.to_dict()}
+        print(f"simulated {args.simulate} registrations at {est.sigma:.3f}: estimated {sim.sigma:.3f}, bias "
+              f"{b:.2f}x; corrected sigma {est.sigma / b:.3f}, upper bound {upper:.3f}")
     # (the app's settings take sigma_f >= 0.01; below that only the total matters and 0.01 adds 0.5% to it at 0.1)
-    sf = max(est.feature_sigma(sigma_z), 0.01)
-    print(f"run with: touchreg serve --sigma-f {sf:.3f} --sigma-z {sigma_z:g}  (total {est.upper:.3f}, the upper "
-          "bound)")
+    sf = max(est.feature_sigma(sigma_z, upper), 0.01)
+    print(f"run with: touchreg serve --sigma-f {sf:.3f} --sigma-z {sigma_z:g}  (total {upper:.3f}, the "
+          f"{'corrected ' if args.simulate else ''}upper bound)")
     if est.dof < 20:
         print(f"few degrees of freedom ({est.dof}): the bounds are wide; more registrations narrow them")
     if args.json is not None:
         args.json.write_text(json.dumps({**est.to_dict(), "sigma_z": sigma_z, "sigma_f": sf,
-                                         "registrations": len(regs)}, indent=1) + "\n")
+                                         "registrations": len(regs), **extra}, indent=1) + "\n")
     return 0

@@ -7,6 +7,10 @@ Per run directory, object and mode and per group size ``k``: the groups (consecu
 them the median and 5-95% range of sigma_hat / sigma and of the upper 95% bound / sigma, and the share of groups
 whose upper bound is at least the true sigma. Then, for the first group of 5 (the cell's first five registrations),
 the upper bound and the ``--model-noise`` (sigma_f, with sigma_z 0.1) that ``touchreg cell-noise`` would suggest.
+
+With ``--simulate N --groups G``: for the first ``G`` groups of 5, the bias correction of ``touchreg cell-noise
+--simulate N`` (N simulated registrations at each group's estimate), and whether the corrected upper bound covers
+the true noise.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from touchreg.app.cell_noise import from_table
+from touchreg.app.cell_noise import from_table, simulated_bias
 from touchreg.core.noise import pooled_noise_of
 
 
@@ -24,6 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dirs", nargs="+", type=Path)
     ap.add_argument("--k", default="1,3,5,10")
+    ap.add_argument("--simulate", type=int, default=0, metavar="N")
+    ap.add_argument("--groups", type=int, default=10, metavar="G")
+    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     ks = [int(x) for x in args.k.split(",")]
     print("| run | object | contact noise | k | groups | sigma_hat / sigma (median, 5-95%) | upper / sigma (median, "
@@ -51,6 +58,16 @@ def main(argv: list[str] | None = None) -> int:
                       f"{np.mean(u >= 1.0):.0%} |")
             e5 = pooled_noise_of([r.residuals for r in rows[:5]])
             first5.append((d.name, obj, sigma, e5))
+            if args.simulate:
+                cover = []
+                for g in range(min(args.groups, len(rows) // 5)):
+                    group = rows[5 * g:5 * g + 5]
+                    e = pooled_noise_of([r.residuals for r in group])
+                    b, _ = simulated_bias(group, e.sigma, args.simulate, args.workers, seed=g, progress=False)
+                    cover.append(e.upper / b >= sigma)
+                    print(f"{d.name} {obj} group {g}: sigma_hat {e.sigma:.3f} upper {e.upper:.3f} bias {b:.2f} "
+                          f"corrected {e.sigma / b:.3f} upper {e.upper / b:.3f} covers {cover[-1]}", flush=True)
+                print(f"{d.name} {obj}: corrected upper bound >= sigma in {sum(cover)} of {len(cover)} groups of 5")
     print()
     for name, obj, sigma, e in first5:
         print(f"{name} {obj} contact noise {sigma:g}: first 5 registrations sigma_hat {e.sigma:.3f}, upper "
