@@ -135,13 +135,20 @@ def estimate(regs: list[Registration], confidence: float = 0.95) -> PooledNoise:
         raise CellNoiseError(f"{len(regs)} registrations, but {exc}") from exc
 
 
-def simulated_bias(regs: list[Registration], sigma: float, n: int, workers: int, seed: int = 0,
-                   progress: bool = True) -> tuple[float, PooledNoise]:
-    """``b = sigma_hat_sim / sigma``: the pooled estimate over ``n`` simulated registrations of the registrations' part
-    and settings (the most common set-up among them) with contacts of noise ``sigma``, over ``sigma``. The estimate's
-    bias depends on the part and the noise: where the touches the selection picks lie near edges, a contact pushed
-    into the part is nearer the adjacent face than its own, and residuals understate the noise (object C at 0.5:
-    b = 0.79); with contacts much cleaner than the model the estimate's own error adds (A, C at 0.1: b = 1.2-1.3)."""
+def simulated_bias(regs: list[Registration], sigma_hat: float, n: int, workers: int, seed: int = 0,
+                   progress: bool = True, iterations: int = 3) -> tuple[float, PooledNoise]:
+    """The estimate's bias ``b`` by simulation, and the last simulated estimate: the noise ``sigma`` whose simulated
+    registrations (``n`` of the registrations' part and settings, the most common set-up among them) give the
+    observed estimate ``sigma_hat`` on average, found by the fixed point ``sigma <- sigma_hat / b(sigma)``,
+    ``b(sigma) = sigma_hat_sim(sigma) / sigma``, from ``sigma = sigma_hat`` (indirect inference; the same seeds
+    at every step, so that the steps differ by the noise level alone). ``iterations = 1``: the bias at ``sigma_hat``.
+
+    The bias depends on the part and on the noise itself: where the touches the selection picks lie near edges, a
+    contact pushed into the part is nearer the adjacent face than its own and residuals understate the noise (object
+    C at 0.5: b = 0.79, at 0.4 about 0.93); with contacts much cleaner than the model the estimate's own error adds
+    (A, C at 0.1: b = 1.2-1.3)."""
+    from collections import Counter
+
     from ..core.filter import FilterConfig
     from ..core.simulation import TrialSettings
     from .experiments.simulate import Experiment, run_trials, trial_seeds
@@ -149,17 +156,20 @@ def simulated_bias(regs: list[Registration], sigma: float, n: int, workers: int,
     setups = [r.setup for r in regs if r.setup and r.setup[1] in ("human", "auto") and r.setup[2]]
     if not setups:
         raise CellNoiseError("the registrations do not say their part, mode and method: cannot simulate them")
-    from collections import Counter
-
     obj, mode, method, sf, sz, approach, radius, units = Counter(setups).most_common(1)[0][0]
     meas = MeasurementModel(sigma_f=float(sf), sigma_z=float(sz))
-    exp = Experiment(obj, mode, method, TrialSettings(config=FilterConfig(measurement=meas)),
-                     probe_radius=float(radius or 0.0), units=units, contact_noise=float(sigma),
-                     approach=approach or "vertical")
-    recs = run_trials([(exp, s) for s in trial_seeds(seed, n)], workers, label=f"simulating {obj} at {sigma:.3f}",
-                      progress=progress)
-    sim = pooled_noise_of([np.asarray(r["residuals"], float) for r in recs], N_PARAMS)
-    return sim.sigma / float(sigma), sim
+    seeds = trial_seeds(seed, n)
+    sigma = float(sigma_hat)
+    for _ in range(max(1, int(iterations))):
+        exp = Experiment(obj, mode, method, TrialSettings(config=FilterConfig(measurement=meas)),
+                         probe_radius=float(radius or 0.0), units=units, contact_noise=sigma,
+                         approach=approach or "vertical")
+        recs = run_trials([(exp, s) for s in seeds], workers, label=f"simulating {obj} at {sigma:.3f}",
+                          progress=progress)
+        sim = pooled_noise_of([np.asarray(r["residuals"], float) for r in recs], N_PARAMS)
+        b = sim.sigma / sigma
+        sigma = float(sigma_hat) / b
+    return b, sim
 
 
 def add_parser(sub) -> None:
@@ -172,7 +182,9 @@ def add_parser(sub) -> None:
                    help="the contact noise the model keeps apart from sigma_f (default: the registrations', else 0.1)")
     p.add_argument("--simulate", type=int, default=0, metavar="N",
                    help="also measure the estimate's bias on N simulated registrations of the same part and settings "
-                        "at the estimated noise, and correct for it (e.g. 30; docs/results/noise.md)")
+                        "at the estimated noise, and correct for it (e.g. 20; docs/results/noise.md)")
+    p.add_argument("--iterations", type=int, default=3,
+                   help="--simulate: fixed-point steps, each N simulated registrations (default 3)")
     p.add_argument("--workers", type=int, default=2, help="processes for --simulate (default 2)")
     p.add_argument("--json", type=Path, default=None, help="also write the estimate here")
     p.add_argument("--verbose", action="store_true", help="one line per registration")
@@ -213,14 +225,14 @@ def main(args: argparse.Namespace) -> int:
             print("touchreg cell-noise: --simulate needs at least 5 registrations to measure a bias", file=sys.stderr)
             return 2
         try:
-            b, sim = simulated_bias(regs, est.sigma, args.simulate, args.workers)
+            b, sim = simulated_bias(regs, est.sigma, args.simulate, args.workers, iterations=args.iterations)
         except CellNoiseError as exc:
             print(f"touchreg cell-noise: {exc}", file=sys.stderr)
             return 2
         upper = est.upper / b
         extra = {"bias": b, "sigma_corrected": est.sigma / b, "upper_corrected": upper, "simulated": sim.to_dict()}
-        print(f"simulated {args.simulate} registrations at {est.sigma:.3f}: estimated {sim.sigma:.3f}, bias "
-              f"{b:.2f}x; corrected sigma {est.sigma / b:.3f}, upper bound {upper:.3f}")
+        print(f"simulated {args.simulate} registrations per step, {args.iterations} steps: the estimate reads {b:.2f}x "
+              f"the noise; corrected sigma {est.sigma / b:.3f}, upper bound {upper:.3f}")
     # (the app's settings take sigma_f >= 0.01; below that only the total matters and 0.01 adds 0.5% to it at 0.1)
     sf = max(est.feature_sigma(sigma_z, upper), 0.01)
     print(f"run with: touchreg serve --sigma-f {sf:.3f} --sigma-z {sigma_z:g}  (total {upper:.3f}, the "

@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--simulate", type=int, default=0, metavar="N")
     ap.add_argument("--groups", type=int, default=10, metavar="G")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--iterations", type=int, default=3)
     args = ap.parse_args(argv)
     ks = [int(x) for x in args.k.split(",")]
     print("| run | object | contact noise | k | groups | sigma_hat / sigma (median, 5-95%) | upper / sigma (median, "
@@ -63,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                 for g in range(min(args.groups, len(rows) // 5)):
                     group = rows[5 * g:5 * g + 5]
                     e = pooled_noise_of([r.residuals for r in group])
-                    b, _ = simulated_bias(group, e.sigma, args.simulate, args.workers, seed=g, progress=False)
+                    b, _ = simulated_bias(group, e.sigma, args.simulate, args.workers, seed=g, progress=False,
+                                          iterations=args.iterations)
                     cover.append(e.upper / b >= sigma)
                     print(f"{d.name} {obj} group {g}: sigma_hat {e.sigma:.3f} upper {e.upper:.3f} bias {b:.2f} "
                           f"corrected {e.sigma / b:.3f} upper {e.upper / b:.3f} covers {cover[-1]}", flush=True)

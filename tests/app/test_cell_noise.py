@@ -67,13 +67,14 @@ def test_cell_noise_from_a_table_run(tmp_path, capsys):
     est = json.loads(out.read_text())
     assert 0.2 < est["sigma"] < 1.0 and est["lower"] < est["sigma"] < est["upper"]
     # the bias measured on simulated registrations of the same part and settings, at the estimate
-    assert cli(["cell-noise", str(d), "--simulate", "5", "--workers", "1", "--json", str(out)]) == 0
+    assert cli(["cell-noise", str(d), "--simulate", "5", "--iterations", "2", "--workers", "1",
+                "--json", str(out)]) == 0
     text = capsys.readouterr().out
     sim = json.loads(out.read_text())
     assert sim["simulated"]["n_registrations"] == 5 and sim["sigma"] == est["sigma"]
-    assert sim["bias"] == pytest.approx(sim["simulated"]["sigma"] / est["sigma"])
+    assert sim["sigma_corrected"] == pytest.approx(est["sigma"] / sim["bias"])
     assert sim["upper_corrected"] == pytest.approx(est["upper"] / sim["bias"])
-    assert f"simulated 5 registrations at {est['sigma']:.3f}" in text and "corrected upper bound" in text
+    assert "simulated 5 registrations per step, 2 steps" in text and "corrected upper bound" in text
 
 
 def test_cell_noise_says_what_is_missing(tmp_path, capsys):
