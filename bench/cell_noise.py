@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--groups", type=int, default=10, metavar="G")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--objects", default=None, help="only these objects (comma-separated)")
     args = ap.parse_args(argv)
     ks = [int(x) for x in args.k.split(",")]
     print("| run | object | contact noise | k | groups | sigma_hat / sigma (median, 5-95%) | upper / sigma (median, "
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         for t, r in zip(trials, regs, strict=True):
             by_obj.setdefault(r.object, []).append((int(t["seed"]), r))
         for obj, rows in sorted(by_obj.items()):
+            if args.objects and obj not in args.objects.split(","):
+                continue
             rows = [r for _, r in sorted(rows, key=lambda x: x[0])]
             for k in ks:
                 est = [pooled_noise_of([r.residuals for r in g])
