@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import _filter_kernels as FK
+from .free_space import free_space_log_likelihood
 from .noise import NoiseGrid, NoisePosterior, history_terms, hypotheses, noise_posterior
 
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -79,6 +80,15 @@ class MeasurementModel:
     facing_floor: float = 0.02
     facing_width: float = 0.15
     noise_scale: float = 1.0
+    # Free-space term (touchreg.core.free_space; on with FilterConfig.free_space): a path whose probe would have
+    # pushed eta into the first surface it touches has likelihood rho + (1 - rho) Q((eta - g) / w). The floor rho,
+    # like eps, is the chance that an approach passes where the model has material (a missed trigger, a part that
+    # lacks what the mesh has); the guard g (in noise std) lets a contact lie up to ~3 std past the first surface
+    # (noise, detector latency) before the path counts as having gone through it: that much misfit is the
+    # point-to-surface term's to score, not counted twice.
+    free_space_floor: float = 0.02
+    free_space_guard: float = 3.0
+    free_space_width: float = 0.5
 
     @property
     def log_outlier_density(self) -> float:
@@ -138,6 +148,9 @@ class FilterConfig:
     # The contact noise learned from the contacts (touchreg.core.noise): noise-scale hypotheses, or None for the
     # measurement model's fixed noise.
     noise: NoiseGrid | None = None
+    # Free-space evidence (docs/design.md, Estimator: free space): weigh particles by the paths the probe travelled
+    # without a contact (the approach before each contact whose start is known, and guarded moves that missed).
+    free_space: bool = False
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -380,6 +393,7 @@ def move_anchors(
     anchor_region=None,
     approaches: np.ndarray | None = None,
     step_tol: float = 0.0,
+    log_extra=None,
 ) -> float:
     """Metropolis-Hastings move of every anchor (resample-move; Gilks & Berzuini 2001).
 
@@ -391,7 +405,9 @@ def move_anchors(
     spread over the true local posterior instead of a kernel of guessed width. ``anchor_region``
     (points -> bool), the support of the uniform anchor prior, rejects proposals that leave it.
     Compiled as one step per particle (``_filter_kernels.move``: re-solve, accept, write back in place);
-    ``step_tol`` as in :func:`refine_rotations`.
+    ``step_tol`` as in :func:`refine_rotations`. ``log_extra(anchor, rotation) -> (J,)``: a further log-likelihood
+    factor of the target, evaluated at the re-solved state (the free-space terms of the past paths): the
+    proposals are then re-solved on a copy and accepted on ``p(z | p0') f(p0') / (p(z | p0) f(p0))``.
     Returns the acceptance rate.
     """
     J = len(ps)
@@ -403,11 +419,26 @@ def move_anchors(
     allowed = np.ones(J, bool) if anchor_region is None else np.asarray(anchor_region(prop.anchor), bool)
     accepted = np.zeros(J, bool)
     kernel = model.pick_kernel(FK.move, FK.move_serial, J * max(len(displacements), 1))
-    kernel(prop.anchor, prop.rotation, allowed, log_u, ps.anchor, ps.rotation, ps.prior_rotation,
-           *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
-                          reassociate, approaches, step_tol),
-           ps.cov, ps.noise, ps.info, ps.log_evidence, accepted)
+    # with a further factor the kernel re-solves every allowed proposal into a copy (log u = -inf: it keeps them
+    # all), and the Metropolis-Hastings test on the whole target is made here
+    into = ps if log_extra is None else ps.take(np.arange(J))
+    kernel(prop.anchor, prop.rotation, allowed, log_u if log_extra is None else np.full(J, -np.inf), into.anchor,
+           into.rotation, into.prior_rotation,
+           *_history_args(into, displacements, prior_info_rotation, prior_info_anchor, measurement, model,
+                          iterations, reassociate, approaches, step_tol),
+           into.cov, into.noise, into.info, into.log_evidence, accepted)
+    if log_extra is not None and accepted.any():
+        i = np.flatnonzero(accepted)
+        log_ratio = (into.log_evidence[i] + log_extra(into.anchor[i], into.rotation[i])
+                     - ps.log_evidence[i] - log_extra(ps.anchor[i], ps.rotation[i]))
+        accepted[i] = log_u[i] < log_ratio
+        for name in _MOVED:
+            getattr(ps, name)[accepted] = getattr(into, name)[accepted]
     return float(accepted.mean())
+
+
+# what a move writes into an accepted particle
+_MOVED = ("anchor", "rotation", "plane_n", "plane_o", "lin_point", "cov", "noise", "info", "log_evidence")
 
 
 def systematic_resample(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -496,6 +527,10 @@ class RBPF:
         self.contacts: list[np.ndarray] = [np.asarray(first_contact, dtype=float).copy()]
         # approach direction of each contact (robot frame, unit), NaN where unknown
         self.approaches: list[np.ndarray] = [np.full(3, np.nan)]
+        # where the straight approach to each contact began (robot frame), NaN where unknown, and the guarded moves
+        # that found no contact, (start, unit direction, length): the free paths (docs/design.md, free space)
+        self.starts: list[np.ndarray] = [np.full(3, np.nan)]
+        self.missed: list[tuple[np.ndarray, np.ndarray, float]] = []
         self.history: list[UpdateReport] = []
         self.prior_info_rotation = (
             np.linalg.inv(particles.cov[0]) if prior_info_rotation is None else prior_info_rotation
@@ -533,14 +568,88 @@ class RBPF:
         """(T,3) robot-frame displacements ``c_t - c_0`` of all contacts (the first is zero)."""
         return np.asarray(self.contacts) - self.c0
 
+    def free_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(start (K,3), direction (K,3), length (K,))``, robot frame: every stretch the probe travelled without a
+        contact — the approach to each contact whose start is known (to the contact, along its approach direction,
+        or straight from the start when none was given) and each guarded move that missed."""
+        S, U, L = [], [], []
+        for c, a, s in zip(self.contacts, self.approaches, self.starts, strict=True):
+            if np.isnan(s).any():
+                continue
+            u = a if not np.isnan(a).any() else _unit(c - s)
+            S.append(s)
+            U.append(u)
+            L.append(max(float((c - s) @ u), 0.0))
+        for s, u, length in self.missed:
+            S.append(s)
+            U.append(u)
+            L.append(length)
+        return np.reshape(S, (-1, 3)), np.reshape(U, (-1, 3)), np.asarray(L, float)
+
+    def log_free_space(self, anchor: np.ndarray, rotation: np.ndarray, paths=None) -> np.ndarray:
+        """(J,) free-space log-likelihood of the states ``(anchor, rotation)`` over ``paths`` (default: every free
+        path, :meth:`free_paths`) (:func:`touchreg.core.free_space.free_space_log_likelihood`)."""
+        S, U, L = self.free_paths() if paths is None else paths
+        return free_space_log_likelihood(self.model, anchor, rotation, self.c0, S, U, L, self.config.measurement)
+
+    @property
+    def uses_free_space(self) -> bool:
+        """The free-space term is on and some path is known (the move step's target then includes it)."""
+        return self.config.free_space and (not np.isnan(np.asarray(self.starts)).all() or bool(self.missed))
+
+    def _reweigh_free(self, path) -> tuple[float, float]:
+        """``w_j <- w_j f_j`` for one free path (no resampling); returns (log mean f under the previous weights,
+        the effective sample size after)."""
+        ps = self.particles
+        log_f = self.log_free_space(ps.anchor, ps.rotation, tuple(np.reshape(x, (1, -1)) for x in path))
+        w_prev = ps.weights
+        top = float(log_f.max())
+        log_marg = float(np.log(np.sum(w_prev * np.exp(log_f - top)))) + top
+        ps.log_weight = ps.log_weight + log_f
+        ps.log_weight -= ps.log_weight.max()
+        self.log_likelihood += log_marg
+        return log_marg, ps.ess()
+
+    def set_first_start(self, start: np.ndarray) -> None:
+        """Where the approach to the first contact began (robot frame): with the free-space term on, the particles
+        are weighed by its free path (the first contact's own approach direction, or straight from the start)."""
+        start = _finite3(start, "start")
+        self.starts[0] = start
+        if self.config.free_space:
+            S, U, L = self.free_paths()
+            self._reweigh_free((S[0], U[0], L[:1]))
+
+    def miss(self, start: np.ndarray, direction: np.ndarray, length: float) -> UpdateReport | None:
+        """A guarded move from ``start`` (robot frame) along ``direction`` that travelled ``length`` without a
+        contact. With the free-space term on (``FilterConfig.free_space``) every particle is weighed by it,
+        ``w_j <- w_j f(eta_j)`` (particles whose part the swept probe crosses lose weight), and the set is
+        resampled and moved when its effective sample size falls as after a contact; returns what that did (no
+        inlier probability: NaN). Off, the path is only recorded (None)."""
+        start, direction = _finite3(start, "start"), _unit(_finite3(direction, "direction"))
+        length = float(length)
+        if not (np.isfinite(length) and length >= 0.0):
+            raise ValueError(f"miss length must be finite and >= 0, got {length}")
+        self.missed.append((start, direction, length))
+        if not self.config.free_space:
+            return None
+        log_marg, ess = self._reweigh_free((start, direction, np.array([length])))
+        target = self.config.schedule.count(self.n_contacts)
+        resampled = ess < self.config.ess_threshold * len(self.particles) or target < len(self.particles)
+        if resampled:
+            self._resample(target)
+        return UpdateReport(self.n_contacts, log_marg, float("nan"), ess, resampled, len(self.particles))
+
     def current_positions(self) -> np.ndarray:
         """Probe positions at the latest contact, object frame: ``p0 + R_bar (c_t - c_0)``."""
         return self.particles.positions(self.contacts[-1] - self.c0)
 
-    def update(self, contact: np.ndarray, approach: np.ndarray | None = None) -> UpdateReport:
+    def update(self, contact: np.ndarray, approach: np.ndarray | None = None,
+               start: np.ndarray | None = None) -> UpdateReport:
         """Absorb one contact (ball-centre position in robot coordinates), optionally with the direction
         the probe approached it from (robot frame; e.g. -z for a descending probe, or minus the
-        measured contact force direction).
+        measured contact force direction) and the point ``start`` (robot frame) where its straight approach
+        began: with ``FilterConfig.free_space`` the weight then includes the free-space term of that path,
+        evaluated at the updated rotation (None: unknown, no term).
 
         The new contact is weighed and associated by the iterated EKF (:func:`contact_update`); then
         every particle's rotation is re-linearized over its whole history (:func:`refine_rotations`).
@@ -554,20 +663,27 @@ class RBPF:
         if approach is not None:
             approach = np.asarray(approach, float).reshape(3)
             approach = approach / np.linalg.norm(approach)
+        start = np.full(3, np.nan) if start is None else _finite3(start, "start")
         up = contact_update(ps.anchor, ps.rotation, ps.cov, disp, self.model, cfg.measurement, cfg.iekf_passes,
                             approach)
+        log_lik = up.log_likelihood
+        if cfg.free_space and not np.isnan(start).any():  # times f(eta_j) of the approach, at the updated rotation
+            u = approach if approach is not None else _unit(contact - start)
+            path = (start[None], u[None], np.array([max(float((contact - start) @ u), 0.0)]))
+            log_lik = log_lik + self.log_free_space(ps.anchor, up.rotation, path)
         w_prev = ps.weights
-        lmax = float(up.log_likelihood.max())
-        lik = np.exp(up.log_likelihood - lmax)
+        lmax = float(log_lik.max())
+        lik = np.exp(log_lik - lmax)
         log_marg = float(np.log(np.sum(w_prev * lik))) + lmax
         inlier = float(np.sum(w_prev * lik * up.inlier_prob) / np.sum(w_prev * lik))
         ps.rotation = up.rotation
         ps.cov = up.cov
-        ps.log_weight = ps.log_weight + up.log_likelihood
+        ps.log_weight = ps.log_weight + log_lik
         ps.log_weight -= ps.log_weight.max()
         ps.append_plane(up.plane_normal, up.plane_offset, up.lin_point, up.noise)
         self.contacts.append(contact)
         self.approaches.append(np.full(3, np.nan) if approach is None else approach)
+        self.starts.append(start)
         self.log_likelihood += log_marg
         grid = cfg.noise
         target = cfg.schedule.count(self.n_contacts)
@@ -676,11 +792,13 @@ class RBPF:
         """The resampled set ``new``: equal weights, then ``steps`` resample-move steps; it becomes the filter's."""
         new.log_weight[:] = 0.0
         cfg = self.config
+        # the target includes the free-space terms of every past path, else moves walk back into forbidden poses
+        log_extra = self.log_free_space if self.uses_free_space else None
         for _ in range(steps):
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
                                            self.prior_info_anchor, cfg.measurement, self.model, self.rng,
                                            cfg.move_scale, cfg.refine_iterations, self.reassociate_distance,
-                                           self.anchor_region, self.approach_array, cfg.refine_tol)
+                                           self.anchor_region, self.approach_array, cfg.refine_tol, log_extra)
         self.particles = new
 
     def outlier_probabilities(self) -> np.ndarray:
@@ -750,9 +868,13 @@ class RBPF:
                      self.prior_info_anchor, self.anchor_region)
         fresh.recover = False
         fresh.approaches[0] = self.approaches[0]
+        if not np.isnan(self.starts[0]).any():
+            fresh.set_first_start(self.starts[0])
         for t in order:
-            a = self.approaches[t]
-            fresh.update(self.contacts[t], None if np.isnan(a).any() else a)
+            a, s = self.approaches[t], self.starts[t]
+            fresh.update(self.contacts[t], None if np.isnan(a).any() else a, None if np.isnan(s).any() else s)
+        for m in self.missed:  # (the order of the evidence does not change the posterior)
+            fresh.miss(*m)
         new = fresh.particles
         inv = np.argsort(np.concatenate([[0], order]))  # fresh's column inv[t] holds contact t
         for name in ("plane_n", "plane_o", "lin_point", "noise"):
@@ -760,6 +882,7 @@ class RBPF:
         if fresh.noise_index != self.noise_index:  # both sets under the same noise before they are merged
             fresh.contacts = [fresh.contacts[0]] + [self.contacts[t] for t in range(1, T)]
             fresh.approaches = list(self.approaches)
+            fresh.starts = list(self.starts)
             fresh.set_noise_index(self.noise_index)
             new = fresh.particles
         old = self.particles
@@ -780,8 +903,24 @@ class RBPF:
         other.particles = self.particles.take(np.arange(len(self.particles)))
         other.contacts = [c.copy() for c in self.contacts]
         other.approaches = [a.copy() for a in self.approaches]
+        other.starts = [s.copy() for s in self.starts]
+        other.missed = list(self.missed)
         other.history = list(self.history)
         return other
+
+
+def _finite3(x, name: str) -> np.ndarray:
+    x = np.asarray(x, dtype=float).reshape(3)
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} must be a finite 3-vector, got {x}")
+    return x
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(x))
+    if not n > 0.0:
+        raise ValueError("a path direction must be non-zero")
+    return x / n
 
 
 def _log_normalized(log_weight: np.ndarray) -> np.ndarray:

@@ -106,9 +106,11 @@ def initialize(
     rng: np.random.Generator | None = None,
     n: int | None = None,
     first_approach: np.ndarray | None = None,
+    first_start: np.ndarray | None = None,
 ) -> RBPF:
     """An RBPF whose particles follow ``prior``, anchored at ``first_contact`` (robot coordinates);
-    ``first_approach`` is the direction the probe approached it from (robot frame), if known."""
+    ``first_approach`` is the direction the probe approached it from (robot frame), if known, and ``first_start``
+    where that straight approach began (:meth:`RBPF.set_first_start`: the free-space term)."""
     config = config or FilterConfig()
     rng = rng if rng is not None else np.random.default_rng()
     n = n or config.schedule.initial
@@ -142,4 +144,6 @@ def initialize(
         filt.approaches[0] = a / np.linalg.norm(a)
     refine_rotations(particles, filt.displacements, info_rotation, info_anchor, config.measurement, model, 1,
                      approaches=filt.approach_array)
+    if first_start is not None:
+        filt.set_first_start(first_start)
     return filt

@@ -213,6 +213,7 @@ class World:
         self.c0_true = c0_true
         self.rng = rng
         self.first_approach: np.ndarray | None = None
+        self.first_start: np.ndarray | None = None  # where the first contact's descent began (automatic mode)
 
     def _noisy(self, c: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
         c = c + self.scenario.noise * self.rng.standard_normal(3)
@@ -220,10 +221,13 @@ class World:
             c = c + self.scenario.bias * approach
         return c
 
+    def descent_start(self, xy_robot: np.ndarray) -> np.ndarray:
+        """Where a descent at robot x-y begins: one part diagonal above the first contact."""
+        return np.array([xy_robot[0], xy_robot[1], self.c0_true[2] + self.model.scale])
+
     def descend(self, xy_robot: np.ndarray) -> np.ndarray | None:
         """Exact ball-centre contact of a descent along robot -z at robot x-y, or None if it misses."""
-        top = self.c0_true[2] + self.model.scale
-        o = self.truth.to_object(np.array([xy_robot[0], xy_robot[1], top]))
+        o = self.truth.to_object(self.descent_start(xy_robot))
         d = self.truth.R @ np.array([0.0, 0.0, -1.0])
         hit = self.model.raycast(o[None], d[None])
         if not hit.hit[0]:
@@ -236,6 +240,20 @@ class World:
         if not hit.hit[0]:
             return None
         return self.truth.to_robot(hit.points[0])
+
+    def start(self, t: Touch) -> np.ndarray | None:
+        """Where the straight approach of a touch begins (robot frame): a descent's start above the part, a
+        straight approach's planned start; None for the operator's touches (no straight path is simulated)."""
+        if t.direction is not None:
+            return np.asarray(t.start, float)
+        if t.xy_offset is not None:
+            return self.descent_start(self.c0_true[:2] + t.xy_offset)
+        return None
+
+    def miss_length(self, t: Touch) -> float:
+        """How far a guarded move that finds nothing travels: twice the part's diagonal from its start, which lies
+        at most one diagonal out (past the whole part under the poses it was planned for)."""
+        return 2.0 * self.model.scale
 
     def approach(self, t: Touch) -> np.ndarray:
         """Direction the probe moves into the contact (robot frame): -z for a descent, the planned direction of a
@@ -298,6 +316,7 @@ def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[Wor
         world = World(model, scenario, truth, c0_true, rng)
         if scenario.mode == "auto":
             world.first_approach = np.array([0.0, 0.0, -1.0])
+            world.first_start = c0_true + hit.t[0] * np.array([0.0, 0.0, 1.0])  # the descent that found p0
         else:
             world.first_approach = -(model.query(p0[None]).normal[0] @ R)
         return world, prior, world._noisy(c0_true, world.first_approach)
@@ -324,7 +343,9 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     arm, F/T sensor and contact detector), with the same ``truth``, ``first_approach`` and ``approach``."""
     rng = np.random.default_rng(seed)
     world, prior, c0 = (world_factory or draw_world)(model, scenario, rng)
-    filt = initialize(model, prior, c0, settings.config, rng, first_approach=world.first_approach)
+    filt = initialize(model, prior, c0, settings.config, rng, first_approach=world.first_approach,
+                      first_start=getattr(world, "first_start", None))
+    start_of = getattr(world, "start", None)  # (a cell's world makes its own moves: no free paths from it)
     t_start = time.perf_counter()
     tol_t, tol_r = settings.tol_translation, settings.tol_rotation_deg
     errors_t, errors_r, p_within, n_particles = [], [], [], []
@@ -364,12 +385,15 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
             touch = selector.select(filt, scenario, rng)
             select_s += time.perf_counter() - t0
             contact = world.touch(touch)
+            start = None if start_of is None else start_of(touch)
             if contact is None:
                 misses += 1
                 if misses > settings.max_misses:
                     raise RuntimeError("too many touches missed the object; check the scenario's touch region")
+                if start is not None:  # the free-space evidence of the miss (recorded only, with the term off)
+                    filt.miss(start, world.approach(touch), world.miss_length(touch))
         t0 = time.perf_counter()
-        filt.update(contact, world.approach(touch))
+        filt.update(contact, world.approach(touch), start)
         update_s += time.perf_counter() - t0
     false_conv = None
     if m_declared is not None:

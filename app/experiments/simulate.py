@@ -323,6 +323,7 @@ def add_parser(sub) -> None:
                         "its fake (touchreg table --help); automatic mode only")
     add_noise_arguments(p)
     add_approach_argument(p)
+    add_free_space_argument(p)
     p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
     add_scheduler_argument(p)
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
@@ -370,6 +371,14 @@ def add_approach_argument(p, default=None) -> None:
                         "normal of each candidate point from its accessible side (docs/design.md, Approach)")
 
 
+def add_free_space_argument(p, default=None) -> None:
+    """``--free-space``: weigh the particles by the paths the probe travelled without a contact."""
+    p.add_argument("--free-space", action="store_true", default=False if default is None else default,
+                   help="free-space evidence: the approach before each automatic contact and every guarded move "
+                        "that missed rule out the poses whose part the swept probe crosses (docs/design.md, "
+                        "Estimator: free space; off by default)")
+
+
 def add_scheduler_argument(p) -> None:
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
                    help="run the trials on this Dask scheduler's workers (pip install 'touchreg[cluster]'; "
@@ -380,7 +389,8 @@ def settings_from_args(args) -> TrialSettings:
     config = FilterConfig(measurement=MeasurementModel(sigma_f=args.model_noise),
                           schedule=ParticleSchedule(initial=args.particles,
                                                     floor=min(args.particle_floor, args.particles)),
-                          noise=NoiseGrid() if args.noise_model == "learned" else None)
+                          noise=NoiseGrid() if args.noise_model == "learned" else None,
+                          free_space=bool(getattr(args, "free_space", False)))
     return TrialSettings(
         max_contacts=args.max_contacts,
         tol_translation=args.tol_translation,

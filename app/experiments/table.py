@@ -51,6 +51,7 @@ from .simulate import (
     ClusterError,
     Experiment,
     add_approach_argument,
+    add_free_space_argument,
     add_noise_arguments,
     add_scheduler_argument,
     check_scheduler,
@@ -114,6 +115,7 @@ SETTING_DEFAULTS: dict[str, object] = {
     "units": None,
     **NOISE_DEFAULTS,
     "approach": "vertical",
+    "free_space": False,
 }
 SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
 RUN_FILE = "table1_run.json"  # the settings, written before the first trial
@@ -153,6 +155,7 @@ def add_parser(sub) -> None:
                    help="the unit of the mesh files in --objects (converted to mm; default: taken as mm)")
     add_noise_arguments(p, S)
     add_approach_argument(p, S)
+    add_free_space_argument(p, S)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -220,6 +223,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
     )
     if meta["stop"] == "truth":
         lines.append("With `--stop truth` trials end at the truth criterion, so few or no declarations are seen.")
+    if meta.get("free_space"):
+        lines += ["", "The filter weighs the particles by the free paths of the automatic approaches and the missed "
+                      "guarded moves (--free-space; docs/design.md, Estimator: free space)."]
     if meta.get("approach", "vertical") != "vertical":
         lines += ["", f"Automatic touches approach along the inward surface normal (--approach {meta['approach']}; "
                       "the paper's are vertical descents)."]
@@ -394,7 +400,7 @@ def read_run_file(out: Path) -> dict:
     try:
         run = json.loads(path.read_text())
         # a run started before a setting existed ran with its default (hardware, units and the noise came later)
-        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS, "approach": "vertical"}
+        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS, "approach": "vertical", "free_space": False}
         missing = set(SETTING_DEFAULTS) - set(run["settings"])
         if run.get("format") != 1 or set(run["settings"]) - set(SETTING_DEFAULTS) or missing - set(later):
             raise ValueError("unknown format")
@@ -547,7 +553,7 @@ def main(args: argparse.Namespace) -> int:
         "tol_rotation_deg": s["tol_rotation"], "workers": workers, "scheduler": args.scheduler,
         "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
         "hardware": s["hardware"], "units": s["units"],
-        **{k: s[k] for k in NOISE_DEFAULTS}, "approach": s["approach"],
+        **{k: s[k] for k in NOISE_DEFAULTS}, "approach": s["approach"], "free_space": s["free_space"],
     }
     rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"], s["hardware"])
     for p in write_outputs(out, rows, records, meta):
