@@ -394,6 +394,7 @@ def move_anchors(
     approaches: np.ndarray | None = None,
     step_tol: float = 0.0,
     log_extra=None,
+    extra: np.ndarray | None = None,
 ) -> float:
     """Metropolis-Hastings move of every anchor (resample-move; Gilks & Berzuini 2001).
 
@@ -407,7 +408,8 @@ def move_anchors(
     Compiled as one step per particle (``_filter_kernels.move``: re-solve, accept, write back in place);
     ``step_tol`` as in :func:`refine_rotations`. ``log_extra(anchor, rotation) -> (J,)``: a further log-likelihood
     factor of the target, evaluated at the re-solved state (the free-space terms of the past paths): the
-    proposals are then re-solved on a copy and accepted on ``p(z | p0') f(p0') / (p(z | p0) f(p0))``.
+    proposals are then re-solved on a copy and accepted on ``p(z | p0') f(p0') / (p(z | p0) f(p0))``; ``extra``
+    (J,), if given, holds ``log_extra`` of the current states and is kept up to date (steps share it).
     Returns the acceptance rate.
     """
     J = len(ps)
@@ -429,11 +431,14 @@ def move_anchors(
            into.cov, into.noise, into.info, into.log_evidence, accepted)
     if log_extra is not None and accepted.any():
         i = np.flatnonzero(accepted)
-        log_ratio = (into.log_evidence[i] + log_extra(into.anchor[i], into.rotation[i])
-                     - ps.log_evidence[i] - log_extra(ps.anchor[i], ps.rotation[i]))
+        extra_new = log_extra(into.anchor[i], into.rotation[i])
+        extra_old = log_extra(ps.anchor[i], ps.rotation[i]) if extra is None else extra[i]
+        log_ratio = into.log_evidence[i] + extra_new - ps.log_evidence[i] - extra_old
         accepted[i] = log_u[i] < log_ratio
         for name in _MOVED:
             getattr(ps, name)[accepted] = getattr(into, name)[accepted]
+        if extra is not None:
+            extra[i[accepted[i]]] = extra_new[accepted[i]]
     return float(accepted.mean())
 
 
@@ -794,11 +799,13 @@ class RBPF:
         cfg = self.config
         # the target includes the free-space terms of every past path, else moves walk back into forbidden poses
         log_extra = self.log_free_space if self.uses_free_space else None
+        extra = None if log_extra is None else log_extra(new.anchor, new.rotation)  # of the current states
         for _ in range(steps):
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
                                            self.prior_info_anchor, cfg.measurement, self.model, self.rng,
                                            cfg.move_scale, cfg.refine_iterations, self.reassociate_distance,
-                                           self.anchor_region, self.approach_array, cfg.refine_tol, log_extra)
+                                           self.anchor_region, self.approach_array, cfg.refine_tol, log_extra,
+                                           extra)
         self.particles = new
 
     def outlier_probabilities(self) -> np.ndarray:

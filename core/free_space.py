@@ -32,8 +32,10 @@ def path_rays(anchor: np.ndarray, rotation: np.ndarray, c0: np.ndarray, start: n
     ``u_jk = R_bar_j u_k``, each (J,K,3)."""
     s = np.asarray(start, float).reshape(-1, 3) - np.asarray(c0, float)
     u = np.asarray(direction, float).reshape(-1, 3)
-    origin = anchor[:, None, :] + np.einsum("jab,kb->jka", rotation, s)
-    return origin, np.einsum("jab,kb->jka", rotation, u)
+    # (as matrix products, (J,3,3) x (3,2K): einsum was a fifth of the term's time)
+    ru = np.matmul(rotation, np.concatenate([s, u]).T).transpose(0, 2, 1)
+    K = len(s)
+    return anchor[:, None, :] + ru[:, :K], np.ascontiguousarray(ru[:, K:])
 
 
 def penetration(model, anchor: np.ndarray, rotation: np.ndarray, c0: np.ndarray, start: np.ndarray,
