@@ -229,3 +229,12 @@ def test_miss_resamples_and_moves_keep_out(block_model):
     log_f = free_space_log_likelihood(block_model, ps.anchor, ps.rotation, filt.c0, start[None], direction[None],
                                       np.array([length]), filt.config.measurement)
     assert np.mean(log_f < np.log(0.5)) < 0.05
+
+
+def test_a_restart_keeps_the_free_space_evidence(model):
+    """A restart re-runs the filter from its prior over every contact, its paths with them: the merged set still
+    puts at least 99% on the upper plate (without the paths the re-run would split, as above)."""
+    filt = shelf_filter(model, 0, free_space=True)
+    filt.restart()
+    assert filt.restarts == 1
+    assert upper_share(filt) >= 0.99
