@@ -41,9 +41,10 @@ class Target(Protocol):
 
     def view(self) -> View: ...
 
-    def start(self, first_contact: np.ndarray, indicated_point: np.ndarray | None) -> None: ...
+    def start(self, first_contact: np.ndarray, indicated_point: np.ndarray | None,
+              approach: np.ndarray | None = None) -> None: ...
 
-    def confirm(self, contact: np.ndarray) -> None: ...
+    def confirm(self, contact: np.ndarray, approach: np.ndarray | None = None) -> None: ...
 
     def skip(self) -> None: ...
 
@@ -58,11 +59,11 @@ class SessionTarget:
     def view(self) -> View:
         return self.session.view
 
-    def start(self, first_contact, indicated_point) -> None:
-        self.session.start(first_contact, indicated_point, source=self.source)
+    def start(self, first_contact, indicated_point, approach=None) -> None:
+        self.session.start(first_contact, indicated_point, source=self.source, approach=approach)
 
-    def confirm(self, contact) -> None:
-        self.session.add_contact(contact, source=self.source)
+    def confirm(self, contact, approach=None) -> None:
+        self.session.add_contact(contact, source=self.source, approach=approach)
 
     def skip(self) -> None:
         self.session.skip_suggestion()
@@ -96,6 +97,7 @@ class ScriptedOperator:
         self.stop_event = stop or threading.Event()
         self._robot_from_object = Pose.from_matrix(rig.world.T_robot_object)  # the operator's eyes
         self.stats = OperatorStats()
+        self.last_approach: np.ndarray | None = None  # unit direction of the last guarded move (robot frame)
 
     # -- geometry through the operator's eyes --------------------------------------------------------------
     def to_robot(self, p_object) -> np.ndarray:
@@ -118,10 +120,16 @@ class ScriptedOperator:
     # -- actions -------------------------------------------------------------------------------------------
     def first_touch(self) -> np.ndarray:
         """Descend from the start position until contact; returns the tip position at detection."""
-        res = self.rig.guarded([0.0, 0.0, -1.0], max_travel=3.0 * self.model.scale)
+        res = self._guarded([0.0, 0.0, -1.0], max_travel=3.0 * self.model.scale)
         if not res.ok:
             raise RuntimeError(f"the first descent found no contact: {res.message}")
         return res.position
+
+    def _guarded(self, direction, max_travel: float):
+        """The rig's guarded move, its unit direction kept as the contact's approach (the filter's facing term)."""
+        d = np.asarray(direction, float)
+        self.last_approach = d / np.linalg.norm(d)
+        return self.rig.guarded(d, max_travel=max_travel)
 
     def indicate(self, contact_robot: np.ndarray) -> np.ndarray:
         """The point the operator clicks: within +-click_error (x, y) of the true contact, on the surface."""
@@ -166,7 +174,7 @@ class ScriptedOperator:
             return None
         self.travel_to(start)
         self.stats.touches += 1
-        res = self.rig.guarded(-n_r, max_travel=float(np.linalg.norm(start - p_r)) + 2.0 * self.standoff)
+        res = self._guarded(-n_r, max_travel=float(np.linalg.norm(start - p_r)) + 2.0 * self.standoff)
         if not res.ok:
             self.stats.misses += 1
             return None
@@ -188,7 +196,7 @@ class ScriptedOperator:
         start = np.array([robot_xy[0], robot_xy[1], z_start])
         self.travel_to(start, z_safe=z_start)
         self.stats.touches += 1
-        res = self.rig.guarded([0.0, 0.0, -1.0], max_travel=2.0 * self.model.scale)
+        res = self._guarded([0.0, 0.0, -1.0], max_travel=2.0 * self.model.scale)
         if not res.ok:
             self.stats.misses += 1
             return None
@@ -204,7 +212,7 @@ class ScriptedOperator:
             return None  # the rig would refuse the move: skip to the next suggestion
         self.travel_to(start, z_safe=max(z_safe, float(start[2])))
         self.stats.touches += 1
-        res = self.rig.guarded(np.asarray(direction, float), max_travel=2.0 * self.model.scale)
+        res = self._guarded(direction, max_travel=2.0 * self.model.scale)
         if not res.ok:
             self.stats.misses += 1
             return None
@@ -237,7 +245,7 @@ class ScriptedOperator:
         mode = view.settings.mode
         if view.phase == "ready":
             c0 = self.first_touch()
-            self.target.start(c0, self.indicate(c0) if mode == "human" else None)
+            self.target.start(c0, self.indicate(c0) if mode == "human" else None, self.last_approach)
         skips = 0
         z_auto = None
         while not self.stop_event.is_set():
@@ -266,7 +274,7 @@ class ScriptedOperator:
                 self.target.skip()
                 continue
             skips = 0
-            self.target.confirm(contact)
+            self.target.confirm(contact, self.last_approach)
         return self.target.view()
 
 

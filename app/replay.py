@@ -84,14 +84,14 @@ def replay(log: str | Path, suggest: bool | None = None, **overrides) -> ReplayR
     first, rest = state.contacts[0], state.contacts[1:]
     sess._next_id = first.id
     if settings.mode == "human":
-        sess.start(first.position, state.indicated_point, source=first.source)
+        sess.start(first.position, state.indicated_point, source=first.source, approach=first.approach)
     else:
-        sess.start(first.position, None, source=first.source)
+        sess.start(first.position, None, source=first.source, approach=first.approach)
     recs = [first, *rest]
     for k, rec in enumerate(recs):
         if k > 0:
             sess._next_id = rec.id
-            sess.add_contact(rec.position, source=rec.source)
+            sess.add_contact(rec.position, source=rec.source, approach=rec.approach)
         d = sess.view.derived
         T = d.estimate.T_robot_object
         orig = statuses.get((rec.id, k + 1))

@@ -153,6 +153,7 @@ class PendingContact:
     wrench: np.ndarray  # (6,) bias-subtracted at detection
     t: float  # time.monotonic() of the detection
     source: str  # "detector" (monitor onset) | "guarded" (guarded move) | "manual"
+    approach: np.ndarray | None = None  # unit direction of the guarded move that found it (robot frame), else None
 
 
 @dataclass(frozen=True)
@@ -352,7 +353,8 @@ class Rig:
         except HardwareError:
             return None
 
-    def _set_pending(self, wrench: np.ndarray, source: str, position: np.ndarray | None = None) -> PendingContact:
+    def _set_pending(self, wrench: np.ndarray, source: str, position: np.ndarray | None = None,
+                     approach: np.ndarray | None = None) -> PendingContact:
         """Record a detection. With a manual arm the position stays empty until the operator types the
         tip position for this contact (a position typed before the touch must not be reused)."""
         self._serial += 1
@@ -362,7 +364,8 @@ class Rig:
             pos = position if position is not None else self._tip()
         self.pending = PendingContact(self._serial, None if pos is None else np.asarray(pos, float).copy(),
                                       np.asarray(wrench, float).copy(), time.monotonic(),
-                                      "manual" if isinstance(self.arm, ManualArm) else source)
+                                      "manual" if isinstance(self.arm, ManualArm) else source,
+                                      None if approach is None else np.asarray(approach, float).copy())
         return self.pending
 
     def clear_pending(self) -> None:
@@ -471,7 +474,8 @@ class Rig:
         if res.ok:
             with self.lock:
                 wr = res.onset.wrench if res.onset is not None else np.zeros(6)
-                self._set_pending(wr, "guarded", res.position)
+                d = np.asarray(direction, float)
+                self._set_pending(wr, "guarded", res.position, d / np.linalg.norm(d))
         return res
 
     def set_manual_position(self, text: str) -> np.ndarray:

@@ -200,8 +200,10 @@ class Session:
             self._changed()
 
     # -- the registration ----------------------------------------------------------------------------------
-    def start(self, first_contact, indicated_point=None, source: str = "operator", wrench=None) -> Derived:
-        """Start the registration at the first touch (probe ball centre, robot frame).
+    def start(self, first_contact, indicated_point=None, source: str = "operator", wrench=None,
+              approach=None) -> Derived:
+        """Start the registration at the first touch (probe ball centre, robot frame; ``approach``: the unit
+        direction the probe came from, when a guarded move made the touch).
 
         Human mode: ``indicated_point`` is the point on the mesh the operator clicked (object frame);
         the prior puts the true first contact within +-3 of it in x, y (docs/design.md, "Priors"). Auto
@@ -224,7 +226,8 @@ class Session:
                     raise SessionError("the indicated point is not on the part: click on the part's surface")
             else:
                 indicated = None
-            rec = ContactRecord(self._next_id, c0, source, wrench_tuple(wrench), time.time())
+            rec = ContactRecord(self._next_id, c0, source, wrench_tuple(wrench), time.time(),
+                                self._check_approach(approach))
             prior = self._prior(indicated)
             try:
                 filt = self._initialize(prior, rec)
@@ -248,7 +251,8 @@ class Session:
         return auto_prior(sc.center_xy, sc.prior_halfwidth, sc.auto_angle_deg, sc.auto_faces)
 
     def _initialize(self, prior: Prior, first: ContactRecord) -> RBPF:
-        return initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id))
+        return initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id),
+                          first_approach=first.approach)
 
     def _check_position(self, position) -> np.ndarray:
         try:
@@ -259,24 +263,38 @@ class Session:
             raise SessionError(f"the contact position {p.tolist()} is not finite: check the arm's reading")
         return p
 
+    @staticmethod
+    def _check_approach(approach) -> np.ndarray | None:
+        if approach is None:
+            return None
+        try:
+            a = np.asarray(approach, float).reshape(3)
+        except (TypeError, ValueError) as exc:
+            raise SessionError(f"an approach direction is three numbers, not {approach!r}") from exc
+        n = float(np.linalg.norm(a))
+        if not np.isfinite(n) or n == 0.0:
+            raise SessionError(f"the approach direction {a.tolist()} is not a finite non-zero vector")
+        return a / n
+
     def _updated(self, filt: RBPF, rec: ContactRecord) -> RBPF:
         new = filt.snapshot()
         new.rng = self._rng(2, rec.id)
-        new.update(rec.position)
+        new.update(rec.position, rec.approach)
         return new
 
-    def prepare(self, position, source: str = "operator") -> bool:
+    def prepare(self, position, source: str = "operator", approach=None) -> bool:
         """Speculatively compute what confirming a contact at ``position`` would give (see
         :mod:`touchreg.app.session`). Returns True if a result was prepared. Nothing is logged or committed."""
         with self.lock:
             if self.filt is None or self.model is None:
                 return False
             p = self._check_position(position)
-            key = (self.version, self._next_id, p.tobytes())
+            a = self._check_approach(approach)
+            key = (self.version, self._next_id, p.tobytes(), None if a is None else a.tobytes())
             if self._prepared is not None and self._prepared[0] == key:
                 return True
             filt = self.filt.snapshot()  # computed outside the lock: the UI keeps reading the session
-            rec = ContactRecord(self._next_id, p, source)
+            rec = ContactRecord(self._next_id, p, source, approach=a)
         t0 = time.perf_counter()
         new = self._updated(filt, rec)
         derived = self._derive(new, rec.id, t0=t0)
@@ -286,17 +304,19 @@ class Session:
             self._prepared = (key, new, derived)
             return True
 
-    def add_contact(self, position, source: str = "operator", wrench=None) -> Derived:
-        """Absorb a contact (probe ball centre, robot frame): logged first, then the filter update, the
-        estimate and the next suggestion. Returns the new :class:`Derived`."""
+    def add_contact(self, position, source: str = "operator", wrench=None, approach=None) -> Derived:
+        """Absorb a contact (probe ball centre, robot frame; ``approach``: the unit direction the probe came
+        from, when known): logged first, then the filter update, the estimate and the next suggestion. Returns
+        the new :class:`Derived`."""
         with self.lock:
             if self.filt is None:
                 raise SessionError("start the registration first (touch the part, click that spot, start)")
             p = self._check_position(position)
             if len(self.contacts) >= self.settings.max_contacts:
                 raise SessionError(f"contact limit ({self.settings.max_contacts}) reached: export or reset")
-            rec = ContactRecord(self._next_id, p, source, wrench_tuple(wrench), time.time())
-            key = (self.version, self._next_id, p.tobytes())
+            a = self._check_approach(approach)
+            rec = ContactRecord(self._next_id, p, source, wrench_tuple(wrench), time.time(), a)
+            key = (self.version, self._next_id, p.tobytes(), None if a is None else a.tobytes())
             self._next_id += 1
             t0 = time.perf_counter()
             with self._logged("contact", **rec.to_json()):

@@ -174,16 +174,23 @@ class ContactRecord:
     source: str = "operator"  # operator | scripted | auto | guarded | resume
     wrench: tuple[float, ...] | None = None  # (6,) bias-subtracted wrench at detection, if known
     t: float = 0.0  # wall-clock time (s since the epoch)
+    # unit direction the probe approached along (robot frame; a guarded move's), None where unknown (a jog, a
+    # typed position): the filter's facing term (core.filter.MeasurementModel.log_facing) uses it
+    approach: np.ndarray | None = None
 
     def to_json(self) -> dict:
-        return {"id": self.id, "position": [float(v) for v in self.position], "source": self.source,
-                "wrench": None if self.wrench is None else [float(v) for v in self.wrench]}
+        out = {"id": self.id, "position": [float(v) for v in self.position], "source": self.source,
+               "wrench": None if self.wrench is None else [float(v) for v in self.wrench]}
+        if self.approach is not None:
+            out["approach"] = [float(v) for v in self.approach]
+        return out
 
     @classmethod
     def from_json(cls, d: dict) -> ContactRecord:
-        w = d.get("wrench")
+        w, a = d.get("wrench"), d.get("approach")
         return cls(int(d["id"]), np.asarray(d["position"], float), d.get("source", "operator"),
-                   None if w is None else tuple(float(v) for v in w), float(d.get("t", 0.0)))
+                   None if w is None else tuple(float(v) for v in w), float(d.get("t", 0.0)),
+                   None if a is None else np.asarray(a, float))
 
 
 @dataclass(frozen=True)

@@ -94,15 +94,15 @@ class AppTarget:
     def view(self) -> View:
         return self.commands.session.view
 
-    def start(self, first_contact, indicated_point) -> None:
+    def start(self, first_contact, indicated_point, approach=None) -> None:
         if indicated_point is not None:
             self.commands.set_indicated(indicated_point)
-        fut = self.commands.start(None, contact=first_contact, source=self.source)
+        fut = self.commands.start(None, contact=first_contact, source=self.source, approach=approach)
         if fut is not None:
             fut.result()
 
-    def confirm(self, contact) -> None:
-        fut = self.commands.confirm(None, position=contact, source=self.source)
+    def confirm(self, contact, approach=None) -> None:
+        fut = self.commands.confirm(None, position=contact, source=self.source, approach=approach)
         if fut is not None:
             fut.result()
 
@@ -233,7 +233,7 @@ class Commands:
         self.display.refresh()
         return self.indicated
 
-    def start(self, client_id, contact=None, source: str = "operator") -> Future | None:
+    def start(self, client_id, contact=None, source: str = "operator", approach=None) -> Future | None:
         v = self.session.view
         if v.phase != "ready":
             self.clients.notify(client_id, "Already started", "The registration is running: reset to start again.",
@@ -250,14 +250,16 @@ class Commands:
                 self.clients.notify(client_id, "No contact detected", "Touch the part first: the contact state must "
                                     "show 'contact detected'.", "orange")
                 return None
-            contact, wrench = p.position, p.wrench
+            contact, wrench, approach = p.position, p.wrench, p.approach
         self.rig.clear_pending()
         indicated = self.indicated
-        return self._submit(client_id, "starting", lambda: self.session.start(contact, indicated, source, wrench))
+        return self._submit(client_id, "starting",
+                            lambda: self.session.start(contact, indicated, source, wrench, approach))
 
-    def confirm(self, client_id, position=None, source: str = "operator", t0: float | None = None) -> Future | None:
-        """Confirm the detected contact (or ``position``, from the scripted operator). ``t0``: when the
-        operator pressed Confirm (the latency is measured from there)."""
+    def confirm(self, client_id, position=None, source: str = "operator", t0: float | None = None,
+                approach=None) -> Future | None:
+        """Confirm the detected contact (or ``position`` and ``approach``, from the scripted operator). ``t0``: when
+        the operator pressed Confirm (the latency is measured from there)."""
         t0 = time.perf_counter() if t0 is None else t0
         v = self.session.view
         if v.phase == "ready":
@@ -278,9 +280,10 @@ class Commands:
                 self.clients.notify(client_id, "Tip position missing", "Type the tip position from the pendant, then "
                                     "confirm.", "orange")
                 return None
-            position, wrench = p.position, p.wrench
+            position, wrench, approach = p.position, p.wrench, p.approach
         self.rig.clear_pending()
-        return self._submit(client_id, "updating", lambda: self.session.add_contact(position, source, wrench), t0=t0)
+        return self._submit(client_id, "updating", lambda: self.session.add_contact(position, source, wrench, approach),
+                            t0=t0)
 
     def skip(self, client_id) -> Future:
         return self._submit(client_id, "new suggestion", self.session.skip_suggestion)
@@ -407,15 +410,15 @@ class Commands:
         if (self.speculate and p is not None and p.position is not None and p.serial != self._prepared_serial
                 and v.phase in ("running", "converged") and self.busy is None):
             self._prepared_serial = p.serial
-            self.worker.submit(self._prepare, p.position.copy())
+            self.worker.submit(self._prepare, p.position.copy(), None if p.approach is None else p.approach.copy())
         if (auto_confirm and p is not None and p.position is not None and v.phase == "running" and self.busy is None
                 and (st.steady >= self.steady_seconds
                      or (p.source == "guarded" and time.monotonic() - p.t >= self.steady_seconds))):
             self.confirm(None)
 
-    def _prepare(self, position: np.ndarray) -> None:
+    def _prepare(self, position: np.ndarray, approach: np.ndarray | None = None) -> None:
         try:
-            self.session.prepare(position)
+            self.session.prepare(position, approach=approach)
         except SessionError:
             pass
 

@@ -358,3 +358,34 @@ def test_learned_noise_is_in_the_view_the_export_and_the_status_and_resumes_exac
     assert sess.view.derived.noise is None and "contact noise" not in text.status(sess.view, [])
     with pytest.raises(Exception, match="noise_model"):
         SessionSettings(noise_model="guess")
+
+
+def test_approach_directions_reach_the_filter_the_log_and_a_resume(tmp_path):
+    """A contact's approach (a guarded move's direction) goes to the filter's facing term, into the log, and
+    back on resume; a log without approaches (older, or jogged contacts) resumes with none."""
+    sess = _session(tmp_path)
+    world, ind, c0 = _world(sess)
+    down = np.array([0.0, 0.0, -2.0])  # normalized by the session
+    sess.start(c0, ind, approach=down)
+    for _ in range(3):
+        c = None
+        while c is None:
+            c = world.touch(sess.view.suggestion.touch)
+        sess.add_contact(c, approach=down)
+    with pytest.raises(SessionError, match="not a finite non-zero vector"):
+        sess.add_contact(c, approach=[0.0, 0.0, 0.0])
+    with pytest.raises(SessionError, match="three numbers"):
+        sess.add_contact(c, approach="down")
+    np.testing.assert_array_equal(sess.filt.approach_array, np.tile([0.0, 0.0, -1.0], (4, 1)))
+    T = sess.view.estimate.T_robot_object
+    sess.close()
+    again = Session.resume(tmp_path / "s.jsonl")
+    assert all(np.array_equal(c.approach, [0.0, 0.0, -1.0]) for c in again.contacts)
+    np.testing.assert_array_equal(again.view.estimate.T_robot_object, T)
+    # the same contacts without approaches: no facing term, another posterior
+    bare = _session(tmp_path, "bare.jsonl")
+    bare.start(c0, ind)
+    for rec in again.contacts[1:]:
+        bare.add_contact(rec.position)
+    assert bare.filt.approach_array is None and all(c.approach is None for c in bare.contacts)
+    assert not any("approach" in e for e in read_log(tmp_path / "bare.jsonl") if e["event"] == "contact")

@@ -239,9 +239,9 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
 
     real = sess.add_contact
 
-    def spy(position, source="operator", wrench=None):
+    def spy(position, source="operator", wrench=None, approach=None):
         suggested.append(sess.view.suggestion.robot_xy.copy())
-        out = real(position, source, wrench)
+        out = real(position, source, wrench, approach)
         if len(sess.contacts) >= 4:
             app.commands.motion_stop.set()
         return out
@@ -256,6 +256,11 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
     got = np.array([c.position[:2] for c in sess.contacts[1:4]])
     np.testing.assert_allclose(got, np.array(suggested[:3]), atol=0.1)  # descents along -z at those x-y
     assert all(c.source == "auto" for c in sess.contacts)  # logged as the automatic mode's
+    # every contact, the first descent included, carries its approach to the filter (its facing term) and the log
+    assert all(np.array_equal(c.approach, [0.0, 0.0, -1.0]) for c in sess.contacts)
+    np.testing.assert_array_equal(sess.filt.approach_array, np.array([c.approach for c in sess.contacts]))
+    logged = [e for e in read_log(sess.log.path) if e["event"] == "contact"]
+    assert logged and all(e["approach"] == [0.0, 0.0, -1.0] for e in logged)
 
 
 def test_automatic_mode_approaches_along_the_selected_normal(make_app):
@@ -265,9 +270,9 @@ def test_automatic_mode_approaches_along_the_selected_normal(make_app):
     planned = []
     real = sess.add_contact
 
-    def spy(position, source="operator", wrench=None):
+    def spy(position, source="operator", wrench=None, approach=None):
         planned.append(sess.view.suggestion.touch)
-        out = real(position, source, wrench)
+        out = real(position, source, wrench, approach)
         if len(sess.contacts) >= 4:
             app.commands.motion_stop.set()
         return out
@@ -282,6 +287,7 @@ def test_automatic_mode_approaches_along_the_selected_normal(make_app):
         v = c.position - t.start
         assert v @ t.direction > 0 and np.linalg.norm(np.cross(v, t.direction)) < 0.1  # on the planned line
         assert abs(float(app.rig.world.true_distance(c.position)[0])) < 0.5  # at the true surface
+        np.testing.assert_allclose(c.approach, t.direction / np.linalg.norm(t.direction), atol=1e-12)
 
 
 def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
