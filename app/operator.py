@@ -208,9 +208,15 @@ class ScriptedOperator:
         ``direction`` (robot frame), up to twice the part's diagonal (the app's start is ``APPROACH_STANDOFF`` of it
         out)."""
         start = np.asarray(start, float)
-        if self.rig.workspace is not None and not self.rig.workspace.contains(start):
-            return None  # the rig would refuse the move: skip to the next suggestion
-        self.travel_to(start, z_safe=max(z_safe, float(start[2])))
+        z = max(z_safe, float(start[2]))
+        tip = self.rig.arm.tip_position()
+        # the start and the travel's corners (up, across at the safe height): a move outside the workspace would be
+        # refused, so skip to the next suggestion before the arm moves
+        ws = self.rig.workspace
+        if ws is not None and not all(ws.contains(np.array(p, float)) for p in
+                                      (start, [tip[0], tip[1], max(z, float(tip[2]))], [start[0], start[1], z])):
+            return None
+        self.travel_to(start, z_safe=z)
         self.stats.touches += 1
         res = self._guarded(direction, max_travel=2.0 * self.model.scale)
         if not res.ok:

@@ -81,3 +81,21 @@ def test_serve_takes_the_approach(flag, tmp_path):
     sess = server._session(args, "random")
     want = flag[-1] if flag else "normal-wide"
     assert sess.settings.approach == want and sess.scenario.approach == want
+
+
+def test_an_approach_whose_travel_leaves_the_workspace_is_skipped_before_the_arm_moves(tmp_path):
+    """The planned start is inside the workspace but the travel to it (up to the safe height, across) is not: the
+    rig would refuse that move half-way, so the operator skips the suggestion with the arm where it was."""
+    from touchreg.app.operator import ScriptedOperator, SessionTarget
+    from touchreg.app.rig import Workspace
+
+    sess = Session(SessionSettings(object="demo", mode="auto", seed=0, probe_radius=1.0), log=tmp_path / "s.jsonl")
+    rig = simulated_rig(sess.model, sess.scenario, seed=0, realtime=False).start()
+    op = ScriptedOperator(SessionTarget(sess), rig, seed=0)
+    tip = rig.arm.tip_position().copy()
+    start = tip + np.array([20.0, 0.0, -5.0])
+    rig.workspace = Workspace(tip - 50.0, np.array([tip[0] + 50.0, tip[1] + 50.0, tip[2] + 1.0]))
+    assert rig.workspace.contains(start)
+    assert op.approach_along(start, np.array([0.0, 0.0, -1.0]), z_safe=float(tip[2]) + 10.0) is None
+    np.testing.assert_allclose(rig.arm.tip_position(), tip, atol=0.1)  # (the simulated reading's noise is 0.01)
+    assert op.stats.touches == 0
