@@ -209,12 +209,10 @@ class ScriptedOperator:
         out)."""
         start = np.asarray(start, float)
         z = max(z_safe, float(start[2]))
-        tip = self.rig.arm.tip_position()
-        # the start and the travel's corners (up, across at the safe height): a move outside the workspace would be
-        # refused, so skip to the next suggestion before the arm moves
+        # the start, the safe height and the corner above the start (up, across, down): a move outside the workspace
+        # would be refused half-way, so skip to the next suggestion before the arm moves
         ws = self.rig.workspace
-        if ws is not None and not all(ws.contains(np.array(p, float)) for p in
-                                      (start, [tip[0], tip[1], max(z, float(tip[2]))], [start[0], start[1], z])):
+        if ws is not None and not (ws.contains(start) and ws.contains(np.array([start[0], start[1], z]))):
             return None
         self.travel_to(start, z_safe=z)
         self.stats.touches += 1
@@ -239,7 +237,10 @@ class ScriptedOperator:
                 tip = out
         z_safe = max(self.safe_z() if z_safe is None else z_safe, target[2])
         if tip[2] < z_safe:
-            self.rig.move_to([tip[0], tip[1], z_safe], self.speed)
+            up = np.array([tip[0], tip[1], z_safe])
+            if self.rig.workspace is not None:  # a guarded move clipped at a wall leaves the tip on it (+- its noise)
+                up[:2] = np.clip(up[:2], self.rig.workspace.lo[:2], self.rig.workspace.hi[:2])
+            self.rig.move_to(up, self.speed)
         self.rig.move_to([target[0], target[1], z_safe], self.speed)
         if target[2] < z_safe:
             self.rig.move_to(target, self.speed)
