@@ -8,15 +8,22 @@ It serves what :mod:`touchreg.hardware.ur` uses, byte for byte:
 * **URScript** (a second TCP port, like the secondary interface): programs ``def NAME(): ... end`` or
   single lines.  The statements it runs: ``movel(POSE, a=, v=)`` with ``POSE`` either ``p[...]`` or
   ``pose_add(get_actual_tcp_pose(), p[...])``, ``speedl([...], a, t)``, ``stopl(a)``, ``set_tcp(p[...])``,
-  ``textmsg(...)``, ``sleep(t)``.  Anything else is a program error: the program does not start (and is
-  recorded in ``errors``), as a real controller refuses a program that does not compile.  A new program
-  replaces the running one.  Programs start ``program_start_delay`` after they arrive.
+  ``textmsg(...)``, ``sleep(t)``, ``sync()``; ``thread NAME(): ... end`` (at the program's top level),
+  ``h = run NAME()``, ``kill h``, ``while COND: ... end``, ``global x = EXPR`` and ``x = EXPR``, with
+  expressions of numbers, ``True``/``False``, variables, ``not``, ``and``, ``<`` and ``force()`` (the magnitude
+  of the TCP force reading).  Anything else is a program error: the program does not start (and is recorded
+  in ``errors``), as a real controller refuses a program that does not compile.  A new program replaces the
+  running one.  Programs start ``program_start_delay`` after they arrive and run on the controller's frames
+  (2 ms; 8 ms for a CB3) of the world's clock: at each frame every thread runs until it uses time (``sync``,
+  ``sleep``, a motion still running) or ends; the program ends with its main thread.
 
 The simulated world's arm carries the probe **ball centre**; the fake reports the controller's TCP
 ``ball - R tcp_offset`` (metres, fixed orientation ``rotvec``), ``actual_TCP_speed`` from the arm's
 velocity, ``actual_TCP_force`` = the world's contact force on the ball (base frame) + a small bias + noise
 (from the world's sensor configuration), and stops itself with a protective stop when that force exceeds
-``protective_stop_force`` (as a cobot does).  A physics thread steps the world to ``time.monotonic()``.
+``protective_stop_force`` (as a cobot does).  A physics thread steps the world to ``time.monotonic()`` frame by
+frame, running the program at each frame, so a thread that runs late on a loaded machine changes nothing a
+program sees (a ``force()`` condition stops the arm at the frame it was first true).
 
 Fault injection: :meth:`protective_stop`, :meth:`emergency_stop`, :meth:`stop_program` (the pendant's stop
 button), :meth:`pause_program`, :meth:`drop_connections` (RTDE clients cut; ``script=True`` cuts the script
@@ -69,7 +76,8 @@ class ScriptError(Exception):
 
 
 _TOKEN = re.compile(r"\s*(?:(?P<num>[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)|(?P<name>[A-Za-z_]\w*)"
-                    r"|(?P<op>[()\[\],=])|(?P<str>\"[^\"]*\"))")
+                    r"|(?P<op>[()\[\],=<:])|(?P<str>\"[^\"]*\"))")
+_KEYWORDS = {"and", "not", "run", "kill", "global", "thread", "while", "end", "def", "True", "False"}
 
 
 def _tokens(text: str) -> list[tuple[str, str]]:
@@ -88,7 +96,9 @@ def _tokens(text: str) -> list[tuple[str, str]]:
 
 
 class _Parser:
-    """expr := number | string | [expr, ...] | p[expr, ...] | name(args);  args := (expr | name=expr), ..."""
+    """expr := conj;  conj := neg (and neg)*;  neg := not neg | cmp;  cmp := atom [< atom];
+    atom := number | string | True | False | (expr) | [expr, ...] | p[expr, ...] | name(args) | name;
+    args := (expr | name=expr), ..."""
 
     def __init__(self, tokens: list[tuple[str, str]]) -> None:
         self.t, self.i = tokens, 0
@@ -96,12 +106,20 @@ class _Parser:
     def peek(self) -> tuple[str, str] | None:
         return self.t[self.i] if self.i < len(self.t) else None
 
+    def at(self, value: str) -> bool:
+        tok = self.peek()
+        return tok is not None and tok[1] == value
+
     def take(self, value: str | None = None) -> tuple[str, str]:
         tok = self.peek()
         if tok is None or (value is not None and tok[1] != value):
             raise ScriptError(f"expected {value or 'more'} at token {self.i}")
         self.i += 1
         return tok
+
+    def done(self) -> None:
+        if self.peek() is not None:
+            raise ScriptError(f"unexpected {self.peek()[1]!r} at token {self.i}")
 
     def list_(self) -> list:
         self.take("[")
@@ -114,6 +132,23 @@ class _Parser:
         return items
 
     def expr(self):
+        e = self.neg()
+        while self.at("and"):
+            self.take()
+            e = ("and", e, self.neg())
+        return e
+
+    def neg(self):
+        if self.at("not"):
+            self.take()
+            return ("not", self.neg())
+        e = self.atom()
+        if self.at("<"):
+            self.take()
+            e = ("lt", e, self.atom())
+        return e
+
+    def atom(self):
         kind, val = self.peek() or ("", "")
         if kind == "num":
             self.take()
@@ -123,13 +158,21 @@ class _Parser:
             return val[1:-1]
         if val == "[":
             return self.list_()
-        if kind == "name":
+        if val == "(":
+            self.take("(")
+            e = self.expr()
+            self.take(")")
+            return e
+        if kind == "name" and val in ("True", "False"):
             self.take()
-            if val == "p" and self.peek() and self.peek()[1] == "[":
+            return val == "True"
+        if kind == "name" and val not in _KEYWORDS:
+            self.take()
+            if val == "p" and self.at("["):
                 return ("pose", self.list_())
-            if val in ("True", "False"):
-                return val == "True"
-            return ("call", val, *self.args())
+            if self.at("("):
+                return ("call", val, *self.args())
+            return ("var", val)
         raise ScriptError(f"unexpected {val!r}")
 
     def args(self) -> tuple[list, dict]:
@@ -147,6 +190,12 @@ class _Parser:
         self.take(")")
         return pos, kw
 
+    def name(self) -> str:
+        kind, val = self.take()
+        if kind != "name" or val in _KEYWORDS:
+            raise ScriptError(f"expected a name, not {val!r}")
+        return val
+
 
 def parse_statement(line: str) -> tuple[str, list, dict]:
     """``name(args)`` -> (name, positional, keyword); nested calls stay as ("call", name, pos, kw) tuples."""
@@ -157,30 +206,182 @@ def parse_statement(line: str) -> tuple[str, list, dict]:
     return e[1], e[2], e[3]
 
 
-KNOWN_STATEMENTS = {"movel", "speedl", "stopl", "set_tcp", "textmsg", "sleep"}
+KNOWN_STATEMENTS = {"movel", "speedl", "stopl", "set_tcp", "textmsg", "sleep", "sync"}
+KNOWN_FUNCTIONS = {"get_actual_tcp_pose", "pose_add", "force"}  # inside expressions
+
+
+def _opens_block(line: str) -> bool:
+    return line.endswith(":") and not line.startswith(("else", "elif"))
 
 
 def split_program(text: str) -> list[list[str]]:
-    """Complete programs in ``text``: each ``def ...: ... end`` block's body, or one bare line."""
+    """Complete programs in ``text``: each ``def ...: ... end`` block's body (nested blocks kept, with their
+    ``end`` lines), or one bare line."""
     progs: list[list[str]] = []
     body: list[str] | None = None
+    depth = 0
     for raw in text.splitlines():
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
         if body is None:
             if line.startswith("def ") and line.endswith(":"):
-                body = []
+                body, depth = [], 0
             else:
                 progs.append([line])
-        elif line == "end":
+        elif line == "end" and depth == 0:
             progs.append(body)
             body = None
         else:
+            depth += 1 if _opens_block(line) else -1 if line == "end" else 0
             body.append(line)
     if body is not None:
         raise ScriptError("a def block without end")
     return progs
+
+
+def program_complete(text: str) -> bool:
+    """Whether every ``def`` block in ``text`` has its closing ``end`` (a program may arrive in pieces)."""
+    try:
+        split_program(text)
+    except ScriptError:
+        return False
+    return True
+
+
+def _check_calls(e) -> None:
+    """Refuse an expression that calls a function the fake does not know (a real controller's compiler would)."""
+    if isinstance(e, tuple):
+        if e[0] == "call":
+            if e[1] not in KNOWN_FUNCTIONS:
+                raise ScriptError(f"unknown function {e[1]}")
+            for x in (*e[2], *e[3].values()):
+                _check_calls(x)
+        elif e[0] in ("pose",):
+            for x in e[1]:
+                _check_calls(x)
+        else:
+            for x in e[1:]:
+                _check_calls(x)
+    elif isinstance(e, list):
+        for x in e:
+            _check_calls(x)
+
+
+@dataclasses.dataclass
+class Program:
+    """A compiled program: the main body and its threads (``thread NAME(): ... end`` at the top level)."""
+
+    main: list
+    threads: dict[str, list]
+
+
+def _statement(line: str):
+    """One simple statement -> a node: ("call", name, pos, kw), ("assign", name, expr, is_global),
+    ("run", name, thread, is_global) or ("kill", name)."""
+    p = _Parser(_tokens(line))
+    first = p.peek() or ("", "")
+    if first[1] == "kill":
+        p.take()
+        node = ("kill", p.name())
+        p.done()
+        return node
+    is_global = first[1] == "global"
+    if is_global:
+        p.take()
+    if p.i + 1 < len(p.t) and p.t[p.i][0] == "name" and p.t[p.i + 1][1] == "=":
+        name = p.name()
+        p.take("=")
+        if p.at("run"):
+            p.take()
+            thread = p.name()
+            p.take("(")
+            p.take(")")
+            p.done()
+            return ("run", name, thread, is_global)
+        e = p.expr()
+        p.done()
+        _check_calls(e)
+        return ("assign", name, e, is_global)
+    if is_global:
+        raise ScriptError(f"global without an assignment: {line!r}")
+    name, pos, kw = parse_statement(line)
+    if name not in KNOWN_STATEMENTS:
+        raise ScriptError(f"unknown function {name}")
+    for x in (*pos, *kw.values()):
+        _check_calls(x)
+    return ("call", name, pos, kw)
+
+
+def compile_program(lines: list[str]) -> Program:
+    """A program body (from :func:`split_program`) -> :class:`Program`; :class:`ScriptError` on anything outside
+    the subset: blocks are ``thread NAME():`` (top level only) and ``while EXPR:``, each closed by ``end``."""
+    threads: dict[str, list] = {}
+
+    def block(i: int, top: bool) -> tuple[list, int]:
+        out: list = []
+        while i < len(lines):
+            line = lines[i]
+            if line == "end":
+                return out, i + 1
+            m_thread = re.fullmatch(r"thread\s+([A-Za-z_]\w*)\s*\(\s*\)\s*:", line)
+            if m_thread:
+                if not top:
+                    raise ScriptError(f"a thread must be defined at the top level of the program: {line!r}")
+                body, i = block(i + 1, False)
+                threads[m_thread.group(1)] = body
+                continue
+            if line.startswith("while ") and line.endswith(":"):
+                p = _Parser(_tokens(line[len("while "):-1]))
+                cond = p.expr()
+                p.done()
+                _check_calls(cond)
+                body, i = block(i + 1, False)
+                out.append(("while", cond, body))
+                continue
+            if _opens_block(line):
+                raise ScriptError(f"unknown block {line!r}")
+            out.append(_statement(line))
+            i += 1
+        if not top:
+            raise ScriptError("a block without end")
+        return out, i
+
+    main, _ = block(0, True)
+    for node in _walk(main, threads):
+        if node[0] == "run" and node[2] not in threads:
+            raise ScriptError(f"run of an undefined thread {node[2]}")
+    return Program(main, threads)
+
+
+def _walk(main: list, threads: dict[str, list]):
+    stack = [main, *threads.values()]
+    while stack:
+        for node in stack.pop():
+            yield node
+            if node[0] == "while":
+                stack.append(node[2])
+
+
+@dataclasses.dataclass
+class _Frame:
+    body: list  # the thread's body, or a while loop's (its while node stays current in the frame below)
+    i: int = 0
+
+
+@dataclasses.dataclass
+class _ScriptThread:
+    """One running URScript thread of the fake controller: a stack of blocks and what it waits for."""
+
+    name: str
+    frames: list[_Frame]
+    handle: int = 0
+    locals: dict = dataclasses.field(default_factory=dict)
+    wait_motion: bool = False  # a movel/speedl of this thread runs until the arm stops
+    wake: float = -np.inf  # sleep() until this controller time
+
+
+MAX_STEPS_PER_FRAME = 1000  # a thread that runs this many statements without using time "used too much time"
 
 
 # -- the controller ------------------------------------------------------------------------------------------
@@ -222,6 +423,8 @@ class FakeURController:
         self.rng = np.random.default_rng(seed)
         self.host = host
         self.physics_period = 1.0 / physics_hz
+        # the controller's frame: programs run (and force() is read) at these instants of the world's clock
+        self.frame = 1.0 / (500.0 if series == "e" else 125.0)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -230,14 +433,17 @@ class FakeURController:
         self.robot_mode = RobotMode.RUNNING
         self.safety_mode = SafetyMode.NORMAL
         self.runtime_state = RuntimeState.STOPPED
-        self._program: list[str] | None = None
+        self._program: Program | None = None
+        self._script_threads: list[_ScriptThread] = []  # the running program's threads, main first
+        self._globals: dict = {}
+        self._next_handle = 0
         self._program_at = 0.0  # when the pending program starts
         self._program_paused = False
-        self._wait_until = 0.0  # sleep() in a program
         self._refuse_until = 0.0
         self._hold_until = 0.0
         self.programs: list[str] = []  # every program received (text)
-        self.statements: list[tuple[str, list, dict]] = []  # every statement run
+        self.statements: list[tuple[str, list, dict]] = []  # every statement run (calls; run/kill by name)
+        self.frames_run = 0  # controller frames in which a program ran
         self.errors: list[str] = []  # program errors (not started)
         self.handshakes: list[dict] = []  # per RTDE setup: protocol, names, frequency
         self.packages_sent = 0
@@ -313,6 +519,13 @@ class FakeURController:
             t = np.array([self.world.time])
             return self.world.contact_force(arm.positions_at(t), arm.velocities_at(t))[0]
 
+    def _tcp_force(self, f: np.ndarray | None = None) -> np.ndarray:
+        """(3,) the controller's TCP force reading [N]: the contact force + bias + noise (10x on a CB3, where it is
+        estimated from the joint currents). RTDE's ``actual_TCP_force`` and URScript's ``force()`` both read it."""
+        f = self.contact_force() if f is None else f
+        noise = self.rng.normal(0.0, self.world.sensor_config.noise_force, 3) * (1.0 if self.series == "e" else 10.0)
+        return f + self.force_bias + noise
+
     def _values(self, names: tuple[str, ...]) -> list:
         with self._lock, self.world._lock:
             arm, w = self.world.arm, self.world
@@ -320,8 +533,7 @@ class FakeURController:
             vel = arm.velocities_at(t)[0] / MM_PER_M
             f = self.contact_force()
             cfg = w.sensor_config
-            noise = self.rng.normal(0.0, cfg.noise_force, 3) * (1.0 if self.series == "e" else 10.0)
-            force = f + self.force_bias + noise
+            force = self._tcp_force(f)
             torque = np.cross(self._R @ self.tcp_offset, f) + self.rng.normal(0.0, cfg.noise_torque, 3)
             vals = {"timestamp": time.monotonic() - self.t0, "actual_TCP_pose": self.tcp_pose(),
                     "target_TCP_pose": self.tcp_pose(), "actual_TCP_speed": np.concatenate([vel, np.zeros(3)]),
@@ -338,6 +550,7 @@ class FakeURController:
     def _halt(self, runtime: RuntimeState = RuntimeState.STOPPED) -> None:
         self.world.arm.stop()
         self._program = None
+        self._script_threads = []
         self._program_paused = False
         self.runtime_state = runtime
 
@@ -422,13 +635,25 @@ class FakeURController:
         while not self._stop.wait(self.physics_period):
             try:
                 with self._lock, self.world._lock:
-                    dt = time.monotonic() - self.world.time
-                    if dt > 0:
-                        self.world.step(dt)
-                    self._check_force()
-                    self._run_program()
+                    self._advance(time.monotonic())
             except Exception as exc:  # noqa: BLE001 - a fake must not die silently in a test
                 print(f"FakeURController physics: {exc!r}", file=sys.stderr)
+
+    def _advance(self, now: float) -> None:
+        """Step the world to ``now`` frame by frame, running the program at every frame boundary: however late
+        this thread runs on a loaded machine, the program sees the arm and the force at the frame instants."""
+        w = self.world
+        if self._program is None and not w.arm.is_moving():
+            if now > w.time:  # nothing runs and nothing moves: no frame to see (a long first step, an idle fake)
+                w.step(now - w.time)
+            return
+        while w.time < now:
+            k = np.floor(w.time / self.frame + 1e-9) + 1.0
+            t_next = min(now, k * self.frame)
+            w.step(t_next - w.time)
+            self._check_force()
+            if t_next == k * self.frame:
+                self._run_program(t_next)
 
     def _check_force(self) -> None:
         t_prev, self._force_checked = getattr(self, "_force_checked", self.world.time), self.world.time
@@ -454,45 +679,134 @@ class FakeURController:
         self._halt()
         arm.teleport(p_stop)
 
-    def _run_program(self) -> None:
-        now = time.monotonic()
-        if self._program is None or self._program_paused:
-            return
-        if now < self._program_at:
+    def _run_program(self, t: float) -> None:
+        """One controller frame at time ``t``: every thread of the program runs until it uses time (sync, sleep,
+        a motion that is still running) or ends; the program ends with its main thread."""
+        if self._program is None or self._program_paused or t < self._program_at:
             return
         self.runtime_state = RuntimeState.PLAYING
-        if self.world.arm.is_moving() or now < self._wait_until:
-            return
-        if not self._program:
-            self._program = None
-            self.runtime_state = RuntimeState.STOPPED
-            return
-        line = self._program.pop(0)
+        self.frames_run += 1
         try:
-            name, pos, kw = parse_statement(line)
-            self.statements.append((name, pos, kw))
-            self._execute(name, pos, kw)
-        except (ScriptError, IndexError, ValueError, TypeError) as exc:  # a runtime error stops the program
-            self.errors.append(f"runtime error in {line!r}: {exc}")
+            for th in list(self._script_threads):
+                if th in self._script_threads:  # (not killed earlier in this frame)
+                    self._run_thread(th, t)
+                if self._program is None:
+                    return  # halted by a statement (a runtime error)
+        except (ScriptError, IndexError, ValueError, TypeError, KeyError) as exc:  # a runtime error stops it
+            self.errors.append(f"runtime error: {exc}")
             self._halt()
+            return
+        if not self._script_threads or self._script_threads[0].name != "":
+            self._program = None  # the main thread ended: so does the program, with any thread still running
+            self._script_threads = []
+            self.runtime_state = RuntimeState.STOPPED
 
-    def _eval(self, e):
+    def _run_thread(self, th: _ScriptThread, t: float) -> None:
+        arm = self.world.arm
+        for _ in range(MAX_STEPS_PER_FRAME):
+            if th.wait_motion:
+                if arm.is_moving():
+                    return
+                th.wait_motion = False
+            if t < th.wake:
+                return
+            node = self._next(th)
+            if node is None:
+                self._script_threads.remove(th)
+                return
+            if node[0] == "step":
+                continue
+            if self._exec(th, node, t):
+                return
+        raise ScriptError(f"thread {th.name or 'main'} used too much time without sync()")
+
+    def _next(self, th: _ScriptThread):
+        """The thread's next simple statement, ("step",) after a loop condition was evaluated, None at its end."""
+        while th.frames:
+            f = th.frames[-1]
+            if f.i >= len(f.body):
+                th.frames.pop()  # the thread's body: it ends; a loop's body: its while node is evaluated again
+                continue
+            node = f.body[f.i]
+            if node[0] == "while":
+                if self._truth(self._eval(node[1], th)):
+                    th.frames.append(_Frame(node[2]))
+                else:
+                    f.i += 1
+                return ("step",)
+            f.i += 1
+            return node
+        return None
+
+    @staticmethod
+    def _truth(v) -> bool:
+        if not isinstance(v, bool):
+            raise ScriptError(f"a condition must be True or False, not {v!r}")
+        return v
+
+    def _exec(self, th: _ScriptThread, node: tuple, t: float) -> bool:
+        """Run one statement; True if it used this frame's time."""
+        kind = node[0]
+        if kind == "assign":
+            _, name, e, is_global = node
+            value = self._eval(e, th)
+            (self._globals if is_global or name in self._globals else th.locals)[name] = value
+            return False
+        if kind == "run":
+            _, name, thread, is_global = node
+            self.statements.append(("run", [thread], {}))
+            self._next_handle += 1
+            new = _ScriptThread(thread, [_Frame(self._program.threads[thread])], handle=self._next_handle)
+            self._script_threads.append(new)
+            (self._globals if is_global or name in self._globals else th.locals)[name] = new.handle
+            return False
+        if kind == "kill":
+            handle = self._lookup(node[1], th)
+            self.statements.append(("kill", [node[1]], {}))
+            self._script_threads = [x for x in self._script_threads if x.handle != handle or x.name == ""]
+            return False
+        _, name, pos, kw = node
+        self.statements.append((name, pos, kw))
+        return self._execute(th, t, name, pos, kw)
+
+    def _lookup(self, name: str, th: _ScriptThread | None):
+        if th is not None and name in th.locals:
+            return th.locals[name]
+        if name in self._globals:
+            return self._globals[name]
+        raise ScriptError(f"variable {name} is not defined")
+
+    def _eval(self, e, th: _ScriptThread | None = None):
         if isinstance(e, tuple) and e[0] == "pose":
-            return np.asarray([self._eval(x) for x in e[1]], float)
+            return np.asarray([self._eval(x, th) for x in e[1]], float)
         if isinstance(e, tuple) and e[0] == "call":
             _, name, pos, kw = e
             if name == "get_actual_tcp_pose" and not pos:
                 return self.tcp_pose()
             if name == "pose_add" and len(pos) == 2:
-                a, b = (np.asarray(self._eval(x), float) for x in pos)
+                a, b = (np.asarray(self._eval(x, th), float) for x in pos)
                 rot = Rotation.from_rotvec(a[3:]) * Rotation.from_rotvec(b[3:])
                 return np.concatenate([a[:3] + b[:3], rot.as_rotvec()])
+            if name == "force" and not pos and not kw:
+                return float(np.linalg.norm(self._tcp_force()))  # |F| of the TCP force, read now
             raise ScriptError(f"unknown function {name}")
+        if isinstance(e, tuple) and e[0] == "var":
+            return self._lookup(e[1], th)
+        if isinstance(e, tuple) and e[0] == "not":
+            return not self._truth(self._eval(e[1], th))
+        if isinstance(e, tuple) and e[0] == "and":
+            return self._truth(self._eval(e[1], th)) and self._truth(self._eval(e[2], th))
+        if isinstance(e, tuple) and e[0] == "lt":
+            a, b = self._eval(e[1], th), self._eval(e[2], th)
+            if not all(isinstance(x, float) for x in (a, b)):
+                raise ScriptError(f"< compares numbers, not {a!r} and {b!r}")
+            return a < b
         if isinstance(e, list):
-            return np.asarray([self._eval(x) for x in e], float)
+            return np.asarray([self._eval(x, th) for x in e], float)
         return e
 
-    def _execute(self, name: str, pos: list, kw: dict) -> None:
+    def _execute(self, th: _ScriptThread, t: float, name: str, pos: list, kw: dict) -> bool:
+        """Run one call statement; True if it used this frame's time (a motion then blocks its thread)."""
         arm = self.world.arm
         if name == "movel":
             pose = self._eval(pos[0])
@@ -504,39 +818,44 @@ class FakeURController:
             delta = target - self.ball_mm()
             if np.linalg.norm(delta) > 0:
                 arm.start_move(delta, v * MM_PER_M)
+                th.wait_motion = True
+                return True
         elif name == "speedl":
             xd = self._eval(pos[0])
-            t = float(kw.get("t", pos[2] if len(pos) > 2 else 0.0))
+            dur = float(kw.get("t", pos[2] if len(pos) > 2 else 0.0))
             speed = float(np.linalg.norm(xd[:3]))
-            if speed > 0 and t > 0:
-                arm.start_move(xd[:3] * t * MM_PER_M, speed * MM_PER_M)
+            if speed > 0 and dur > 0:
+                arm.start_move(xd[:3] * dur * MM_PER_M, speed * MM_PER_M)
+                th.wait_motion = True
+                return True
         elif name == "stopl":
             arm.stop()
         elif name == "set_tcp":
             self.tcp_offset = self._eval(pos[0])[:3].copy()  # the ball stays; the reported TCP moves
         elif name == "sleep":
-            self._wait_until = time.monotonic() + float(pos[0])
-        # textmsg: nothing to do
+            th.wake = t + float(pos[0])
+            return True
+        elif name == "sync":
+            return True  # the rest of this frame
+        return False  # textmsg: nothing to do
 
     def _receive_script(self, text: str) -> None:
         try:
             progs = split_program(text)
-            for body in progs:
-                for line in body:
-                    name, _, _ = parse_statement(line)
-                    if name not in KNOWN_STATEMENTS:
-                        raise ScriptError(f"unknown function {name}")
+            compiled = [compile_program(body) for body in progs]  # all or nothing, as a controller compiles
         except ScriptError as exc:
             self.errors.append(f"{exc}: {text!r}")
             return
         with self._lock:
-            for body in progs:
+            for body, prog in zip(progs, compiled, strict=True):
                 self.programs.append("\n".join(body))
                 if self.safety_mode != SafetyMode.NORMAL or self.robot_mode != RobotMode.RUNNING:
                     self.errors.append(f"program refused in {self.safety_mode.name} / {self.robot_mode.name}")
                     continue
                 self.world.arm.stop()  # a new program replaces the running one
-                self._program = list(body)
+                self._program = prog
+                self._script_threads = [_ScriptThread("", [_Frame(prog.main)])]
+                self._globals = {}
                 self._program_paused = False
                 self._program_at = time.monotonic() + self.program_start_delay
                 self.runtime_state = RuntimeState.STOPPED
@@ -613,7 +932,7 @@ class FakeURController:
             if cut < 0:
                 return
             head, rest = text[:cut + 1], text[cut + 1:]
-            if re.search(r"^\s*def .*:\s*$", head, re.M) and not re.search(r"^\s*end\s*$", head, re.M):
+            if not program_complete(head):
                 return
             c.rx = bytearray(rest.encode())
             self._receive_script(head)

@@ -12,8 +12,10 @@ force sensor of one host:
 * **URScript** (secondary interface, port 30002) — each motion is a small program the controller runs:
   ``movel(pose_add(get_actual_tcp_pose(), p[dx, dy, dz, 0, 0, 0]), a=..., v=...)`` for a relative move (a
   pure translation in the base frame, computed by the controller from where the TCP is when it starts),
-  ``movel(p[...])`` for an absolute one, ``stopl(a)`` to stop.  Bytes the controller sends back on this
-  socket (its state messages) are read and discarded.
+  ``movel(p[...])`` for an absolute one, ``stopl(a)`` to stop.  A move with a stop on force (e-Series,
+  :func:`guarded_program`) runs that ``movel`` in a thread while the program's main loop checks the TCP force
+  on the controller every frame.  Bytes the controller sends back on this socket (its state messages) are read
+  and discarded.
 
 Units: the wire is metres, m/s and rotation vectors; everything this module returns or accepts is in
 millimetres (``MM_PER_M``), converted here and nowhere else.  Positions are the probe **ball centre**:
@@ -69,6 +71,7 @@ __all__ = [
     "URArm",
     "URForceSensor",
     "connect",
+    "guarded_program",
 ]
 
 MM_PER_M = 1000.0
@@ -332,6 +335,7 @@ class URConfig:
     max_speed: float = 100.0  # mm/s: faster requests are clamped (bounded motion)
     max_step: float = 1000.0  # mm: longer single moves are refused (a unit mistake; UR5e reach 850 mm)
     accel: float = 0.5  # m/s^2 for movel / stopl
+    stop_force_accel: float = 2.0  # m/s^2 for the stop on force: 0.1 mm (2 N at 20 N/mm) from 20 mm/s, not 0.4 mm
     start_timeout: float = 1.0  # a sent program must show up as running within this [s]
     target_tolerance: float = 0.5  # mm: a movel that ends farther from its target was stopped
     force_sign: float = 1.0  # -1 if the controller reports the force the tool exerts (check: README)
@@ -341,7 +345,8 @@ class URConfig:
         return f"UR controller at {self.host}:{self.rtde_port}"
 
 
-_SPEC_KEYS = {"tcp", "hz", "rtde_port", "script_port", "deadline", "max_speed", "max_step", "accel", "fsign"}
+_SPEC_KEYS = {"tcp", "hz", "rtde_port", "script_port", "deadline", "max_speed", "max_step", "accel", "stop_accel",
+              "fsign"}
 
 
 def parse_ur_spec(spec: str) -> tuple[str, dict]:
@@ -375,7 +380,7 @@ def parse_ur_spec(spec: str) -> tuple[str, dict]:
                 x = float(val)
                 if not np.isfinite(x) or (key != "fsign" and x <= 0):
                     raise ValueError("a positive number")
-                kw[{"hz": "frequency", "fsign": "force_sign"}.get(key, key)] = x
+                kw[{"hz": "frequency", "fsign": "force_sign", "stop_accel": "stop_force_accel"}.get(key, key)] = x
         except ValueError as exc:
             raise HardwareError(f"{spec!r}: bad {key}={val!r} ({exc})", ErrorKind.BAD_URL) from exc
     if "force_sign" in kw and kw["force_sign"] not in (1.0, -1.0):
@@ -768,12 +773,35 @@ def _fmt(v: Sequence[float]) -> str:
     return ",".join(f"{float(x):.6f}" for x in v)
 
 
+def guarded_program(movel: str, stop_force: float, stop_accel: float) -> str:
+    """The URScript of a move that the controller ends on force.
+
+    The ``movel`` runs in a thread, which flags its end in a global; the main thread checks, once per controller
+    frame (``sync()`` gives up the rest of the frame), that the move still runs and that the TCP force magnitude
+    (``force()``) is below ``stop_force``. Whichever way that loop ends, it kills the motion thread and stops
+    (``stopl``): the program never leaves the arm moving, and it moves no farther than the ``movel``'s target."""
+    return (f"def touchreg_guarded_move():\n"
+            f"  global touchreg_move_done = False\n"
+            f"  thread touchreg_move_thread():\n"
+            f"    {movel}\n"
+            f"    touchreg_move_done = True\n"
+            f"  end\n"
+            f"  touchreg_move_handle = run touchreg_move_thread()\n"
+            f"  while (not touchreg_move_done) and (force() < {float(stop_force):.6f}):\n"
+            f"    sync()\n"
+            f"  end\n"
+            f"  kill touchreg_move_handle\n"
+            f"  stopl({float(stop_accel):g})\n"
+            f"end\n")
+
+
 @dataclasses.dataclass
 class _Command:
     kind: str  # "move" | "stop"
     sent: float  # time.monotonic()
     seq: int  # last package seq when sent: later packages may show it running
     target: np.ndarray | None  # ball centre, mm (moves)
+    stop_force: float | None = None  # N: the program ends the move on the controller above this TCP force
     started: bool = False
     done: bool = False
     reported: bool = False  # its fault was raised to the caller
@@ -784,6 +812,10 @@ class URArm:
     docstring for frames, motion and faults)."""
 
     supports_motion = True
+    # a move with a stop on force that ends short of its target counts as ended on force (not "stopped short") when
+    # the TCP force is still above this share of the limit at its end: the probe stays pressed after the stop, and
+    # 0.8 x 30 N leaves 6 N for the reading's noise and drift
+    FORCE_STOP_SHARE = 0.8
 
     def __init__(self, config: URConfig | URConnection) -> None:
         self.conn = config if isinstance(config, URConnection) else connect(config)
@@ -793,6 +825,7 @@ class URArm:
         self._cmd: _Command | None = None
         self._fault: tuple[ArmState, HardwareError] | None = None  # latched program faults
         self._started = False
+        self.force_stopped = False  # the last move ended on its stop_force (the controller's stop)
         self.conn.add_listener(self._on_state)
         self.conn.add_lost_listener(self._on_lost)
 
@@ -811,6 +844,14 @@ class URArm:
         if self._started:
             self._started = False
             self.conn.release()
+
+    @property
+    def supports_stop_force(self) -> bool:
+        """Whether ``start_move(..., stop_force=F)`` is offered: an e-Series controller (known once connected) with
+        a TCP force reading. Not a CB3: its TCP force is estimated from the joint currents, with offsets of several
+        to tens of newtons that change with the pose and the payload setting, so a stop at 30 N there would end
+        free moves or come late; a CB3 cell relies on its external sensor and the safety system's force limit."""
+        return self.conn.e_series and self.conn.has_force
 
     # -- state -------------------------------------------------------------------------------------------
     def _fresh_state(self) -> URState:
@@ -897,10 +938,20 @@ class URArm:
             c.done = True  # the program ran and has ended
             if c.kind == "move" and c.target is not None and controller_fault(st) is None:
                 miss = float(np.linalg.norm(self._ball(st) - c.target))
-                if miss > self.config.target_tolerance:
+                if miss > self.config.target_tolerance and not self._ended_on_force(st, c):
                     self._latch(ArmState.PROGRAM_STOPPED,
                                 f"the motion program stopped {miss:.1f} mm before its target (stopped on the "
                                 f"teach pendant or by another client?) — check the robot, then retry")
+
+    def _ended_on_force(self, st: URState, c: _Command) -> bool:
+        """A move with a stop on force that ended short of its target with the TCP force still near the limit ended
+        on it (noted in ``force_stopped``): the controller's stop, not someone else's."""
+        if c.stop_force is None or st.tcp_force is None:
+            return False
+        if float(np.linalg.norm(st.tcp_force[:3])) < self.FORCE_STOP_SHARE * c.stop_force:
+            return False
+        self.force_stopped = True
+        return True
 
     def _on_lost(self, err: HardwareError) -> None:
         """The connection stopped the arm itself (``stopl``): the running move is over, not 'stopped by
@@ -912,10 +963,10 @@ class URArm:
     def _latch(self, state: ArmState, message: str) -> None:
         self._fault = (state, HardwareError(f"{message} ({self.config.host})", ErrorKind.ARM, self.config.host))
 
-    def _send(self, kind: str, program: str, target: np.ndarray | None) -> None:
+    def _send(self, kind: str, program: str, target: np.ndarray | None, stop_force: float | None = None) -> None:
         with self._lock:  # one lock for both: the command tracked is the last one the controller got
             # a stop is followed on the stream alone (moving = speed); a move from its program's run
-            self._cmd = _Command(kind, time.monotonic(), self.conn.seq, target, done=kind == "stop")
+            self._cmd = _Command(kind, time.monotonic(), self.conn.seq, target, stop_force, done=kind == "stop")
             self.conn.send_script(program)
 
     def _wait_idle(self) -> None:
@@ -941,31 +992,45 @@ class URArm:
             raise HardwareError(f"a program is running on the robot ({self.config.host}) — stop it on the teach "
                                 f"pendant before touchreg moves the arm", ErrorKind.ARM, self.config.host)
 
-    def start_move(self, delta: np.ndarray, speed: float) -> None:
-        """Translate the ball by ``delta`` (mm, base frame) at ``speed`` (mm/s); returns at once."""
+    def start_move(self, delta: np.ndarray, speed: float, stop_force: float | None = None) -> None:
+        """Translate the ball by ``delta`` (mm, base frame) at ``speed`` (mm/s); returns at once.
+
+        With ``stop_force`` (N; where :attr:`supports_stop_force`) the controller itself ends the move once the
+        magnitude of its TCP force exceeds it, checked every controller frame (2 ms on an e-Series): the program
+        runs the ``movel`` in a thread and its main loop watches ``force()``, then kills the thread and stops
+        (``stopl``) whichever way the loop ended — however late this host looks at its sensor."""
         delta = np.asarray(delta, float).reshape(3)
         speed = float(speed)
         if not (np.all(np.isfinite(delta)) and np.isfinite(speed) and speed > 0):
             raise HardwareError(f"bad move: delta {delta} mm, speed {speed} mm/s", ErrorKind.ARM)
+        if stop_force is not None:
+            stop_force = float(stop_force)
+            if not (np.isfinite(stop_force) and stop_force > 0):
+                raise HardwareError(f"bad move: stop_force {stop_force} N (a positive force)", ErrorKind.ARM)
         dist = float(np.linalg.norm(delta))
         if dist > self.config.max_step:
             raise HardwareError(f"a single move of {dist:.0f} mm is refused (limit {self.config.max_step:g} mm) — "
                                 f"move in shorter steps", ErrorKind.ARM)
         with self._lock:
             self._fault = None  # a new command clears the last program fault
+            self.force_stopped = False
         self._check()
+        if stop_force is not None and not self.supports_stop_force:
+            raise HardwareError(f"{self.config.label} offers no stop on force (a CB3, or no TCP force output) — move "
+                                f"without stop_force", ErrorKind.ARM, self.config.host)
         if dist == 0:
             return
         self._wait_idle()
         with self._lock:
             st = self._check()
             v = min(speed, self.config.max_speed) / MM_PER_M
-            d = delta / MM_PER_M
-            prog = (f"def touchreg_move():\n"
-                    f"  movel(pose_add(get_actual_tcp_pose(), p[{_fmt(d)},0,0,0]), a={self.config.accel:g}, "
-                    f"v={v:.6f})\n"
-                    f"end\n")
-            self._send("move", prog, self._ball(st) + delta)
+            movel = (f"movel(pose_add(get_actual_tcp_pose(), p[{_fmt(delta / MM_PER_M)},0,0,0]), "
+                     f"a={self.config.accel:g}, v={v:.6f})")
+            if stop_force is None:
+                prog = f"def touchreg_move():\n  {movel}\nend\n"
+            else:
+                prog = guarded_program(movel, stop_force, self.config.stop_force_accel)
+            self._send("move", prog, self._ball(st) + delta, stop_force)
 
     def move_to(self, target: np.ndarray, speed: float) -> None:
         """Move the ball centre to ``target`` (mm, base frame) in a straight line, orientation kept (blocking)."""
@@ -1024,7 +1089,7 @@ class URArm:
                 c.done = True  # never seen running: too short to see at this rate, or it never started
                 if c.kind == "move" and c.target is not None:
                     miss = float(np.linalg.norm(self._ball(st) - c.target))
-                    if miss > self.config.target_tolerance:
+                    if miss > self.config.target_tolerance and not self._ended_on_force(st, c):
                         msgs = "; ".join(m for lvl, m, _ in self.conn.messages[-3:] if lvl <= 1)
                         self._latch(ArmState.PROGRAM_NOT_STARTED,
                                     f"the controller did not run the motion program within "

@@ -8,6 +8,7 @@ so motion, contact and force are the simulation's.  Every wait polls a condition
 from __future__ import annotations
 
 import dataclasses
+import re
 import socket
 import struct
 import threading
@@ -21,7 +22,7 @@ from touchreg.core.objects import make_demo_part
 from touchreg.hardware.arm import GuardedMoveConfig, MotionArm, guarded_move
 from touchreg.hardware.contact import ContactConfig
 from touchreg.hardware.errors import ErrorKind, HardwareError
-from touchreg.hardware.fake_ur import FakeURController, parse_statement, split_program
+from touchreg.hardware.fake_ur import FakeURController, ScriptError, compile_program, parse_statement, split_program
 from touchreg.hardware.sim import SimulatedWorld
 from touchreg.hardware.ur import (
     ArmState,
@@ -34,6 +35,7 @@ from touchreg.hardware.ur import (
     URForceSensor,
     decode_values,
     encode_values,
+    guarded_program,
     pack_package,
     parse_ur_spec,
 )
@@ -115,6 +117,7 @@ def test_spec_parsing():
     host, kw = parse_ur_spec("ur:192.168.1.10?tcp=0,0,0.12&hz=500&fsign=-1")
     assert host == "192.168.1.10" and kw == {"tcp": (0.0, 0.0, 0.12), "frequency": 500.0, "force_sign": -1.0}
     assert parse_ur_spec("ur:robot.local") == ("robot.local", {})
+    assert parse_ur_spec("ur:h?stop_accel=3") == ("h", {"stop_force_accel": 3.0})
     for bad, msg in (("ur:", "no host"), ("ur:h?tcp=0,0,120", "metres"), ("ur:h?speed=3", "unknown option"),
                      ("ur:h?hz=-1", "positive"), ("ur:h?tcp=1,2", "three")):
         with pytest.raises(HardwareError, match=msg):
@@ -533,3 +536,186 @@ def test_automatic_registration_end_to_end_on_the_fake_cell(tmp_path):
         raise
     finally:
         rig.stop()
+
+
+# -- the controller's stop on force ----------------------------------------------------------------------------
+class StarvedHost:
+    """guarded_move's clock on a busy host: once the probe touches while the arm moves at coarse speed (over
+    5 mm/s), ``sleep`` does not return until the arm has stopped or the contact force has passed ``wake_force`` —
+    the host's next look at its sensor comes that late, however the machine is loaded (a condition, not a time).
+    The fine approach (1 mm/s) is polled as usual."""
+
+    def __init__(self, fake: FakeURController, wake_force: float = 45.0) -> None:
+        self.fake, self.wake_force = fake, wake_force
+        self.starved = 0
+        self.woke_at: list[float] = []  # the true contact force when the host looked again [N]
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def _busy(self) -> bool:
+        f = float(np.linalg.norm(self.fake.contact_force()))
+        return 0.0 < f <= self.wake_force and self.fake.speed_mm_s() > 5.0
+
+    def sleep(self, dt: float) -> None:
+        time.sleep(dt)
+        if self._busy():
+            self.starved += 1
+            wait_for(lambda: not self._busy(), what="the arm to stop or the force to pass the wake force", step=0.001)
+            self.woke_at.append(float(np.linalg.norm(self.fake.contact_force())))
+
+
+LATE = dataclasses.replace(GUARD, coarse_speed=20.0)  # the late-host case: 20 mm/s onto 20 N/mm, 400 N/s
+
+
+def test_a_starved_host_is_stopped_by_the_controller_and_without_that_is_an_overforce(model):
+    """The simulated arm's late-host test (test_sim.py), through the UR adapter and the fake controller: the host's
+    guarded-move thread does not look between the touch and the stop. With ``controller_stop_force`` (30 N) the
+    URScript program ends the move on the controller at 30 N and the touch completes; without it the probe is
+    pushed past the detector's 40 N limit before the host stops it, and the move reports the overforce."""
+    out = {}
+    for guard in (None, 30.0):  # the same cell twice
+        c = Cell(model, z=TOP + 3.0)
+        # without the controller's stop the host's late stop is the only one: the fake's own protective stop
+        # (150 N) must not end the move first, or a very late host gets a protective stop instead of an overforce
+        c.fake.protective_stop_force = None
+        try:
+            assert c.arm.supports_stop_force  # an e-Series with actual_TCP_force
+            host = StarvedHost(c.fake)
+            n, seq = len(c.fake.statements), c.sensor.last_seq
+            r = guarded_move(c.arm, c.sensor, [0.0, 0.0, -1.0], dataclasses.replace(LATE, controller_stop_force=guard),
+                             clock=host)
+            assert host.starved >= 1, "the host was never starved: the touch was not at coarse speed"
+            ran = [name for name, _, _ in c.fake.statements[n:]]
+            # the largest force the host's sensor (the RTDE stream) saw, bias removed
+            samples = c.sensor.samples_since(seq, raw=True)
+            seen = max(float(np.linalg.norm(w.force - c.fake.force_bias)) for w in samples)
+            out[guard] = (r, host.woke_at[0], ran, c.arm.state, seen)
+            assert wait_for(lambda arm=c.arm: not arm.is_moving())
+        finally:
+            c.close()
+    r, woke, ran, _, seen = out[None]
+    print(f"no controller stop: host looked again at {woke:.1f} N, largest force streamed {seen:.1f} N, "
+          f"result {r.reason}: {r.message}")
+    assert woke > 45.0 and seen > 45.0 and "kill" not in ran  # plain movel programs; the probe went past 45 N
+    assert not r.ok and r.reason == "overforce", (r.reason, r.message)
+    reached = re.search(r"the force reached (\d+) N \(limit 40 N\)", r.message)
+    assert reached and int(reached.group(1)) >= 40, r.message  # (the detector's first sample over 40 N, rounded)
+    r, woke, ran, state, seen = out[30.0]
+    print(f"controller stop at 30 N: the arm stopped at {woke:.2f} N, largest force streamed {seen:.2f} N, "
+          f"result {r.reason}")
+    # The fake's program checks force() once per 2 ms frame of its own clock (the frames are simulated instants:
+    # a late physics thread steps through them one by one), and the host's thread is held until the arm has
+    # stopped, so nothing on the host can race the stop. force() reads the contact + the fake's bias (0.5 N along
+    # z) + 0.05 N noise per axis: the stop comes at the first frame over 30 N on that reading, with the contact
+    # force at most one frame (20 mm/s x 2 ms x 20 N/mm = 0.8 N) past it.
+    assert 29.0 < woke < 31.0, woke
+    assert r.ok, (r.reason, r.message)
+    assert seen < 31.5, seen  # the stream saw the same stop (+ its noise)
+    assert "kill" in ran and ran.index("kill") < len(ran) - 1 and ran[ran.index("kill") + 1] == "stopl"
+    assert state is ArmState.READY
+
+
+def test_the_controllers_stop_on_force_ends_the_move_at_the_first_frame_over_it(model):
+    c = Cell(model, z=TOP + 1.0)
+    try:
+        c.arm.start_move(np.array([0.0, 0.0, -5.0]), 20.0, stop_force=30.0)  # nobody on the host watches
+        assert wait_for(lambda: c.fake.runtime_state == 1 and c.fake.speed_mm_s() == 0.0 and c.fake.frames_run > 0
+                        and np.linalg.norm(c.fake.contact_force()) > 0)  # 1: STOPPED, after the program ran
+        assert wait_for(lambda: not c.arm.is_moving())  # ends without a fault: stopped short on force, not by someone
+        assert c.arm.force_stopped and c.arm.state is ArmState.READY and c.fake.errors == []
+        f = float(np.linalg.norm(c.fake.contact_force()))
+        assert 29.0 < f < 31.0, f  # as above: the first 2 ms frame over 30 N as the controller reads it
+        # a move without stop_force keeps the plain program and is not flagged
+        c.arm.move_relative(np.array([0.0, 0.0, 3.0]), 20.0)
+        assert not c.arm.force_stopped and c.fake.programs[-1].startswith("movel(")
+        # with the stop, a free move reaches its target: the loop ends with the motion thread
+        c.arm.start_move(np.array([5.0, 0.0, 0.0]), 20.0, stop_force=30.0)
+        assert wait_for(lambda: c.fake.runtime_state == 1 and c.fake.frames_run > 0 and not c.arm.is_moving())
+        assert not c.arm.force_stopped and c.arm.state is ArmState.READY
+        with pytest.raises(HardwareError, match="bad move"):
+            c.arm.start_move(np.array([1.0, 0.0, 0.0]), 20.0, stop_force=float("nan"))
+    finally:
+        c.close()
+
+
+def test_a_pendant_stop_during_a_move_with_a_stop_on_force_is_still_a_fault(cell):
+    """Ending short is a force stop only with the force still near the limit: stopped in free space, it is what it
+    was without the stop on force (PROGRAM_STOPPED, raised once to the waiter)."""
+    cell.arm.start_move(np.array([60.0, 0.0, 0.0]), 10.0, stop_force=30.0)  # 6 s through free space
+    assert wait_for(cell.moving_fast, step=0.005) and wait_for(lambda: cell.arm.state is ArmState.MOVING)
+    cell.fake.stop_program()
+
+    def raised() -> bool:
+        try:
+            cell.arm.is_moving()
+        except HardwareError as exc:
+            raised.msg = str(exc)
+            return True
+        return False
+
+    assert wait_for(raised)
+    assert "before its target" in raised.msg and cell.arm.state is ArmState.PROGRAM_STOPPED
+    assert not cell.arm.force_stopped
+
+
+def test_a_cb3_offers_no_stop_on_force(model):
+    c = Cell(model, series="cb3")
+    try:
+        assert c.arm.conn.has_force and not c.arm.supports_stop_force
+        n = len(c.fake.programs)
+        with pytest.raises(HardwareError, match="no stop on force"):
+            c.arm.start_move(np.array([0.0, 0.0, -1.0]), 10.0, stop_force=30.0)
+        assert len(c.fake.programs) == n  # nothing sent
+    finally:
+        c.close()
+
+
+def test_the_guarded_program_as_the_fake_parses_it():
+    movel = "movel(pose_add(get_actual_tcp_pose(), p[0.000000,0.000000,-0.050000,0,0,0]), a=0.5, v=0.020000)"
+    (body,) = split_program(guarded_program(movel, 30.0, 2.0))
+    prog = compile_program(body)
+    move = ("call", "movel", [("call", "pose_add", [("call", "get_actual_tcp_pose", [], {}),
+                                                    ("pose", [0.0, 0.0, -0.05, 0.0, 0.0, 0.0])], {})],
+            {"a": 0.5, "v": 0.02})
+    assert prog.threads == {"touchreg_move_thread": [move, ("assign", "touchreg_move_done", True, False)]}
+    assert prog.main == [
+        ("assign", "touchreg_move_done", False, True),
+        ("run", "touchreg_move_handle", "touchreg_move_thread", False),
+        ("while", ("and", ("not", ("var", "touchreg_move_done")), ("lt", ("call", "force", [], {}), 30.0)),
+         [("call", "sync", [], {})]),
+        ("kill", "touchreg_move_handle"),
+        ("call", "stopl", [2.0], {})]
+    # nested blocks keep their end lines inside the def's body
+    assert split_program("def f():\n  while True:\n    sync()\n  end\nend\nstopl(1)\n") == [
+        ["while True:", "sync()", "end"], ["stopl(1)"]]
+
+
+@pytest.mark.parametrize("bad, why", [
+    ("def f():\n  if force() < 3.0:\n    sync()\n  end\nend\n", "unknown block"),
+    ("def f():\n  while force2() < 3.0:\n    sync()\n  end\nend\n", "unknown function force2"),
+    ("def f():\n  while (force() < :\n    sync()\n  end\nend\n", "unexpected"),
+    ("def f():\n  h = run nothing()\nend\n", "undefined thread"),
+    ("def f():\n  kill\nend\n", "expected"),
+    ("def f():\n  while True:\n    thread t():\n      sync()\n    end\n  end\nend\n", "top level"),
+    ("def f():\n  global x\nend\n", "global without"),
+    ("def f():\n  x = 1.0\n  y = x < x < x\nend\n", "unexpected"),
+])
+def test_malformed_programs_are_refused(cell, bad, why):
+    with pytest.raises(ScriptError, match=why):
+        for body in split_program(bad):
+            compile_program(body)
+    n, e = len(cell.fake.programs), len(cell.fake.errors)
+    cell.arm.conn.send_script(bad)  # over the script port: refused as a whole, nothing runs
+    assert wait_for(lambda: len(cell.fake.errors) > e)
+    assert why.split()[0] in cell.fake.errors[-1] and len(cell.fake.programs) == n
+    assert cell.fake.speed_mm_s() == 0.0 and cell.fake.runtime_state == 1
+
+
+def test_a_loop_without_sync_is_a_runtime_error(cell):
+    e = len(cell.fake.errors)
+    cell.arm.conn.send_script("def f():\n  while True:\n    textmsg(\"busy\")\n  end\nend\n")
+    assert wait_for(lambda: len(cell.fake.errors) > e)
+    assert "used too much time" in cell.fake.errors[-1]
+    assert wait_for(lambda: cell.fake.runtime_state == 1)  # halted: STOPPED
+    cell.arm.move_relative(np.array([1.0, 0.0, 0.0]), 20.0)  # and the next program runs
