@@ -157,7 +157,10 @@ class GuardedMoveConfig:
     contact: ContactConfig = ContactConfig()
     # The arm's own stop on force during an approach, where it has one (``supports_stop_force``: the simulated
     # arm). A host that polls late (a busy computer) cannot then push the probe past the detector's f_max; at
-    # the app's coarse speed the detector stops the arm at ~12-16 N, so this never ends a timely approach.
+    # the app's coarse speed the detector stops the arm at ~12-16 N, so this never ends a timely approach onto
+    # a face. It does end one whose force is not against the approach (an edge, a glancing face: the detector
+    # projects on the direction, this stop takes the magnitude): that approach ends as an overforce, and the probe
+    # retraces it until unloaded.
     controller_stop_force: float | None = 30.0
 
 
@@ -196,31 +199,53 @@ def _bias(sensor: ForceSensor, det: ContactDetector, clock: Clock, cfg: GuardedM
 
 def _approach(arm: MotionArm, sensor: ForceSensor, det: ContactDetector, d: np.ndarray, speed: float,
               travel: float, clock: Clock, cfg: GuardedMoveConfig) -> tuple[np.ndarray, ContactEvent] | None:
-    """Move along ``d`` until the detector fires (returns tip position and onset) or ``travel`` is done."""
-    if cfg.controller_stop_force is not None and getattr(arm, "supports_stop_force", False):
-        arm.start_move(d * travel, speed, stop_force=cfg.controller_stop_force)
+    """Move along ``d`` until the detector fires (returns tip position and onset) or ``travel`` is done.
+
+    A move that the arm's own stop on force ended (``arm.force_stopped``) without an onset is no "travel done": the
+    probe is pressed at that force, along a direction the detector does not look at: an overforce abort (the guarded
+    move then backs the probe out, :func:`_back_out`)."""
+    stop_force = cfg.controller_stop_force if getattr(arm, "supports_stop_force", False) else None
+    if stop_force is not None:
+        arm.start_move(d * travel, speed, stop_force=stop_force)
     else:
         arm.start_move(d * travel, speed)
     try:
         while True:
             clock.sleep(cfg.poll_period)
             moving = arm.is_moving()
-            for ev in det.poll(sensor, now=clock.now()):
-                if ev.kind is ContactEventKind.ONSET:
-                    pos = arm.tip_position()  # where the arm is when the detector fires
-                    arm.stop()
-                    return pos, ev
-                if ev.is_abort:
-                    arm.stop()
-                    what = ("force above the limit" if ev.kind is ContactEventKind.OVERFORCE
-                            else "the force data went stale")
-                    raise _Abort(ev.kind.value, f"guarded move stopped: {what} — check the sensor "
-                                                f"({sensor.state.value}) and the setup", ev)
-            if not moving:
-                return None
+            hit = _watch(arm, sensor, det, clock)
+            if hit is not None:
+                return hit
+            if moving:
+                continue
+            if stop_force is None or not getattr(arm, "force_stopped", False):
+                return None  # the travel is done without a contact
+            clock.sleep(cfg.settle_time)  # the samples up to the stop (the arm's end may be seen before them)
+            hit = _watch(arm, sensor, det, clock)
+            if hit is not None:
+                return hit
+            raise _Abort("overforce", f"the arm's own stop on force ended the approach at {stop_force:g} N before "
+                                      f"the contact detector fired: the force was not against the approach "
+                                      f"direction (a touch on an edge or a glancing face?) — touch elsewhere")
     except BaseException:
         arm.stop()
         raise
+
+
+def _watch(arm: MotionArm, sensor: ForceSensor, det: ContactDetector,
+           clock: Clock) -> tuple[np.ndarray, ContactEvent] | None:
+    """Feed the detector the new samples: stop the arm at an onset (returns the tip and the onset) or an abort."""
+    for ev in det.poll(sensor, now=clock.now()):
+        if ev.kind is ContactEventKind.ONSET:
+            pos = arm.tip_position()  # where the arm is when the detector fires
+            arm.stop()
+            return pos, ev
+        if ev.is_abort:
+            arm.stop()
+            what = "force above the limit" if ev.kind is ContactEventKind.OVERFORCE else "the force data went stale"
+            raise _Abort(ev.kind.value, f"guarded move stopped: {what} — check the sensor ({sensor.state.value}) "
+                                        f"and the setup", ev)
+    return None
 
 
 def _unload(arm: MotionArm, sensor: ForceSensor, det: ContactDetector, d: np.ndarray, clock: Clock,
@@ -234,6 +259,41 @@ def _unload(arm: MotionArm, sensor: ForceSensor, det: ContactDetector, d: np.nda
         if w is None or np.linalg.norm(w.force - det.baseline[:3]) < max(det.f_on, cfg.contact.f_min):
             arm.move_relative(-d * (cfg.back_off or cfg.retract), cfg.coarse_speed)
             return
+
+
+def _back_out(arm: MotionArm, sensor: ForceSensor, rest: ContactDetector, d: np.ndarray, clock: Clock,
+              cfg: GuardedMoveConfig) -> float:
+    """Before a guarded move returns without a contact: if the probe is still pressed against something — the force
+    magnitude off ``rest``, the bias taken free at the approach's start, which the detector's projection on ``d``
+    may not show (a glancing face, the underside of an edge) — retrace the approach until it is not, then back off.
+    The steps double (``retract``, twice that, ...) up to the approach's length: the approach's own path is the one
+    known to be free, and at a glancing angle a millimetre back eases the force by little. Returns the force found
+    (0 when the probe was free)."""
+
+    def load() -> float:
+        w = sensor.latest(raw=True)
+        return 0.0 if w is None else float(np.linalg.norm(w.force - rest.baseline[:3]))
+
+    free = max(rest.f_on, cfg.contact.f_min)
+    found = load()
+    if found < free:
+        return 0.0
+    left = cfg.max_travel + (cfg.fine_travel if cfg.fine_travel is not None else 3.0 * cfg.retract)
+    step = cfg.retract
+    while left > 1e-9:
+        s = min(step, left)
+        arm.move_relative(-d * s, cfg.coarse_speed)
+        left, step = left - s, 2.0 * step
+        clock.sleep(cfg.settle_time)
+        if load() < free:
+            arm.move_relative(-d * (cfg.back_off or cfg.retract), cfg.coarse_speed)
+            break
+    return found
+
+
+def _pressed(found: float) -> str:
+    return (f" — the probe was pressed ({found:.0f} N) across the approach (an edge, a glancing face?) and backed out "
+            f"along it" if found else "")
 
 
 def _retract_abort(det: ContactDetector) -> _Abort:
@@ -258,14 +318,16 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
     ``clock`` defaults to ``arm.clock`` (the simulation's) or real time.
 
     Failures come back as ``ok=False`` with a ``reason`` and a message: ``no_contact`` (travel exhausted),
-    ``overforce`` (the arm then backs off by ``retract``), ``stale`` (sensor data stopped; the arm stays),
-    ``sensor`` (no samples for the rest bias), ``no_release`` (still loaded after retracting).
+    ``overforce`` (the detector's ``f_max``, or the arm's own stop on force before the detector fired; the arm then
+    backs off until the probe is unloaded), ``stale`` (sensor data stopped; the arm stays),
+    ``sensor`` (no samples for the rest bias), ``no_release`` (still loaded after retracting). Whatever the reason
+    (but ``stale`` and ``sensor``: blind), the move does not return with the probe pressed: :func:`_back_out`.
     """
     cfg = config or GuardedMoveConfig()
     clock = clock or getattr(arm, "clock", None) or REAL_CLOCK
     d = np.asarray(direction, dtype=float)
     d = d / np.linalg.norm(d)
-    det = ContactDetector(cfg.contact.with_direction(d))
+    det = rest = ContactDetector(cfg.contact.with_direction(d))  # rest: the bias at the start, the probe free
     coarse_pos = None
     try:
         clock.sleep(cfg.settle_time)
@@ -273,8 +335,10 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
         speed = cfg.coarse_speed if cfg.two_speed else cfg.fine_speed
         hit = _approach(arm, sensor, det, d, speed, cfg.max_travel, clock, cfg)
         if hit is None:
+            found = _back_out(arm, sensor, rest, d, clock, cfg)
             return GuardedMoveResult(False, "no_contact", f"no contact within {cfg.max_travel:g} along "
-                                     f"{np.round(d, 3).tolist()}", d, sigma=det.sigma, threshold=det.f_on)
+                                     f"{np.round(d, 3).tolist()}{_pressed(found)}", d, sigma=det.sigma,
+                                     threshold=det.f_on)
         if cfg.two_speed:
             coarse_pos = hit[0]
             for _ in range(4):  # retract until the coarse detector sees the release
@@ -293,9 +357,10 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
             fine_travel = cfg.fine_travel if cfg.fine_travel is not None else 3.0 * cfg.retract
             hit = _approach(arm, sensor, det, d, cfg.fine_speed, fine_travel, clock, cfg)
             if hit is None:
+                found = _back_out(arm, sensor, rest, d, clock, cfg)
                 return GuardedMoveResult(False, "no_contact", "the fine approach found no contact where the "
-                                         "coarse one did — did the part move?", d, coarse_position=coarse_pos,
-                                         sigma=det.sigma, threshold=det.f_on)
+                                         f"coarse one did — did the part move?{_pressed(found)}", d,
+                                         coarse_position=coarse_pos, sigma=det.sigma, threshold=det.f_on)
         pos, onset = hit
         # let the force settle a moment to report the peak, then unload the probe
         clock.sleep(cfg.settle_time)
@@ -305,7 +370,11 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
         return GuardedMoveResult(True, "contact", "contact", d, position=pos, coarse_position=coarse_pos,
                                  onset=onset, peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma)
     except _Abort as ab:
-        if ab.reason == "overforce":  # unload the probe; after a stale-data abort the arm stays put (blind)
+        message = ab.message
+        if ab.reason == "overforce" and ab.event is not None:  # the detector's f_max: unload the probe
             _unload(arm, sensor, det, d, clock, cfg)
-        return GuardedMoveResult(False, ab.reason, ab.message, d, coarse_position=coarse_pos, onset=ab.event,
+        if ab.reason not in ("stale", "sensor"):  # after stale data the arm stays put (blind)
+            found = _back_out(arm, sensor, rest, d, clock, cfg)
+            message += _pressed(found)
+        return GuardedMoveResult(False, ab.reason, message, d, coarse_position=coarse_pos, onset=ab.event,
                                  peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma)

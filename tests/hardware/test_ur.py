@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 from touchreg.core.geometry import MeshModel
 from touchreg.core.objects import make_demo_part
@@ -63,8 +64,10 @@ def model() -> MeshModel:
 
 
 class Cell:
-    def __init__(self, model: MeshModel, z: float = 120.0, series: str = "e", **cfg) -> None:
-        self.world = SimulatedWorld(model, T_PART, start_position=[*XY, z], realtime=True)
+    def __init__(self, model: MeshModel, z: float = 120.0, series: str = "e", xy=XY, T=T_PART, start=None,
+                 **cfg) -> None:
+        start = [*xy, z] if start is None else start
+        self.world = SimulatedWorld(model, T, start_position=start, realtime=True)
         self.fake = FakeURController(self.world, series=series, tcp_offset=TCP).start()
         kw = dict(rtde_port=self.fake.rtde_port, script_port=self.fake.script_port, tcp=TCP, deadline=1.0)
         kw.update(cfg)
@@ -635,6 +638,66 @@ def test_the_controllers_stop_on_force_ends_the_move_at_the_first_frame_over_it(
         assert not c.arm.force_stopped and c.arm.state is ArmState.READY
         with pytest.raises(HardwareError, match="bad move"):
             c.arm.start_move(np.array([1.0, 0.0, 0.0]), 20.0, stop_force=float("nan"))
+    finally:
+        c.close()
+
+
+@pytest.fixture(scope="module")
+def plate() -> MeshModel:
+    """A 300 x 300 x 20 mm plate (at T_PART its top is at robot z 15, x from 250 to 550)."""
+    m = MeshModel(trimesh.creation.box(extents=(300.0, 300.0, 20.0)), probe_radius=1.5)
+    m.query(np.zeros((1, 3)))
+    return m
+
+
+def test_a_touch_the_controllers_stop_ends_before_the_detector_fires_is_no_no_contact(plate):
+    """The host's detector looks along the approach (s = -(F - F0) . d), the controller's stop at |F|. A touch whose
+    force is not against the approach direction (an edge, a glancing face: here 0.6 deg onto a flat plate, s =
+    0.01 |F|, 0.3 N at 30 N) is ended by the controller at 30 N before the detector fires. That is no "no contact":
+    left so, the probe stays pressed at 30 N and the next free move starts loaded (the end-to-end registration's
+    travel up from an edge ran into the part). The guarded move says the force limit ended it and unloads."""
+    c = Cell(plate, xy=(300.0, -50.0), z=15.0 + 1.5 + 0.1)  # 0.1 mm above the top
+    try:
+        d = np.array([1.0, 0.0, -0.01]) / np.linalg.norm([1.0, 0.0, -0.01])
+        cfg = dataclasses.replace(GUARD, coarse_speed=50.0, max_travel=200.0)  # 0.5 mm/s into the plate, 10 N/s
+        r = guarded_move(c.arm, c.sensor, d, cfg)
+        ran = [name for name, _, _ in c.fake.statements]
+        assert "kill" in ran and c.fake.errors == []  # the controller's loop ended the approach
+        assert not r.ok and r.reason == "overforce", (r.reason, r.message)
+        assert "own stop on force ended the approach at 30 N" in r.message, r.message
+        assert wait_for(lambda: not c.arm.is_moving())
+        f = float(np.linalg.norm(c.fake.contact_force()))
+        assert f < 0.5, f  # unloaded: the probe retraced the approach (at 0.6 deg, 0.01 mm off the plate per mm)
+        assert c.arm.state is ArmState.READY
+    finally:
+        c.close()
+
+
+def test_an_approach_under_an_edge_does_not_leave_the_probe_pressed(model):
+    """The end-to-end registration's failure, made deterministic. The demo part tilted as in that run (6 deg about y:
+    its bottom face rises toward +x); an approach along about -x, 1.6 mm under the bottom edge of the +x wall, passes
+    under the edge and runs into the bottom face at 2.3 deg. The detector (along the approach) sees 4% of that force:
+    the coarse one fires at ~12 N, each 1 mm retract eases it by 0.8 N, and the move used to end as "no_release" (or
+    "no_contact" from the fine approach) with the probe left pressed at ~9 N under the part. The next free move (up,
+    to the safe height) then drove into the part: in the registration the rig's monitor stopped it at 40 N ("the move
+    stopped 120.2 mm short of its target — it was stopped (ready)"), here the fake's protective stop would. The
+    guarded move backs out along its approach until the probe is free."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.0, np.radians(-6.0), 0.0]).as_matrix()
+    T[:3, 3] = [-125.0, -140.0, -7.0]
+    d = np.array([-0.99, -0.126, -0.06]) / np.linalg.norm([-0.99, -0.126, -0.06])
+    edge = T[:3, :3] @ [160.0, 60.0, -1.6] + T[:3, 3]  # 1.6 mm under the bottom plane at the +x wall (ball 1.5)
+    c = Cell(model, T=T, start=edge - 20.0 * d)
+    try:
+        r = guarded_move(c.arm, c.sensor, d, GUARD)
+        f = float(np.linalg.norm(c.fake.contact_force()))
+        assert f < 0.5, (f, r.message)  # (9 N before the back-out)
+        # no_release, or (the coarse stop came later on a loaded host: a retract eased the projection below the
+        # release) "the fine approach found no contact" — the CI run's end, the fine bias taken with the probe pressed
+        assert not r.ok and r.reason in ("no_release", "no_contact"), (r.reason, r.message)
+        assert "was pressed" in r.message and "backed out along it" in r.message, r.message
+        c.arm.move_relative(np.array([0.0, 0.0, 30.0]), 20.0)  # up, as the operator's travel to the safe height
+        assert c.fake.fault_log == [] and c.arm.state is ArmState.READY
     finally:
         c.close()
 
