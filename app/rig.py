@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..hardware.arm import GuardedMoveConfig, GuardedMoveResult, ManualArm, guarded_move
-from ..hardware.contact import ContactConfig, ContactDetector, ContactEventKind, DetectorState
+from ..hardware.contact import ContactConfig, ContactDetector, ContactEvent, ContactEventKind, DetectorState
 from ..hardware.errors import ErrorKind, HardwareError
 from ..hardware.frames import RobotFrameSensor, ToolLoad, parse_rotation
 from ..hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld
@@ -202,6 +202,8 @@ class Rig:
         self._jogging = False
         self._abort_kind: ContactEventKind | None = None
         self._abort_baseline = np.zeros(6)
+        self._monitor_stops = 0  # aborts on which the monitor stopped the arm (a free move's), the last one kept
+        self._monitor_stop: ContactEvent | None = None
         self._last_seq_for_state = 0
         self._steady_since: float | None = None
         self._history: deque = deque(maxlen=2000)  # (t, fx, fy, fz) bias-subtracted, for the plot
@@ -281,6 +283,7 @@ class Rig:
                     self._abort_kind = ev.kind
                     self._abort_baseline = det.baseline.copy()
                     if self.can_move and self._busy is None:
+                        self._monitor_stop, self._monitor_stops = ev, self._monitor_stops + 1  # before the stop
                         self.arm.stop()
             if det.state is DetectorState.ABORTED:
                 self._maybe_rebias()
@@ -434,11 +437,26 @@ class Rig:
         self._require_motion()
         target = np.asarray(target, float).reshape(3)
         self._check_target(target, "move")
-        gen = self._generation
+        gen, stops = self._generation, self._monitor_stops
         self._jogging = False
-        self.arm.move_to(target, min(float(speed), self.max_speed))
+        try:
+            self.arm.move_to(target, min(float(speed), self.max_speed))
+        except HardwareError as exc:  # the monitor's stop, said as what it was (the arm says "stopped short")
+            if self._monitor_stops != stops:
+                raise HardwareError(self._monitor_stop_message(), ErrorKind.ARM) from exc
+            raise
+        if self._monitor_stops != stops:  # an arm that does not check its target returns quietly
+            raise HardwareError(self._monitor_stop_message(), ErrorKind.ARM)
         if self._generation != gen:
             raise HardwareError("stopped by the operator (Stop motion)")
+
+    def _monitor_stop_message(self) -> str:
+        ev = self._monitor_stop
+        if ev is not None and ev.kind is ContactEventKind.OVERFORCE:
+            f = float(np.linalg.norm(ev.wrench[:3]))
+            return (f"the contact monitor stopped the move: the force reached {f:.0f} N (limit "
+                    f"{self.detector_config.f_max:g} N) — the probe ran into something; check the path and the part")
+        return "the contact monitor stopped the move: the force data went stale — check the sensor"
 
     def halt(self) -> None:
         """Stop now, and make any running guarded move or free move give up (it sees the new generation)."""

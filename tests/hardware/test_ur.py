@@ -541,6 +541,27 @@ def test_automatic_registration_end_to_end_on_the_fake_cell(tmp_path):
         rig.stop()
 
 
+def test_a_free_move_the_rigs_monitor_stops_says_so(model):
+    """A free move into the part through hardware_rig("ur:fake"): the rig's contact monitor stops it at its 40 N limit,
+    and the error says that (the arm alone can only say it stopped short, "(ready)"; the end-to-end failure above)."""
+    from touchreg.app.catalogue import get_scenario
+    from touchreg.app.rig import hardware_rig
+    from touchreg.hardware.contact import DetectorState
+
+    scenario = get_scenario("demo", model, "auto")  # the probe starts straight above the first contact
+    rig = hardware_rig("ur:fake", "ur:fake", realtime=True, model=model, scenario=scenario, seed=0).start()
+    try:
+        assert wait_for(lambda: rig.detector.state is DetectorState.ARMED)  # the monitor's rest bias
+        tip = rig.arm.tip_position()
+        gap = float(rig.world.model.query(rig.world.to_object(tip[None])).distance[0])
+        assert gap > 0
+        with pytest.raises(HardwareError, match=r"monitor stopped the move: the force reached \d+ N \(limit 40 N\)"):
+            rig.move_to(tip - [0.0, 0.0, gap + 5.0], 2.0)  # 5 mm into the part (100 N) at 2 mm/s: 40 N after 1 s
+        assert rig.fake_device.fake.fault_log == []  # no protective stop of the fake (150 N)
+    finally:
+        rig.stop()
+
+
 # -- the controller's stop on force ----------------------------------------------------------------------------
 class StarvedHost:
     """guarded_move's clock on a busy host: once the probe touches while the arm moves at coarse speed (over
