@@ -205,6 +205,11 @@ class ScriptedOperator:
         self.travel_to(start, z_safe=max(z_safe, float(start[2])))
         self.stats.touches += 1
         res = self.rig.guarded(np.asarray(direction, float), max_travel=2.0 * self.model.scale)
+        if res.reason not in ("stale", "sensor"):  # (after stale force data the arm stays: blind)
+            # Leave the way the probe came: back along the approach to its start, whose drop and approach were just
+            # travelled. Up from where the touch ended is not that: a touch that ran under an edge of the true part
+            # (no table under a simulated one) has the part above it, and the next travel starts with a move up.
+            self.rig.move_to(start, self.speed)
         if not res.ok:
             self.stats.misses += 1
             return None

@@ -723,6 +723,35 @@ def test_an_approach_under_an_edge_does_not_leave_the_probe_pressed(model):
         c.close()
 
 
+def test_after_a_normal_approach_the_operator_leaves_the_way_the_probe_came(model):
+    """The same edge, deeper under it (2.2 mm) and along the approach of the CI failure's touch: the fine approach
+    finds "no contact" and the probe backs out until free, but still under the part, and the operator's travel to the
+    next touch began with a move up, into the part's underside (the run after the back-out: "the contact monitor
+    stopped the move: the force reached 44 N"). ``approach_along`` now goes back along the approach to its start
+    first: the way the probe came."""
+    from touchreg.app.operator import ScriptedOperator
+    from touchreg.app.rig import Rig
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.0, np.radians(-6.0), 0.0]).as_matrix()
+    T[:3, 3] = [-125.0, -140.0, -7.0]
+    d = np.array([-0.998, -0.0615, -0.0295]) / np.linalg.norm([-0.998, -0.0615, -0.0295])
+    start = T[:3, :3] @ [160.0, 60.0, -2.2] + T[:3, 3] - 20.0 * d
+    c = Cell(model, T=T, start=start)
+    # the rig's monitor as the app's, but stale after 2 s (this loaded machine): its 40 N stop is what is watched
+    rig = Rig(c.sensor, c.arm, c.world, guarded=GUARD, detector=ContactConfig(direction=None, f_max=40.0,
+                                                                              stale_timeout=STALE)).start()
+    try:
+        op = ScriptedOperator(None, rig)  # (no registration target: one approach and one travel)
+        assert op.approach_along(start, d, z_safe=float(start[2])) is None  # no contact where the coarse one was
+        assert np.linalg.norm(c.fake.ball_mm() - start) < 0.5  # back at the approach's start
+        op.travel_to(start + [0.0, 0.0, 40.0], z_safe=float(start[2]) + 40.0)  # the next travel: up first
+        assert c.fake.fault_log == [] and np.linalg.norm(c.fake.contact_force()) == 0.0
+    finally:
+        rig.stop()
+        c.close()
+
+
 def test_a_pendant_stop_during_a_move_with_a_stop_on_force_is_still_a_fault(cell):
     """Ending short is a force stop only with the force still near the limit: stopped in free space, it is what it
     was without the stop on force (PROGRAM_STOPPED, raised once to the waiter)."""
