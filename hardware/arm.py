@@ -220,10 +220,8 @@ def _approach(arm: MotionArm, sensor: ForceSensor, det: ContactDetector, d: np.n
                 continue
             if stop_force is None or not getattr(arm, "force_stopped", False):
                 return None  # the travel is done without a contact
-            clock.sleep(cfg.settle_time)  # the samples up to the stop (the arm's end may be seen before them)
-            hit = _watch(arm, sensor, det, clock)
-            if hit is not None:
-                return hit
+            # (no second look for a late onset: it would report the tip where the arm's stop left it, up to
+            # stop_force / stiffness deep)
             raise _Abort("overforce", f"the arm's own stop on force ended the approach at {stop_force:g} N before "
                                       f"the contact detector fired: the force was not against the approach "
                                       f"direction (a touch on an edge or a glancing face?) — touch elsewhere")
