@@ -3,7 +3,6 @@ stored in the run file, and a resumed run keeps it."""
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -17,13 +16,6 @@ AUTO = ["table", "--trials", "2", "--objects", "A", "--modes", "auto", "--method
         "--quiet", "--stop", "truth"]
 
 
-def _run(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="touchreg")
-    table.add_parser(p.add_subparsers(dest="command"))
-    args = p.parse_args(argv)
-    return args.func(args)
-
-
 def _trials(out) -> list[dict]:
     timing = {"seconds", "update_ms_mean", "select_ms_mean"}
     return [{k: v for k, v in t.items() if k not in timing}
@@ -32,9 +24,9 @@ def _trials(out) -> list[dict]:
 
 def test_the_approach_reaches_the_trials_is_stored_and_resumed(tmp_path, capsys):
     vertical, normal, default = tmp_path / "v", tmp_path / "n", tmp_path / "d"
-    assert _run([*AUTO, "--approach", "vertical", "--out", str(vertical)]) == 0
-    assert _run([*AUTO, "--out", str(default)]) == 0
-    assert _run([*AUTO, "--approach", "normal", "--out", str(normal)]) == 0
+    assert cli_main([*AUTO, "--approach", "vertical", "--out", str(vertical)]) == 0
+    assert cli_main([*AUTO, "--out", str(default)]) == 0
+    assert cli_main([*AUTO, "--approach", "normal", "--out", str(normal)]) == 0
     assert _trials(default) == _trials(vertical)  # vertical is the default: the paper's set-up
     stored = json.loads((normal / table.RUN_FILE).read_text())["settings"]
     assert stored["approach"] == "normal"
@@ -47,25 +39,25 @@ def test_the_approach_reaches_the_trials_is_stored_and_resumed(tmp_path, capsys)
     want = _trials(normal)
     # resume: another approach is refused; a lost trial runs again with the stored approach, the same record
     capsys.readouterr()
-    assert _run(["table", "--resume", str(normal), "--approach", "vertical"]) == 2
+    assert cli_main(["table", "--resume", str(normal), "--approach", "vertical"]) == 2
     assert "--approach vertical (the run has normal)" in capsys.readouterr().err
     journal = normal / table.JOURNAL
     journal.write_bytes(journal.read_bytes().splitlines(keepends=True)[0])
-    assert _run(["table", "--resume", str(normal), "--quiet", "--workers", "1"]) == 0
+    assert cli_main(["table", "--resume", str(normal), "--quiet", "--workers", "1"]) == 0
     assert "1 of 2 trials done" in capsys.readouterr().err
     assert _trials(normal) == want
 
 
 def test_a_run_file_from_before_the_approach_resumes_vertical(tmp_path, capsys):
     out = tmp_path / "old"
-    assert _run([*AUTO, "--out", str(out)]) == 0
+    assert cli_main([*AUTO, "--out", str(out)]) == 0
     want = _trials(out)
     run = json.loads((out / table.RUN_FILE).read_text())
     del run["settings"]["approach"]
     (out / table.RUN_FILE).write_text(json.dumps(run))
     journal = out / table.JOURNAL
     journal.write_bytes(journal.read_bytes().splitlines(keepends=True)[0])
-    assert _run(["table", "--resume", str(out), "--quiet", "--workers", "1"]) == 0
+    assert cli_main(["table", "--resume", str(out), "--quiet", "--workers", "1"]) == 0
     assert _trials(out) == want
 
 

@@ -6,18 +6,12 @@ from __future__ import annotations
 import argparse
 import json
 
+from touchreg.app.cli import main as cli
 from touchreg.app.experiments import simulate, table
 
 AUTO = ["table", "--trials", "2", "--objects", "A", "--modes", "auto", "--methods", "random",
         "--particles", "200", "--particle-floor", "200", "--max-contacts", "5", "--workers", "1", "--seed", "4",
         "--quiet", "--stop", "truth"]
-
-
-def _run(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="touchreg")
-    table.add_parser(p.add_subparsers(dest="command"))
-    args = p.parse_args(argv)
-    return args.func(args)
 
 
 def _trials(out) -> list[dict]:
@@ -26,8 +20,8 @@ def _trials(out) -> list[dict]:
 
 def test_free_space_reaches_the_trials_and_is_stored(tmp_path, capsys):
     off, on = tmp_path / "off", tmp_path / "on"
-    assert _run([*AUTO, "--out", str(off)]) == 0
-    assert _run([*AUTO, "--free-space", "--out", str(on)]) == 0
+    assert cli([*AUTO, "--out", str(off)]) == 0
+    assert cli([*AUTO, "--free-space", "--out", str(on)]) == 0
     assert json.loads((on / table.RUN_FILE).read_text())["settings"]["free_space"] is True
     assert json.loads((off / table.RUN_FILE).read_text())["settings"]["free_space"] is False
     meta = json.loads((on / "table1_trials.json").read_text())["meta"]
@@ -38,7 +32,7 @@ def test_free_space_reaches_the_trials_and_is_stored(tmp_path, capsys):
     assert [t["seed"] for t in a] == [t["seed"] for t in b]
     assert any(x["errors_translation"] != y["errors_translation"] for x, y in zip(a, b, strict=True))
     capsys.readouterr()
-    assert _run(["table", "--resume", str(on), "--free-space"]) == 0  # (the same setting: nothing to run)
+    assert cli(["table", "--resume", str(on), "--free-space"]) == 0  # (the same setting: nothing to run)
     # a run file from before the option resumes with it off
     old = tmp_path / "old"
     old.mkdir()

@@ -308,11 +308,8 @@ def test_emergency_stop(cell):
     assert wait_for(lambda: cell.arm.state is ArmState.READY)
 
 
-@pytest.mark.parametrize("how", ["stop", "pause"])
-def test_program_stopped_on_the_pendant(cell, how):
-    _start_free_move(cell)
-    (cell.fake.stop_program if how == "stop" else cell.fake.pause_program)()
-    assert wait_for(lambda: cell.fake.speed_mm_s() == 0.0)
+def _arm_error(cell):
+    """A condition for wait_for: the arm's next status poll raises; its message is kept in ``.msg``."""
 
     def raised() -> bool:
         try:
@@ -322,6 +319,16 @@ def test_program_stopped_on_the_pendant(cell, how):
             return True
         return False
 
+    return raised
+
+
+@pytest.mark.parametrize("how", ["stop", "pause"])
+def test_program_stopped_on_the_pendant(cell, how):
+    _start_free_move(cell)
+    (cell.fake.stop_program if how == "stop" else cell.fake.pause_program)()
+    assert wait_for(lambda: cell.fake.speed_mm_s() == 0.0)
+
+    raised = _arm_error(cell)
     assert wait_for(raised)
     assert ("paused" if how == "pause" else "before its target") in raised.msg
     assert cell.arm.state is ArmState.PROGRAM_STOPPED
@@ -759,14 +766,7 @@ def test_a_pendant_stop_during_a_move_with_a_stop_on_force_is_still_a_fault(cell
     assert wait_for(cell.moving_fast, step=0.005) and wait_for(lambda: cell.arm.state is ArmState.MOVING)
     cell.fake.stop_program()
 
-    def raised() -> bool:
-        try:
-            cell.arm.is_moving()
-        except HardwareError as exc:
-            raised.msg = str(exc)
-            return True
-        return False
-
+    raised = _arm_error(cell)
     assert wait_for(raised)
     assert "before its target" in raised.msg and cell.arm.state is ArmState.PROGRAM_STOPPED
     assert not cell.arm.force_stopped
