@@ -581,10 +581,10 @@ class RBPF:
         for c, a, s in zip(self.contacts, self.approaches, self.starts, strict=True):
             if np.isnan(s).any():
                 continue
-            u = a if not np.isnan(a).any() else _unit(c - s)
+            u, length = _approach_path(c, a, s)
             S.append(s)
             U.append(u)
-            L.append(max(float((c - s) @ u), 0.0))
+            L.append(length)
         for s, u, length in self.missed:
             S.append(s)
             U.append(u)
@@ -621,8 +621,8 @@ class RBPF:
         start = _finite3(start, "start")
         self.starts[0] = start
         if self.config.free_space:
-            S, U, L = self.free_paths()
-            self._reweigh_free((S[0], U[0], L[:1]))
+            u, length = _approach_path(self.contacts[0], self.approaches[0], start)
+            self._reweigh_free((start, u, np.array([length])))
 
     def miss(self, start: np.ndarray, direction: np.ndarray, length: float) -> UpdateReport | None:
         """A guarded move from ``start`` (robot frame) along ``direction`` that travelled ``length`` without a
@@ -673,9 +673,8 @@ class RBPF:
                             approach)
         log_lik = up.log_likelihood
         if cfg.free_space and not np.isnan(start).any():  # times f(eta_j) of the approach, at the updated rotation
-            u = approach if approach is not None else _unit(contact - start)
-            path = (start[None], u[None], np.array([max(float((contact - start) @ u), 0.0)]))
-            log_lik = log_lik + self.log_free_space(ps.anchor, up.rotation, path)
+            u, length = _approach_path(contact, approach, start)
+            log_lik = log_lik + self.log_free_space(ps.anchor, up.rotation, (start[None], u[None], np.array([length])))
         w_prev = ps.weights
         lmax = float(log_lik.max())
         lik = np.exp(log_lik - lmax)
@@ -928,6 +927,13 @@ def _unit(x: np.ndarray) -> np.ndarray:
     if not n > 0.0:
         raise ValueError("a path direction must be non-zero")
     return x / n
+
+
+def _approach_path(contact: np.ndarray, approach: np.ndarray | None, start: np.ndarray) -> tuple[np.ndarray, float]:
+    """The free path of the straight approach from ``start`` to ``contact``: its unit direction (the approach's, or
+    straight from the start where none is known: None or NaN) and the length travelled to the contact along it."""
+    u = approach if approach is not None and not np.isnan(approach).any() else _unit(contact - start)
+    return u, max(float((contact - start) @ u), 0.0)
 
 
 def _log_normalized(log_weight: np.ndarray) -> np.ndarray:

@@ -259,7 +259,7 @@ def pooled_noise_of(residuals, n_params: int = 6, confidence: float = 0.95, clip
     # by N / nu for the fitted parameters): started from the plain estimate, two large outliers among 40 residuals
     # inflate it enough to keep themselves
     flat = np.concatenate(rs) if rs else np.zeros(0)
-    dof = sum(max(len(r) - n_params, 0) for r in rs if len(r) > n_params)
+    dof = sum(len(r) - n_params for r in rs if len(r) > n_params)
     scale = 1.4826 * float(np.median(np.abs(flat))) * np.sqrt(len(flat) / max(dof, 1)) if len(flat) else 0.0
     keep = [np.abs(r) <= clip * scale if scale > 0 else np.ones(len(r), bool) for r in rs]
     for _ in range(50):
