@@ -19,11 +19,13 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from ..core.filter import MeasurementModel
 from ..core.noise import PooledNoise, pooled_noise_of
+from .experiments.table import JOURNAL, RUN_FILE
 
 N_PARAMS = 6  # the pose: anchor (3) and rotation (3)
 
@@ -32,14 +34,37 @@ class CellNoiseError(ValueError):
     """The inputs hold no usable registration; the message says what was found."""
 
 
+class Setup(NamedTuple):
+    """What a registration ran with, as far as it says (None: not said): what ``--simulate`` simulates."""
+
+    object: str
+    mode: str | None
+    method: str | None
+    sigma_f: float | None
+    sigma_z: float | None
+    approach: str
+    probe_radius: float
+    units: str | None
+
+
 @dataclass(frozen=True)
 class Registration:
     source: str  # file (and trial) it came from
     object: str
     residuals: np.ndarray  # of its contacts at its estimate (signed distances, mesh units)
-    model_sigma: float | None  # sqrt(sigma_f^2 + sigma_z^2) it ran with, if known
-    sigma_z: float | None
-    setup: tuple = ()  # (object, mode, method, sigma_f, sigma_z, approach, probe_radius, units): what to simulate
+    setup: Setup
+    seed: int | None = None  # a table trial's seed
+
+    @property
+    def sigma_z(self) -> float | None:
+        z = self.setup.sigma_z
+        return float(z) if isinstance(z, (int, float)) else None
+
+    @property
+    def model_sigma(self) -> float | None:
+        """``sqrt(sigma_f^2 + sigma_z^2)`` it ran with, if known."""
+        f = self.setup.sigma_f
+        return float(np.hypot(f, self.sigma_z)) if isinstance(f, (int, float)) and self.sigma_z is not None else None
 
     @property
     def n(self) -> int:
@@ -63,24 +88,22 @@ def from_export(path: Path, doc: dict) -> Registration:
     if not np.all(np.isfinite(r)):
         raise CellNoiseError(f"{path}: a contact residual is not finite")
     s = doc.get("settings") or {}
-    sf, sz = s.get("sigma_f"), s.get("sigma_z")
-    model = float(np.hypot(sf, sz)) if isinstance(sf, (int, float)) and isinstance(sz, (int, float)) else None
     obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
-    setup = (s.get("object", obj), s.get("mode"), s.get("method"), sf, sz, s.get("approach", "vertical"),
-             s.get("probe_radius", 0.0), s.get("units"))
-    return Registration(str(path), str(obj), r, model, float(sz) if isinstance(sz, (int, float)) else None, setup)
+    setup = Setup(s.get("object", obj), s.get("mode"), s.get("method"), s.get("sigma_f"), s.get("sigma_z"),
+                  s.get("approach", "vertical"), s.get("probe_radius", 0.0), s.get("units"))
+    return Registration(str(path), str(obj), r, setup)
 
 
 def from_table(directory: Path) -> list[Registration]:
     """The trials of a ``touchreg table`` (journal) or ``simulate --out`` directory that recorded residuals."""
     settings = {}
-    run = directory / "table1_run.json"
+    run = directory / RUN_FILE
     if run.exists():
         settings = json.loads(run.read_text()).get("settings", {})
     model_noise = settings.get("model_noise", MeasurementModel().sigma_f)
     sigma_z = MeasurementModel().sigma_z
     out = []
-    journal = directory / "table1_trials.jsonl"
+    journal = directory / JOURNAL
     lines = journal.read_text().splitlines() if journal.exists() else []
     for k, line in enumerate(lines):
         try:
@@ -89,10 +112,11 @@ def from_table(directory: Path) -> list[Registration]:
             continue
         if "residuals" not in t:
             continue
-        setup = (str(t.get("object", "?")), t.get("mode"), t.get("method"), model_noise, sigma_z,
-                 settings.get("approach", "vertical"), 0.0, settings.get("units"))
-        out.append(Registration(f"{journal}:{k + 1}", str(t.get("object", "?")), np.asarray(t["residuals"], float),
-                                float(np.hypot(model_noise, sigma_z)), sigma_z, setup))
+        obj = str(t.get("object", "?"))
+        setup = Setup(obj, t.get("mode"), t.get("method"), model_noise, sigma_z, settings.get("approach", "vertical"),
+                      0.0, settings.get("units"))
+        out.append(Registration(f"{journal}:{k + 1}", obj, np.asarray(t["residuals"], float), setup,
+                                int(t["seed"]) if "seed" in t else None))
     return out
 
 
@@ -101,7 +125,7 @@ def collect(paths: list[Path]) -> tuple[list[Registration], list[str]]:
     regs, skipped = [], []
     for p in paths:
         if p.is_dir():
-            if (p / "table1_trials.jsonl").exists():
+            if (p / JOURNAL).exists():
                 regs += from_table(p)
                 continue
             files = sorted(f for f in p.rglob("*.json") if f.is_file())
@@ -153,7 +177,7 @@ def simulated_bias(regs: list[Registration], sigma_hat: float, n: int, workers: 
     from ..core.simulation import TrialSettings
     from .experiments.simulate import Experiment, run_trials, trial_seeds
 
-    setups = [r.setup for r in regs if r.setup and r.setup[1] in ("human", "auto") and r.setup[2]]
+    setups = [r.setup for r in regs if r.setup.mode in ("human", "auto") and r.setup.method]
     if not setups:
         raise CellNoiseError("the registrations do not say their part, mode and method: cannot simulate them")
     obj, mode, method, sf, sz, approach, radius, units = Counter(setups).most_common(1)[0][0]

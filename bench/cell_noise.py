@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from touchreg.app.cell_noise import from_table, simulated_bias
+from touchreg.app.experiments.table import RUN_FILE
 from touchreg.core.noise import pooled_noise_of
 
 
@@ -40,18 +41,15 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---:|---:|---:|---|---|---:|")
     first5 = []
     for d in args.dirs:
-        settings = json.loads((d / "table1_run.json").read_text())["settings"]
+        settings = json.loads((d / RUN_FILE).read_text())["settings"]
         sigma = float(settings.get("contact_noise", 0.1))
-        regs = from_table(d)
-        lines = (d / "table1_trials.jsonl").read_text().splitlines()
-        trials = [t for t in (json.loads(line)["trial"] for line in lines) if "residuals" in t]
-        by_obj: dict[str, list[tuple[int, object]]] = {}
-        for t, r in zip(trials, regs, strict=True):
-            by_obj.setdefault(r.object, []).append((int(t["seed"]), r))
+        by_obj: dict[str, list] = {}
+        for r in from_table(d):
+            by_obj.setdefault(r.object, []).append(r)
         for obj, rows in sorted(by_obj.items()):
             if args.objects and obj not in args.objects.split(","):
                 continue
-            rows = [r for _, r in sorted(rows, key=lambda x: x[0])]
+            rows = sorted(rows, key=lambda r: r.seed)
             for k in ks:
                 est = [pooled_noise_of([r.residuals for r in g])
                        for g in (rows[i:i + k] for i in range(0, len(rows) - k + 1, k))]
