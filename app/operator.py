@@ -127,9 +127,9 @@ class ScriptedOperator:
 
     def _guarded(self, direction, max_travel: float):
         """The rig's guarded move, its unit direction kept as the contact's approach (the filter's facing term)."""
-        d = np.asarray(direction, float)
-        self.last_approach = d / np.linalg.norm(d)
-        return self.rig.guarded(d, max_travel=max_travel)
+        res = self.rig.guarded(direction, max_travel=max_travel)
+        self.last_approach = res.direction
+        return res
 
     def indicate(self, contact_robot: np.ndarray) -> np.ndarray:
         """The point the operator clicks: within +-click_error (x, y) of the true contact, on the surface."""

@@ -492,8 +492,7 @@ class Rig:
         if res.ok:
             with self.lock:
                 wr = res.onset.wrench if res.onset is not None else np.zeros(6)
-                d = np.asarray(direction, float)
-                self._set_pending(wr, "guarded", res.position, d / np.linalg.norm(d))
+                self._set_pending(wr, "guarded", res.position, res.direction)
         return res
 
     def set_manual_position(self, text: str) -> np.ndarray:
