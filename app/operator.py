@@ -12,7 +12,10 @@ filter anything but what a person would:
    it (a uniform offset in the tangent plane) and approaches along the surface normal with a guarded
    move from ``standoff`` outside; the contact is the tip position when the fine detector fires;
 3. until the session says converged (or ``max_contacts``). A suggestion that cannot be reached (the
-   approach path is blocked) or whose approach finds nothing is skipped and a new one asked for.
+   approach path is blocked) is skipped and a new one asked for; an approach that found nothing is reported as a
+   miss (:meth:`Session.miss`: its free path is evidence, and the next suggestion follows from it).
+
+Every contact and miss of a guarded move carries its unit direction and where it began (the free path before it).
 
 Automatic mode (paper Sec. IV-B): guarded descents along the robot's -z at the selected x-y positions, or, with
 the session's ``approach = "normal-wide"`` or ``"normal"``, guarded moves along the selected straight approaches
@@ -33,7 +36,7 @@ import numpy as np
 
 from ..core.pose import Pose
 from .rig import Rig
-from .session import Session, View
+from .session import Session, SessionError, View
 
 
 class Target(Protocol):
@@ -42,9 +45,12 @@ class Target(Protocol):
     def view(self) -> View: ...
 
     def start(self, first_contact: np.ndarray, indicated_point: np.ndarray | None,
-              approach: np.ndarray | None = None) -> None: ...
+              approach: np.ndarray | None = None, start: np.ndarray | None = None) -> None: ...
 
-    def confirm(self, contact: np.ndarray, approach: np.ndarray | None = None) -> None: ...
+    def confirm(self, contact: np.ndarray, approach: np.ndarray | None = None,
+                start: np.ndarray | None = None) -> None: ...
+
+    def miss(self, start: np.ndarray, direction: np.ndarray, length: float) -> None: ...
 
     def skip(self) -> None: ...
 
@@ -59,11 +65,14 @@ class SessionTarget:
     def view(self) -> View:
         return self.session.view
 
-    def start(self, first_contact, indicated_point, approach=None) -> None:
-        self.session.start(first_contact, indicated_point, source=self.source, approach=approach)
+    def start(self, first_contact, indicated_point, approach=None, start=None) -> None:
+        self.session.start(first_contact, indicated_point, source=self.source, approach=approach, start=start)
 
-    def confirm(self, contact, approach=None) -> None:
-        self.session.add_contact(contact, source=self.source, approach=approach)
+    def confirm(self, contact, approach=None, start=None) -> None:
+        self.session.add_contact(contact, source=self.source, approach=approach, start=start)
+
+    def miss(self, start, direction, length) -> None:
+        self.session.miss(start, direction, length, source=self.source)
 
     def skip(self) -> None:
         self.session.skip_suggestion()
@@ -98,6 +107,9 @@ class ScriptedOperator:
         self._robot_from_object = Pose.from_matrix(rig.world.T_robot_object)  # the operator's eyes
         self.stats = OperatorStats()
         self.last_approach: np.ndarray | None = None  # unit direction of the last guarded move (robot frame)
+        self.last_start: np.ndarray | None = None  # where it began
+        # (start, direction, free length) of the last guarded move when it found nothing on a free path, else None
+        self.last_miss: tuple[np.ndarray, np.ndarray, float] | None = None
 
     # -- geometry through the operator's eyes --------------------------------------------------------------
     def to_robot(self, p_object) -> np.ndarray:
@@ -128,7 +140,9 @@ class ScriptedOperator:
     def _guarded(self, direction, max_travel: float):
         """The rig's guarded move, its unit direction kept as the contact's approach (the filter's facing term)."""
         res = self.rig.guarded(direction, max_travel=max_travel)
-        self.last_approach = res.direction
+        self.last_approach, self.last_start = res.direction, res.start
+        free = res.reason == "no_contact" and res.start is not None and res.free_travel is not None
+        self.last_miss = (res.start, res.direction, res.free_travel) if free else None
         return res
 
     def indicate(self, contact_robot: np.ndarray) -> np.ndarray:
@@ -257,7 +271,7 @@ class ScriptedOperator:
         mode = view.settings.mode
         if view.phase == "ready":
             c0 = self.first_touch()
-            self.target.start(c0, self.indicate(c0) if mode == "human" else None, self.last_approach)
+            self.target.start(c0, self.indicate(c0) if mode == "human" else None, self.last_approach, self.last_start)
         skips = 0
         z_auto = None
         while not self.stop_event.is_set():
@@ -267,6 +281,7 @@ class ScriptedOperator:
             sug = view.suggestion
             if sug is None:
                 break
+            self.last_miss = None
             if mode == "human":
                 contact = self.touch_surface(sug.point, sug.normal)
             else:
@@ -283,14 +298,29 @@ class ScriptedOperator:
                 skips += 1
                 if skips > 50:
                     raise RuntimeError("50 suggestions in a row could not be touched: check the scenario")
+                if self.last_miss is not None and self._report_miss(*self.last_miss):
+                    continue
                 self.target.skip()
                 continue
             skips = 0
-            self.target.confirm(contact, self.last_approach)
+            self.target.confirm(contact, self.last_approach, self.last_start)
         return self.target.view()
 
 
+    def _report_miss(self, start, direction, length) -> bool:
+        """Tell the target about a guarded move that found nothing; False when it refused (the miss limit): then
+        the suggestion is skipped instead."""
+        try:
+            self.target.miss(start, direction, length)
+        except SessionError:
+            return False
+        return True
+
+
 def register(session: Session, rig: Rig, **operator_kw) -> tuple[View, ScriptedOperator]:
-    """Run a whole scripted registration on a session (convenience for tests and the benchmark)."""
+    """Run a whole scripted registration on a session (convenience for tests and the benchmark). As the web app
+    does, the session's automatic approaches start inside the rig's workspace."""
+    if rig.can_move and rig.workspace is not None:
+        session.set_reach(rig.workspace.lo, rig.workspace.hi)
     op = ScriptedOperator(SessionTarget(session), rig, seed=session.settings.seed, **operator_kw)
     return op.run(), op

@@ -1,6 +1,6 @@
 """``touchreg replay LOG``: re-run a recorded session offline with other settings, and say what changed.
 
-The recorded contacts (after the session's undos and rejections) are fed to a fresh filter with the
+The recorded contacts and misses (after the session's undos and rejections) are fed to a fresh filter with the
 log's settings overridden by the command line (``--method``, ``--particles``, ``--seed``, noise model,
 tolerances). After every contact the replay's estimate and uncertainty are compared with those the
 operator saw (the log's ``status`` events): the pose difference (reference point, rotation angle), the
@@ -83,15 +83,18 @@ def replay(log: str | Path, suggest: bool | None = None, **overrides) -> ReplayR
     steps: list[ReplayStep] = []
     first, rest = state.contacts[0], state.contacts[1:]
     sess._next_id = first.id
-    if settings.mode == "human":
-        sess.start(first.position, state.indicated_point, source=first.source, approach=first.approach)
-    else:
-        sess.start(first.position, None, source=first.source, approach=first.approach)
+    indicated = state.indicated_point if settings.mode == "human" else None
+    sess.start(first.position, indicated, source=first.source, approach=first.approach, start=first.start)
     recs = [first, *rest]
     for k, rec in enumerate(recs):
         if k > 0:
             sess._next_id = rec.id
-            sess.add_contact(rec.position, source=rec.source, approach=rec.approach)
+            sess.add_contact(rec.position, source=rec.source, approach=rec.approach, start=rec.start)
+        # the misses after this contact, before the next: a status is logged after each, the last one for this step
+        nxt = recs[k + 1].id if k + 1 < len(recs) else float("inf")
+        for m in (m for m in state.misses if rec.id < m.id < nxt):
+            sess._next_id = m.id
+            sess.miss(m.start, m.direction, m.length, source=m.source)
         d = sess.view.derived
         T = d.estimate.T_robot_object
         orig = statuses.get((rec.id, k + 1))

@@ -154,6 +154,7 @@ class PendingContact:
     t: float  # time.monotonic() of the detection
     source: str  # "detector" (monitor onset) | "guarded" (guarded move) | "manual"
     approach: np.ndarray | None = None  # unit direction of the guarded move that found it (robot frame), else None
+    start: np.ndarray | None = None  # where that guarded move began (robot frame): its path to here was free
 
 
 @dataclass(frozen=True)
@@ -357,7 +358,7 @@ class Rig:
             return None
 
     def _set_pending(self, wrench: np.ndarray, source: str, position: np.ndarray | None = None,
-                     approach: np.ndarray | None = None) -> PendingContact:
+                     approach: np.ndarray | None = None, start: np.ndarray | None = None) -> PendingContact:
         """Record a detection. With a manual arm the position stays empty until the operator types the
         tip position for this contact (a position typed before the touch must not be reused)."""
         self._serial += 1
@@ -368,7 +369,8 @@ class Rig:
         self.pending = PendingContact(self._serial, None if pos is None else np.asarray(pos, float).copy(),
                                       np.asarray(wrench, float).copy(), time.monotonic(),
                                       "manual" if isinstance(self.arm, ManualArm) else source,
-                                      None if approach is None else np.asarray(approach, float).copy())
+                                      None if approach is None else np.asarray(approach, float).copy(),
+                                      None if start is None else np.asarray(start, float).copy())
         return self.pending
 
     def clear_pending(self) -> None:
@@ -492,7 +494,7 @@ class Rig:
         if res.ok:
             with self.lock:
                 wr = res.onset.wrench if res.onset is not None else np.zeros(6)
-                self._set_pending(wr, "guarded", res.position, res.direction)
+                self._set_pending(wr, "guarded", res.position, res.direction, res.start)
         return res
 
     def set_manual_position(self, text: str) -> np.ndarray:

@@ -67,6 +67,9 @@ class Scenario:
     human_z_halfwidth: float = 10.0
     approach: str = "vertical"  # automatic touches: "vertical" descents (the paper) | "normal" (normal_candidates)
     approach_standoff: float | None = None  # normal approaches start this far out (None: the part's diagonal)
+    # (2,3) robot-frame box [lo, hi] a normal approach's start must lie in (the rig's workspace: the arm is not sent
+    # where it would refuse to go); None: anywhere
+    reach: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.approach not in APPROACHES:
@@ -134,7 +137,8 @@ def reference_pose(filt: RBPF) -> tuple[np.ndarray, np.ndarray]:
 
 
 def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarray, normal: np.ndarray,
-                          standoff: float, tol: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                          standoff: float, tol: float | None = None,
+                          reach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Straight approaches along the inward normal to object-frame ball centres ``target`` (N,3) with outward
     normals ``normal`` (N,3), planned under the pose ``(R, b)``: the robot-frame start ``target_R + standoff n_R``,
     the direction ``-n_R``, and whether the approach is accessible (N,) bool. Accessible means, under that pose:
@@ -145,7 +149,8 @@ def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarra
     * the straight path from the start to the target is free: the probe ball cast from the start along the
       direction first touches the part at the target (within ``tol``), not through another face or the part;
     * the start is reachable straight down from above the part (the travel an arm makes: up to a safe height,
-      across, down to the start): the ball cast upward from the start touches nothing.
+      across, down to the start): the ball cast upward from the start touches nothing;
+    * the start is inside ``reach`` (a (2,3) robot-frame box ``[lo, hi]``), when given.
 
     The trials use the part's diagonal as ``standoff``, the same as a vertical descent's start height, so the start
     is outside the part under any pose near this one. The app uses a quarter of it, to stay inside the rig's
@@ -158,6 +163,9 @@ def accessible_approaches(model, R: np.ndarray, b: np.ndarray, target: np.ndarra
     direction = -n_R
     support = float(np.min((model.vertices @ R)[:, 2] - (b @ R)[2]))
     ok = (n_R[:, 2] >= 0.0) & (g[:, 2] >= support + model.probe_radius)
+    if reach is not None:
+        lo, hi = np.asarray(reach, float)
+        ok &= np.all((start >= lo) & (start <= hi), axis=1)
     if ok.any():  # the ray stops at the target's distance: no farther hit matters
         start_o = target[ok] + standoff * normal[ok]  # the start, object frame
         rays = model.raycast(start_o, -normal[ok], standoff + tol)
@@ -185,7 +193,7 @@ def normal_candidates(filt: RBPF, scenario: Scenario, m: int, rng: np.random.Gen
         if scenario.approach == "normal":  # the region first: the path check casts a ray per point
             near = np.all(np.abs((target - b) @ R - filt.c0)[:, :2] <= scenario.touch_halfwidth, axis=1)
             target, n = target[near], n[near]
-        start, direction, ok = accessible_approaches(model, R, b, target, n, standoff)
+        start, direction, ok = accessible_approaches(model, R, b, target, n, standoff, reach=scenario.reach)
         for i in np.flatnonzero(ok)[: m - len(out)]:
             out.append(Touch(start=start[i], direction=direction[i], target=target[i]))
         if len(out) == m:

@@ -176,6 +176,11 @@ class GuardedMoveResult:
     peak_force: float = 0.0
     threshold: float = float("nan")  # F_on of the final approach
     sigma: float = float("nan")
+    start: np.ndarray | None = None  # tip where the move began
+    # a move that found nothing: how far along ``direction`` the tip went with the probe free the whole way (the arm's
+    # own positions: a move clipped short counts what it did); None when that is not known to be free space (the probe
+    # ended pressed across the approach, or a failure other than ``no_contact``)
+    free_travel: float | None = None
 
 
 class _Abort(Exception):
@@ -327,16 +332,18 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
     d = d / np.linalg.norm(d)
     det = rest = ContactDetector(cfg.contact.with_direction(d))  # rest: the bias at the start, the probe free
     coarse_pos = None
+    start = np.asarray(arm.tip_position(), float).copy()
     try:
         clock.sleep(cfg.settle_time)
         _bias(sensor, det, clock, cfg)
         speed = cfg.coarse_speed if cfg.two_speed else cfg.fine_speed
         hit = _approach(arm, sensor, det, d, speed, cfg.max_travel, clock, cfg)
         if hit is None:
+            travel = max(0.0, float((np.asarray(arm.tip_position(), float) - start) @ d))
             found = _back_out(arm, sensor, rest, d, clock, cfg)
             return GuardedMoveResult(False, "no_contact", f"no contact within {cfg.max_travel:g} along "
                                      f"{np.round(d, 3).tolist()}{_pressed(found)}", d, sigma=det.sigma,
-                                     threshold=det.f_on)
+                                     threshold=det.f_on, start=start, free_travel=None if found else travel)
         if cfg.two_speed:
             coarse_pos = hit[0]
             for _ in range(4):  # retract until the coarse detector sees the release
@@ -358,7 +365,8 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
                 found = _back_out(arm, sensor, rest, d, clock, cfg)
                 return GuardedMoveResult(False, "no_contact", "the fine approach found no contact where the "
                                          f"coarse one did — did the part move?{_pressed(found)}", d,
-                                         coarse_position=coarse_pos, sigma=det.sigma, threshold=det.f_on)
+                                         coarse_position=coarse_pos, sigma=det.sigma, threshold=det.f_on,
+                                         start=start)
         pos, onset = hit
         # let the force settle a moment to report the peak, then unload the probe
         clock.sleep(cfg.settle_time)
@@ -366,7 +374,8 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
         if cfg.back_off:
             arm.move_relative(-d * cfg.back_off, cfg.coarse_speed)
         return GuardedMoveResult(True, "contact", "contact", d, position=pos, coarse_position=coarse_pos,
-                                 onset=onset, peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma)
+                                 onset=onset, peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma,
+                                 start=start)
     except _Abort as ab:
         message = ab.message
         if ab.reason == "overforce" and ab.event is not None:  # the detector's f_max: unload the probe
@@ -375,4 +384,4 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
             found = _back_out(arm, sensor, rest, d, clock, cfg)
             message += _pressed(found)
         return GuardedMoveResult(False, ab.reason, message, d, coarse_position=coarse_pos, onset=ab.event,
-                                 peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma)
+                                 peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma, start=start)

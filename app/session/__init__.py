@@ -1,9 +1,10 @@
 """One registration: the operator's actions as methods, an event log, resume and replay.
 
-Everything the operator can do in the web app is a method of :class:`Session` (docs/design.md, "App"):
-load a mesh, start from the first touch, add a contact (probe ball centre in robot coordinates), skip a
-suggestion, undo the last contact, reject a contact as an outlier, change a setting, reset, export. The
-web app, the scripted operator and the tests all drive this same class.
+Everything the operator can do in the web app is a method of :class:`Session` (docs/design.md, "App"): load a
+mesh, start from the first touch, add a contact (probe ball centre in robot coordinates), record a guarded
+move that found nothing (a miss: free space), skip a suggestion, undo the last contact, reject a contact as an
+outlier, change a setting, reset, export. The web app, the scripted operator and the tests all drive this same
+class.
 
 Event log (:mod:`.log`). Every state-changing action is appended to a JSON-lines file *before* it is
 computed, then flushed and fsynced, so a crash (even ``kill -9`` in the middle of a filter update) loses no
@@ -20,8 +21,8 @@ finite, within the range in :data:`LIMITS` (tolerances in mm and degrees, partic
 the error naming the field and the range.
 
 Determinism. The filter after contacts ``c_0..c_t`` is a function of the settings and that sequence
-only: the random generator of every filter update is seeded from ``(seed, contact id)`` and that of
-every suggestion from ``(seed, last contact id, skips)``. So resuming reproduces the crashed session
+only: the random generator of every filter update is seeded from ``(seed, contact or miss id)`` and that of
+every suggestion from ``(seed, last contact or miss id, skips)``. So resuming reproduces the crashed session
 exactly (same particles, same estimate), a rejected contact is removed by re-running the filter
 without it, and undo pops a saved filter that equals the re-run.
 
@@ -43,6 +44,7 @@ from .model import (
     ContactRecord,
     Derived,
     Limit,
+    MissRecord,
     SessionError,
     SessionSettings,
     SettingsError,
@@ -53,6 +55,6 @@ from .model import (
 
 __all__ = [
     "LIMITS", "LOG_FORMAT", "STATE_EVENTS", "ContactRecord", "Derived", "EventLog", "ExportError", "Limit",
-    "LoggedState", "Session", "SessionError", "SessionSettings", "SettingsError", "Suggestion", "View",
+    "LoggedState", "MissRecord", "Session", "SessionError", "SessionSettings", "SettingsError", "Suggestion", "View",
     "done_events", "parse_log", "read_log", "software_version", "status_record", "write_json",
 ]

@@ -25,6 +25,7 @@ from .log import LOG_FORMAT, EventLog, parse_log
 from .model import (
     ContactRecord,
     Derived,
+    MissRecord,
     SessionError,
     SessionSettings,
     Suggestion,
@@ -36,14 +37,16 @@ from .model import (
 
 # What an action may change, saved before it and put back if it fails.
 _STATE = ("settings", "model", "mesh_spec", "scenario", "features", "_selector", "filt", "prior", "indicated_point",
-          "contacts", "rejected", "_history", "derived", "_skips")
+          "contacts", "rejected", "misses", "_history", "derived", "_skips")
 
 
-def _scenario(spec: str, model, settings: SessionSettings):
-    """The simulation scenario of ``spec``'s model in the settings' mode and approach (the app's stand-off)."""
+def _scenario(spec: str, model, settings: SessionSettings, reach: np.ndarray | None = None):
+    """The simulation scenario of ``spec``'s model in the settings' mode and approach (the app's stand-off), its
+    automatic approaches starting inside ``reach`` (the rig's workspace, (2,3) robot-frame box) when given."""
     from ..catalogue import APPROACH_STANDOFF, get_scenario
 
-    return get_scenario(spec, model, settings.mode, settings.approach, APPROACH_STANDOFF * model.scale)
+    return replace(get_scenario(spec, model, settings.mode, settings.approach, APPROACH_STANDOFF * model.scale),
+                   reach=reach)
 
 
 class Session:
@@ -63,6 +66,7 @@ class Session:
         self.scenario = None
         self.features: dict | None = None
         self._selector = None
+        self.reach: np.ndarray | None = None  # where automatic approaches may start (set_reach)
         self._reset_state()
         self._next_id = 0  # contact ids are never reused, also not those of undone or failed contacts
         self.version = 0
@@ -79,6 +83,7 @@ class Session:
         self.indicated_point: np.ndarray | None = None
         self.contacts: list[ContactRecord] = []
         self.rejected: list[ContactRecord] = []
+        self.misses: list[MissRecord] = []  # guarded moves that found nothing, since the first contact
         self._history: list[RBPF] = []  # filter before each contact after the first (for undo)
         self.derived: Derived | None = None
         self._skips = 0
@@ -94,8 +99,8 @@ class Session:
         ``failed`` event marks the logged one as not done (the log resumes to what the operator saw). The
         event is logged first so that a crash in the middle of the computation loses no contact."""
         saved = {k: getattr(self, k) for k in _STATE}
-        saved["contacts"], saved["rejected"], saved["_history"] = (list(self.contacts), list(self.rejected),
-                                                                   list(self._history))
+        saved["contacts"], saved["rejected"], saved["misses"], saved["_history"] = (
+            list(self.contacts), list(self.rejected), list(self.misses), list(self._history))
         rec = self._log(event, **data)
         try:
             yield
@@ -126,7 +131,7 @@ class Session:
             phase = "running"
         self.view = View(phase, self.settings, tuple(self.contacts), tuple(self.rejected),
                          None if self.indicated_point is None else self.indicated_point.copy(), self.derived,
-                         0 if self.filt is None else len(self.filt.particles), self.version)
+                         0 if self.filt is None else len(self.filt.particles), self.version, tuple(self.misses))
 
     def _selector_obj(self):
         if self._selector is None:
@@ -144,7 +149,7 @@ class Session:
         spec = str(spec).strip()
         try:
             model = get_model(spec, self.settings.probe_radius, self.settings.units)
-            scenario = _scenario(spec, model, self.settings)
+            scenario = _scenario(spec, model, self.settings, self.reach)
         except MeshLoadError:
             raise
         except ValueError as exc:  # core.geometry.MeshError and friends
@@ -179,7 +184,7 @@ class Session:
                 raise SessionError("the mesh units can only change before the first touch: reset first")
             refilter = any(getattr(new, k) != getattr(self.settings, k)
                            for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "noise_model",
-                                     "probe_radius"))
+                                     "probe_radius", "free_space"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
                 if (new.mode, new.probe_radius, new.units, new.approach) != (
                         self.settings.mode, self.settings.probe_radius, self.settings.units, self.settings.approach):
@@ -187,7 +192,7 @@ class Session:
                         from ..catalogue import get_model
 
                         self.model = get_model(self.mesh_spec, new.probe_radius, new.units)
-                        self.scenario = _scenario(self.mesh_spec, self.model, new)
+                        self.scenario = _scenario(self.mesh_spec, self.model, new, self.reach)
                 if new.method != self.settings.method or new.selector_options != self.settings.selector_options:
                     self._selector = None
                 self.settings = new
@@ -195,15 +200,32 @@ class Session:
                     if refilter:
                         self._rebuild(self.contacts)
                     else:
-                        self.derived = self._derive(self.filt, self.contacts[-1].id)
+                        self.derived = self._derive(self.filt, self._last_id)
                     self._log_status()
+            self._changed()
+
+    def set_reach(self, lo, hi) -> None:
+        """Automatic approaches start inside the robot-frame box ``[lo, hi]`` (the rig's workspace; None, None:
+        anywhere), so that no suggestion sends the arm where the rig refuses to go. A property of the cell, not a
+        setting: not logged as one; the current suggestion is planned again."""
+        with self.lock:
+            box = None if lo is None else np.array([np.asarray(lo, float).reshape(3), np.asarray(hi, float).reshape(3)])
+            if box is not None and not (np.all(np.isfinite(box)) and np.all(box[0] < box[1])):
+                raise SessionError(f"the reach box must be finite with lo < hi, got {box.tolist()}")
+            self.reach = box
+            if self.model is not None:
+                self.scenario = _scenario(self.mesh_spec, self.model, self.settings, box)
+            self._log("reach", box=None if box is None else box.tolist())
+            if self.filt is not None:
+                self.derived = self._derive(self.filt, self._last_id)
+                self._log_status()
             self._changed()
 
     # -- the registration ----------------------------------------------------------------------------------
     def start(self, first_contact, indicated_point=None, source: str = "operator", wrench=None,
-              approach=None) -> Derived:
+              approach=None, start=None) -> Derived:
         """Start the registration at the first touch (probe ball centre, robot frame; ``approach``: the unit
-        direction the probe came from, when a guarded move made the touch).
+        direction the probe came from, when a guarded move made the touch, and ``start`` where that move began).
 
         Human mode: ``indicated_point`` is the point on the mesh the operator clicked (object frame);
         the prior puts the true first contact within +-3 of it in x, y (docs/design.md, "Priors"). Auto
@@ -227,7 +249,7 @@ class Session:
             else:
                 indicated = None
             rec = ContactRecord(self._next_id, c0, source, wrench_tuple(wrench), time.time(),
-                                self._check_approach(approach))
+                                self._check_approach(approach), self._check_start(start))
             prior = self._prior(indicated)
             try:
                 filt = self._initialize(prior, rec)
@@ -251,8 +273,11 @@ class Session:
         return auto_prior(sc.center_xy, sc.prior_halfwidth, sc.auto_angle_deg, sc.auto_faces)
 
     def _initialize(self, prior: Prior, first: ContactRecord) -> RBPF:
-        return initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id),
+        filt = initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id),
                           first_approach=first.approach)
+        if first.start is not None:
+            filt.set_first_start(first.start)
+        return filt
 
     def _check_position(self, position) -> np.ndarray:
         try:
@@ -262,6 +287,14 @@ class Session:
         if not np.all(np.isfinite(p)):
             raise SessionError(f"the contact position {p.tolist()} is not finite: check the arm's reading")
         return p
+
+    def _check_start(self, start) -> np.ndarray | None:
+        if start is None:
+            return None
+        try:
+            return self._check_position(start)
+        except SessionError as exc:
+            raise SessionError(f"the start of a guarded move: {exc}") from exc
 
     @staticmethod
     def _check_approach(approach) -> np.ndarray | None:
@@ -279,22 +312,33 @@ class Session:
     def _updated(self, filt: RBPF, rec: ContactRecord) -> RBPF:
         new = filt.snapshot()
         new.rng = self._rng(2, rec.id)
-        new.update(rec.position, rec.approach)
+        new.update(rec.position, rec.approach, rec.start)
         return new
 
-    def prepare(self, position, source: str = "operator", approach=None) -> bool:
+    def _missed(self, filt: RBPF, rec: MissRecord) -> RBPF:
+        new = filt.snapshot()
+        new.rng = self._rng(4, rec.id)
+        new.miss(rec.start, rec.direction, rec.length)
+        return new
+
+    @property
+    def _last_id(self) -> int:
+        """The id of the newest contact or miss: it keys the next suggestion."""
+        return max([self.contacts[-1].id, *(m.id for m in self.misses[-1:])])
+
+    def prepare(self, position, source: str = "operator", approach=None, start=None) -> bool:
         """Speculatively compute what confirming a contact at ``position`` would give (see
         :mod:`touchreg.app.session`). Returns True if a result was prepared. Nothing is logged or committed."""
         with self.lock:
             if self.filt is None or self.model is None:
                 return False
             p = self._check_position(position)
-            a = self._check_approach(approach)
-            key = (self.version, self._next_id, p.tobytes(), None if a is None else a.tobytes())
+            a, s0 = self._check_approach(approach), self._check_start(start)
+            key = self._prepared_key(p, a, s0)
             if self._prepared is not None and self._prepared[0] == key:
                 return True
             filt = self.filt.snapshot()  # computed outside the lock: the UI keeps reading the session
-            rec = ContactRecord(self._next_id, p, source, approach=a)
+            rec = ContactRecord(self._next_id, p, source, approach=a, start=s0)
         t0 = time.perf_counter()
         new = self._updated(filt, rec)
         derived = self._derive(new, rec.id, t0=t0)
@@ -304,19 +348,23 @@ class Session:
             self._prepared = (key, new, derived)
             return True
 
-    def add_contact(self, position, source: str = "operator", wrench=None, approach=None) -> Derived:
+    def _prepared_key(self, p: np.ndarray, a: np.ndarray | None, s0: np.ndarray | None) -> tuple:
+        return (self.version, self._next_id, p.tobytes(), None if a is None else a.tobytes(),
+                None if s0 is None else s0.tobytes())
+
+    def add_contact(self, position, source: str = "operator", wrench=None, approach=None, start=None) -> Derived:
         """Absorb a contact (probe ball centre, robot frame; ``approach``: the unit direction the probe came
-        from, when known): logged first, then the filter update, the estimate and the next suggestion. Returns
-        the new :class:`Derived`."""
+        from, when known, and ``start`` where its guarded move began): logged first, then the filter update, the
+        estimate and the next suggestion. Returns the new :class:`Derived`."""
         with self.lock:
             if self.filt is None:
                 raise SessionError("start the registration first (touch the part, click that spot, start)")
             p = self._check_position(position)
             if len(self.contacts) >= self.settings.max_contacts:
                 raise SessionError(f"contact limit ({self.settings.max_contacts}) reached: export or reset")
-            a = self._check_approach(approach)
-            rec = ContactRecord(self._next_id, p, source, wrench_tuple(wrench), time.time(), a)
-            key = (self.version, self._next_id, p.tobytes(), None if a is None else a.tobytes())
+            a, s0 = self._check_approach(approach), self._check_start(start)
+            rec = ContactRecord(self._next_id, p, source, wrench_tuple(wrench), time.time(), a, s0)
+            key = self._prepared_key(p, a, s0)
             self._next_id += 1
             t0 = time.perf_counter()
             with self._logged("contact", **rec.to_json()):
@@ -328,6 +376,45 @@ class Session:
                 self._history.append(self.filt)
                 self.filt = new
                 self.contacts.append(rec)
+                self.derived = derived
+                self._skips = 0
+                self._log_status()
+            self._changed()
+            return derived
+
+    def miss(self, start, direction, length, source: str = "auto") -> Derived:
+        """A guarded move that found nothing: from ``start`` (robot frame) the probe's ball centre went ``length``
+        along ``direction`` without a contact. Logged first; with ``free_space`` on, the filter weighs the poses whose
+        part that path would have crossed (:meth:`RBPF.miss`), then the estimate and the next suggestion follow the
+        new weights. Off, it is only recorded, and the suggestion is a new one, as after a skip. Misses are kept by
+        undo and reject (the path was free whatever a contact turned out to be) and cleared by reset."""
+        with self.lock:
+            if self.filt is None:
+                raise SessionError("start the registration first: a miss before the first contact is not used")
+            s0 = self._check_start(start)
+            try:
+                d = self._check_approach(direction)
+            except SessionError as exc:
+                raise SessionError(f"a miss's direction: {exc}") from exc
+            cap = 10.0 * float(self.model.scale)
+            try:
+                length = float(length)
+            except (TypeError, ValueError) as exc:
+                raise SessionError(f"a miss's length is a number, not {length!r}") from exc
+            if not (np.isfinite(length) and 0.0 <= length <= cap):
+                raise SessionError(f"a miss's length must be finite, in [0, {cap:g}] (10 part diagonals), "
+                                   f"got {length!r}")
+            if len(self.misses) >= self.settings.max_contacts:
+                raise SessionError(f"miss limit ({self.settings.max_contacts}) reached: the part is not where the "
+                                   "filter looks; check the set-up, then reset")
+            rec = MissRecord(self._next_id, s0, d, length, str(source), time.time())
+            self._next_id += 1
+            t0 = time.perf_counter()
+            with self._logged("miss", **rec.to_json()):
+                new = self._missed(self.filt, rec)
+                derived = self._derive(new, rec.id, t0=t0)
+                self.filt = new
+                self.misses.append(rec)
                 self.derived = derived
                 self._skips = 0
                 self._log_status()
@@ -346,9 +433,10 @@ class Session:
                 else:
                     self.contacts.pop()
                     self._skips = 0
-                    if self._history:
+                    later_misses = any(m.id > rec.id for m in self.misses)  # the saved filter lacks them
+                    if self._history and not later_misses:
                         self.filt = self._history.pop()
-                        self.derived = self._derive(self.filt, self.contacts[-1].id)
+                        self.derived = self._derive(self.filt, self._last_id)
                     else:
                         self._rebuild(self.contacts)
                     self._log_status()
@@ -382,7 +470,7 @@ class Session:
         with self.lock:
             if self.filt is None or self.derived is None:
                 raise SessionError("no suggestion yet: start the registration first")
-            sug = self._suggest(self.filt, self.derived.estimate, self.contacts[-1].id, self._skips + 1)
+            sug = self._suggest(self.filt, self.derived.estimate, self._last_id, self._skips + 1)
             self._skips += 1
             self.derived = replace(self.derived, suggestion=sug)
             self._log("suggestion", skipped=True, **sug.to_json())
@@ -396,18 +484,23 @@ class Session:
                 self._reset_state()
             self._changed()
 
-    def _rebuild(self, contacts: list[ContactRecord]) -> None:
-        """Re-run the filter over ``contacts`` (first = the start) with the current settings."""
-        first, rest = contacts[0], contacts[1:]
+    def _rebuild(self, contacts: list[ContactRecord], misses: list[MissRecord] | None = None) -> None:
+        """Re-run the filter over ``contacts`` (first = the start) and ``misses`` (default: the session's), in the
+        order of their ids, with the current settings."""
+        misses = list(self.misses if misses is None else misses)
+        first = contacts[0]
         self.prior = self._prior(self.indicated_point)
         filt = self._initialize(self.prior, first)
         history = []
-        for rec in rest:
-            history.append(filt)
-            filt = self._updated(filt, rec)
-        self.filt, self._history, self.contacts = filt, history, list(contacts)
+        for rec in sorted([*contacts[1:], *misses], key=lambda r: r.id):
+            if isinstance(rec, MissRecord):
+                filt = self._missed(filt, rec)
+            else:
+                history.append(filt)
+                filt = self._updated(filt, rec)
+        self.filt, self._history, self.contacts, self.misses = filt, history, list(contacts), misses
         self._skips = 0
-        self.derived = self._derive(filt, contacts[-1].id)
+        self.derived = self._derive(filt, self._last_id)
 
     # -- derived results -----------------------------------------------------------------------------------
     def _derive(self, filt: RBPF, last_id: int, t0: float | None = None) -> Derived:
@@ -468,7 +561,8 @@ class Session:
         d = self.derived
         if d is None:
             return
-        self._log("status", **status_record(d, self.contacts, self.filt.restarts, len(self.filt.particles)))
+        self._log("status", **status_record(d, self.contacts, self.filt.restarts, len(self.filt.particles),
+                                            len(self.misses)))
         if d.suggestion is not None:
             self._log("suggestion", **d.suggestion.to_json())
 
@@ -507,7 +601,7 @@ class Session:
                 raise SessionError("nothing to export yet: start the registration first")
             return document(self.settings, self.derived, self.contacts, self.rejected, self.indicated_point,
                             self.mesh_spec, self.model, self.holes_in_robot(),
-                            None if self.log is None else self.log.path)
+                            None if self.log is None else self.log.path, self.misses)
 
     def export(self, path: str | Path) -> Path:
         """Write the registration as JSON, atomically. A failure raises :class:`ExportError` naming the path
@@ -532,10 +626,10 @@ class Session:
             sess.load_mesh(state.mesh_spec)
         if state.contacts:
             sess.indicated_point = state.indicated_point
-            sess._rebuild(state.contacts)
+            sess._rebuild(state.contacts, state.misses)
             sess.rejected = list(state.rejected)
         sess.log = EventLog(log)
-        sess._log("resume", contacts=len(sess.contacts), rejected=len(sess.rejected),
+        sess._log("resume", contacts=len(sess.contacts), rejected=len(sess.rejected), misses=len(sess.misses),
                   settings=settings.to_dict(), software=software_version())
         if sess.mesh_spec is not None:
             sess._log("settings", changes=settings.to_dict())

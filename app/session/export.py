@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ...core.geometry import FEATURE_NAMES
 from .log import LOG_FORMAT, fsync_dir, json_default
-from .model import ContactRecord, Derived, SessionError, SessionSettings, floats
+from .model import ContactRecord, Derived, MissRecord, SessionError, SessionSettings, floats
 
 
 class ExportError(SessionError):
@@ -67,7 +67,7 @@ def software_version() -> str:
 
 def document(settings: SessionSettings, derived: Derived, contacts: list[ContactRecord],
              rejected: list[ContactRecord], indicated_point, mesh_spec: str | None, model, holes: list[dict],
-             log_path: Path | None) -> dict:
+             log_path: Path | None, misses: list[MissRecord] = ()) -> dict:
     """The export document of a registration state (what ``Session.export`` writes)."""
     u, est, res = derived.uncertainty, derived.estimate, derived.residuals
     rows = []
@@ -91,6 +91,8 @@ def document(settings: SessionSettings, derived: Derived, contacts: list[Contact
         "noise": derived.noise,
         "contacts": rows,
         "rejected_contacts": [c.to_json() for c in rejected],
+        # guarded moves that found nothing (robot frame): free space the filter used when settings.free_space
+        "misses": [m.to_json() for m in misses],
         "indicated_point": None if indicated_point is None else floats(indicated_point),
         "settings": {**settings.to_dict(), "filter": settings.filter_config().to_dict()},
         "log": None if log_path is None else str(log_path),

@@ -14,17 +14,17 @@ import os
 import threading
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .model import ContactRecord, SessionSettings, SettingsError
+from .model import ContactRecord, MissRecord, SessionSettings, SettingsError
 
 LOG_FORMAT = 1
 # Events that change the registration state (everything else in the log is informational).
-STATE_EVENTS = ("session", "settings", "mesh", "start", "contact", "undo", "reject", "reset")
+STATE_EVENTS = ("session", "settings", "mesh", "start", "contact", "miss", "undo", "reject", "reset")
 
 
 def json_default(o: Any):
@@ -123,6 +123,7 @@ class LoggedState:
     statuses: list[dict]  # the status events of the current registration, in order
     suggestions: list[dict]
     events: int
+    misses: list[MissRecord] = field(default_factory=list)  # guarded moves that found nothing, in order
 
 
 def parse_log(path: str | Path) -> LoggedState:
@@ -135,6 +136,7 @@ def parse_log(path: str | Path) -> LoggedState:
     indicated = None
     contacts: list[ContactRecord] = []
     rejected: list[ContactRecord] = []
+    misses: list[MissRecord] = []
     statuses: list[dict] = []
     suggestions: list[dict] = []
     next_id = 0
@@ -152,21 +154,25 @@ def parse_log(path: str | Path) -> LoggedState:
             if kind == "mesh":
                 mesh_spec = ev["spec"]
                 settings = settings.changed(object=ev["spec"])
-            indicated, contacts, rejected, statuses, suggestions = None, [], [], [], []
+            indicated, contacts, rejected, misses, statuses, suggestions = None, [], [], [], [], []
         elif kind == "start":
             c = ev["contact"]
             indicated = None if ev.get("indicated_point") is None else np.asarray(ev["indicated_point"], float)
             contacts = [ContactRecord.from_json(c)]
-            rejected, statuses, suggestions = [], [], []
+            rejected, misses, statuses, suggestions = [], [], [], []
             next_id = max(next_id, c["id"] + 1)
         elif kind == "contact":
             contacts.append(ContactRecord.from_json(ev))
+            next_id = max(next_id, ev["id"] + 1)
+        elif kind == "miss":
+            if contacts:
+                misses.append(MissRecord.from_json(ev))
             next_id = max(next_id, ev["id"] + 1)
         elif kind == "undo":
             if contacts and contacts[-1].id == ev["id"]:
                 contacts.pop()
                 if not contacts:
-                    indicated = None
+                    indicated, misses = None, []
                 statuses = [s for s in statuses if s.get("last_id") != ev["id"]]
         elif kind == "reject":
             keep = [c for c in contacts if c.id != ev["id"]]
@@ -178,9 +184,9 @@ def parse_log(path: str | Path) -> LoggedState:
             suggestions.append(ev)
     # ids are never reused, also those of failed actions
     for ev in events:
-        if ev["event"] == "contact":
+        if ev["event"] in ("contact", "miss"):
             next_id = max(next_id, int(ev["id"]) + 1)
         elif ev["event"] == "start":
             next_id = max(next_id, int(ev["contact"]["id"]) + 1)
     return LoggedState(settings, mesh_spec, indicated, contacts, rejected, next_id, statuses, suggestions,
-                       len(events))
+                       len(events), misses)

@@ -105,6 +105,11 @@ class SessionSettings:
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
     # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
     approach: str = "normal-wide"
+    # free-space evidence (docs/design.md, "Free space"): the path of every guarded move, to its contact or the whole
+    # way when it found nothing, weighs the poses whose part it would have crossed. Without it a guarded move that
+    # finds nothing tells the filter nothing, and an automatic registration planned under a wrong pose can ask for the
+    # same empty approach again and again.
+    free_space: bool = True
 
     def __post_init__(self) -> None:
         from ..catalogue import METHODS, make_selector
@@ -125,6 +130,8 @@ class SessionSettings:
             object.__setattr__(self, name, _checked(name, value, limit))
         if self.approach not in APPROACHES:
             raise SettingsError(f"approach must be one of {', '.join(APPROACHES)}, got {self.approach!r}")
+        if not isinstance(self.free_space, bool):
+            raise SettingsError(f"free_space must be true or false, got {self.free_space!r}")
         if self.noise_model not in NOISE_MODELS:
             raise SettingsError(f"noise_model must be one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
         if not isinstance(self.selector_options, dict):
@@ -141,7 +148,7 @@ class SessionSettings:
         floor = self.particles if self.particle_floor is None else min(self.particle_floor, self.particles)
         return FilterConfig(measurement=MeasurementModel(sigma_f=self.sigma_f, sigma_z=self.sigma_z),
                             schedule=ParticleSchedule(initial=self.particles, floor=floor),
-                            noise=NoiseGrid() if self.noise_model == "learned" else None)
+                            noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -153,9 +160,11 @@ class SessionSettings:
     @classmethod
     def from_dict(cls, d: dict) -> SessionSettings:
         """Settings from a dict (a log's): unknown keys are ignored (older or newer logs); a log from before the
-        noise model was a setting ran with the fixed one, from before the approach with vertical descents."""
+        noise model was a setting ran with the fixed one, from before the approach with vertical descents, from before
+        free space without it."""
         names = set(cls.names())
-        return cls(**{"noise_model": "fixed", "approach": "vertical", **{k: v for k, v in d.items() if k in names}})
+        return cls(**{"noise_model": "fixed", "approach": "vertical", "free_space": False,
+                      **{k: v for k, v in d.items() if k in names}})
 
     def changed(self, **changes) -> SessionSettings:
         """A validated copy with ``changes``; an unknown name is an error."""
@@ -177,20 +186,47 @@ class ContactRecord:
     # unit direction the probe approached along (robot frame; a guarded move's), None where unknown (a jog, a
     # typed position): the filter's facing term (core.filter.MeasurementModel.log_facing) uses it
     approach: np.ndarray | None = None
+    # where that guarded move began (robot frame), None where unknown: the free path before the contact
+    start: np.ndarray | None = None
 
     def to_json(self) -> dict:
         out = {"id": self.id, "position": [float(v) for v in self.position], "source": self.source,
                "wrench": None if self.wrench is None else [float(v) for v in self.wrench]}
         if self.approach is not None:
             out["approach"] = [float(v) for v in self.approach]
+        if self.start is not None:
+            out["start"] = [float(v) for v in self.start]
         return out
 
     @classmethod
     def from_json(cls, d: dict) -> ContactRecord:
-        w, a = d.get("wrench"), d.get("approach")
+        w, a, s = d.get("wrench"), d.get("approach"), d.get("start")
         return cls(int(d["id"]), np.asarray(d["position"], float), d.get("source", "operator"),
                    None if w is None else tuple(float(v) for v in w), float(d.get("t", 0.0)),
-                   None if a is None else np.asarray(a, float))
+                   None if a is None else np.asarray(a, float), None if s is None else np.asarray(s, float))
+
+
+@dataclass(frozen=True)
+class MissRecord:
+    """A guarded move that found no contact, as logged: the probe's ball centre went ``length`` from ``start`` along
+    the unit ``direction`` (robot frame) without touching anything. ``id`` comes from the contacts' counter, so the
+    contacts and misses of a session are ordered by it."""
+
+    id: int
+    start: np.ndarray
+    direction: np.ndarray
+    length: float
+    source: str = "auto"
+    t: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "start": [float(v) for v in self.start],
+                "direction": [float(v) for v in self.direction], "length": float(self.length), "source": self.source}
+
+    @classmethod
+    def from_json(cls, d: dict) -> MissRecord:
+        return cls(int(d["id"]), np.asarray(d["start"], float), np.asarray(d["direction"], float), float(d["length"]),
+                   d.get("source", "auto"), float(d.get("t", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -236,11 +272,12 @@ class Derived:
     noise: dict | None = None  # the learned noise's posterior (NoisePosterior.to_dict()), None with a fixed model
 
 
-def status_record(derived: Derived, contacts: list[ContactRecord], restarts: int, n_particles: int) -> dict:
+def status_record(derived: Derived, contacts: list[ContactRecord], restarts: int, n_particles: int,
+                  n_misses: int = 0) -> dict:
     """The ``status`` event of a state: what the operator saw after an action (``touchreg replay``
     compares against it)."""
     u = derived.uncertainty
-    return {"n_contacts": len(contacts), "last_id": contacts[-1].id,
+    return {"n_contacts": len(contacts), "last_id": contacts[-1].id, "n_misses": int(n_misses),
             "T_robot_object": derived.estimate.T_robot_object.tolist(),
             "translation_95": u.translation_95, "rotation_95_deg": u.rotation_95_deg, "p_within": u.p_within,
             "converged": u.converged, "n_outliers": u.n_outliers, "consistent": u.consistent,
@@ -259,6 +296,7 @@ class View:
     derived: Derived | None
     n_particles: int
     version: int
+    misses: tuple[MissRecord, ...] = ()
 
     @property
     def n_contacts(self) -> int:

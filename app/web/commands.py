@@ -94,17 +94,21 @@ class AppTarget:
     def view(self) -> View:
         return self.commands.session.view
 
-    def start(self, first_contact, indicated_point, approach=None) -> None:
+    def start(self, first_contact, indicated_point, approach=None, start=None) -> None:
         if indicated_point is not None:
             self.commands.set_indicated(indicated_point)
-        fut = self.commands.start(None, contact=first_contact, source=self.source, approach=approach)
+        fut = self.commands.start(None, contact=first_contact, source=self.source, approach=approach, start=start)
         if fut is not None:
             fut.result()
 
-    def confirm(self, contact, approach=None) -> None:
-        fut = self.commands.confirm(None, position=contact, source=self.source, approach=approach)
+    def confirm(self, contact, approach=None, start=None) -> None:
+        fut = self.commands.confirm(None, position=contact, source=self.source, approach=approach, start=start)
         if fut is not None:
             fut.result()
+
+    def miss(self, start, direction, length) -> None:
+        if self.commands.miss(None, start, direction, length, source=self.source).result() is None:
+            raise SessionError("the miss was not recorded (the notice says why)")  # the operator skips instead
 
     def skip(self) -> None:
         fut = self.commands.skip(None)
@@ -139,6 +143,7 @@ class Commands:
         self._jog_client: int | None = None  # the tab that jogged last
         self._prepared_serial = -1
         self._sensor_state: SensorState | None = None
+        self._share_workspace()
 
     # -- running work ----------------------------------------------------------------------------------------
     def _submit(self, client_id, label: str, fn, t0: float | None = None, after=None) -> Future:
@@ -233,7 +238,7 @@ class Commands:
         self.display.refresh()
         return self.indicated
 
-    def start(self, client_id, contact=None, source: str = "operator", approach=None) -> Future | None:
+    def start(self, client_id, contact=None, source: str = "operator", approach=None, start=None) -> Future | None:
         v = self.session.view
         if v.phase != "ready":
             self.clients.notify(client_id, "Already started", "The registration is running: reset to start again.",
@@ -250,16 +255,16 @@ class Commands:
                 self.clients.notify(client_id, "No contact detected", "Touch the part first: the contact state must "
                                     "show 'contact detected'.", "orange")
                 return None
-            contact, wrench, approach = p.position, p.wrench, p.approach
+            contact, wrench, approach, start = p.position, p.wrench, p.approach, p.start
         self.rig.clear_pending()
         indicated = self.indicated
         return self._submit(client_id, "starting",
-                            lambda: self.session.start(contact, indicated, source, wrench, approach))
+                            lambda: self.session.start(contact, indicated, source, wrench, approach, start))
 
     def confirm(self, client_id, position=None, source: str = "operator", t0: float | None = None,
-                approach=None) -> Future | None:
-        """Confirm the detected contact (or ``position`` and ``approach``, from the scripted operator). ``t0``: when
-        the operator pressed Confirm (the latency is measured from there)."""
+                approach=None, start=None) -> Future | None:
+        """Confirm the detected contact (or ``position``, ``approach`` and ``start``, from the scripted operator).
+        ``t0``: when the operator pressed Confirm (the latency is measured from there)."""
         t0 = time.perf_counter() if t0 is None else t0
         v = self.session.view
         if v.phase == "ready":
@@ -280,13 +285,18 @@ class Commands:
                 self.clients.notify(client_id, "Tip position missing", "Type the tip position from the pendant, then "
                                     "confirm.", "orange")
                 return None
-            position, wrench, approach = p.position, p.wrench, p.approach
+            position, wrench, approach, start = p.position, p.wrench, p.approach, p.start
         self.rig.clear_pending()
-        return self._submit(client_id, "updating", lambda: self.session.add_contact(position, source, wrench, approach),
-                            t0=t0)
+        return self._submit(client_id, "updating",
+                            lambda: self.session.add_contact(position, source, wrench, approach, start), t0=t0)
 
     def skip(self, client_id) -> Future:
         return self._submit(client_id, "new suggestion", self.session.skip_suggestion)
+
+    def miss(self, client_id, start, direction, length, source: str = "operator") -> Future:
+        """A guarded move found nothing along a free path: evidence for the filter (:meth:`Session.miss`)."""
+        return self._submit(client_id, "no contact: updating",
+                            lambda: self.session.miss(start, direction, length, source))
 
     def undo(self, client_id) -> Future:
         def done(rec):
@@ -386,8 +396,15 @@ class Commands:
         if self.rig_factory is not None:
             self.rig.stop()
             self.rig = self.rig_factory(self.session.model, self.session.scenario, self.session.settings.seed).start()
+            self._share_workspace()
         self.indicated = None
         self.display.rebuild()
+
+    def _share_workspace(self) -> None:
+        """The automatic approaches start inside the rig's workspace (the rig refuses a move out of it)."""
+        ws = self.rig.workspace if self.rig.can_move else None
+        if ws is not None:
+            self.session.set_reach(ws.lo, ws.hi)
 
     # -- the sensor ------------------------------------------------------------------------------------------------
     def tare(self, client_id) -> None:
@@ -410,15 +427,17 @@ class Commands:
         if (self.speculate and p is not None and p.position is not None and p.serial != self._prepared_serial
                 and v.phase in ("running", "converged") and self.busy is None):
             self._prepared_serial = p.serial
-            self.worker.submit(self._prepare, p.position.copy(), None if p.approach is None else p.approach.copy())
+            self.worker.submit(self._prepare, p.position.copy(), None if p.approach is None else p.approach.copy(),
+                               None if p.start is None else p.start.copy())
         if (auto_confirm and p is not None and p.position is not None and v.phase == "running" and self.busy is None
                 and (st.steady >= self.steady_seconds
                      or (p.source == "guarded" and time.monotonic() - p.t >= self.steady_seconds))):
             self.confirm(None)
 
-    def _prepare(self, position: np.ndarray, approach: np.ndarray | None = None) -> None:
+    def _prepare(self, position: np.ndarray, approach: np.ndarray | None = None,
+                 start: np.ndarray | None = None) -> None:
         try:
-            self.session.prepare(position, approach=approach)
+            self.session.prepare(position, approach=approach, start=start)
         except SessionError:
             pass
 
@@ -496,6 +515,9 @@ class Commands:
             res = self.rig.guarded([0.0, 0.0, -1.0], max_travel=self.session.model.scale)
             if not res.ok:
                 self.clients.notify(client_id, "No contact", res.message, "orange")
+                started = self.session.view.phase in ("running", "converged")
+                if res.reason == "no_contact" and res.free_travel is not None and started:
+                    self.miss(client_id, res.start, res.direction, res.free_travel)
 
         return self._run_motion(client_id, "descent", go)
 

@@ -78,6 +78,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="automatic mode: guarded moves along the inward surface normal to any accessible point "
                         "(normal-wide, default) or within the descents' touch region (normal), or the paper's "
                         "vertical descents (docs/design.md, Approach)")
+    p.add_argument("--no-free-space", dest="free_space", action="store_false",
+                   help="do not use the free paths of guarded moves (the approach before a contact, a move that found "
+                        "nothing) as evidence (docs/design.md, Free space); they are still logged")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
     p.add_argument("--ft", default="sim",
@@ -143,7 +146,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
                                    sigma_f=args.sigma_f, sigma_z=args.sigma_z,
-                                   units=args.units, approach=args.approach)
+                                   units=args.units, approach=args.approach, free_space=args.free_space)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:

@@ -63,7 +63,9 @@ def status(v: View, holes: list[dict]) -> str:
         return "No registration yet."
     u, s = d.uncertainty, v.settings
     lines = [
-        f"**Contacts** {v.n_contacts} · **particles** {v.n_particles} · **mode** {s.mode} · **selection** {s.method}",
+        f"**Contacts** {v.n_contacts}"
+        + (f" · **no contact** {len(v.misses)} (free space{'' if s.free_space else ', not used'})" if v.misses else "")
+        + f" · **particles** {v.n_particles} · **mode** {s.mode} · **selection** {s.method}",
         f"**95% position radius** {u.translation_95:.3f} · **95% rotation** {u.rotation_95_deg:.2f}° · "
         f"**angle std** {u.angle_std_deg:.2f}°",
         f"**P(error ≤ {u.tol_translation:g}, ≤ {u.tol_rotation_deg:g}°)** {u.p_within:.3f} — "

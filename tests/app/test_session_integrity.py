@@ -71,6 +71,8 @@ def _started(tmp_path, n: int = 3, **kw):
     ("selector_options", {"bogus": 1}, r"selector_options for kde"),
     ("units", "furlong", r"units must be one of mm, cm, m, in"),
     ("units", 1000.0, r"units must be one of"),
+    ("free_space", 1, r"free_space must be true or false, got 1"),  # (a browser's 1 is no switch)
+    ("free_space", "false", r"free_space must be true or false"),
 ])
 def test_every_setting_is_range_checked(field, value, message):
     kw = {"method": "kde"} if field == "selector_options" else {}
@@ -79,7 +81,8 @@ def test_every_setting_is_range_checked(field, value, message):
 
 
 def test_limits_cover_every_numeric_setting():
-    numeric = {n for n, v in SessionSettings().to_dict().items() if isinstance(v, (int, float)) or v is None}
+    numeric = {n for n, v in SessionSettings().to_dict().items()
+               if (isinstance(v, (int, float)) and not isinstance(v, bool)) or v is None}
     # units: None or a name of meshes.MESH_UNITS (checked by name, test_every_setting_is_range_checked)
     assert numeric - {"particle_floor", "units"} <= set(LIMITS) and "particle_floor" in LIMITS
     for name, limit in LIMITS.items():  # the bounds themselves are accepted

@@ -71,6 +71,13 @@ def test_status_shows_the_filters_numbers(world):
     lost = dataclasses.replace(running, derived=dataclasses.replace(d, uncertainty=dataclasses.replace(
         u, consistent=False, n_outliers=3, outlier_p_value=0.0123)))
     assert "⚠ **3 contacts are explained only as outliers** (p = 0.012)" in text.status(lost, [])
+    from touchreg.app.session import MissRecord
+
+    miss = MissRecord(5, np.zeros(3), np.array([0.0, 0.0, -1.0]), 40.0)
+    missed = dataclasses.replace(running, misses=(miss, miss))
+    assert "**Contacts** 1 · **no contact** 2 (free space) · **particles**" in text.status(missed, [])
+    off = dataclasses.replace(missed, settings=dataclasses.replace(running.settings, free_space=False))
+    assert "**no contact** 2 (free space, not used)" in text.status(off, [])
     rejected = dataclasses.replace(running, rejected=running.contacts)
     assert f"Rejected: #{running.contacts[0].id}" in text.status(rejected, [])
     done = dataclasses.replace(running, phase="converged", derived=dataclasses.replace(

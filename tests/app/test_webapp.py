@@ -239,9 +239,9 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
 
     real = sess.add_contact
 
-    def spy(position, source="operator", wrench=None, approach=None):
+    def spy(position, source="operator", wrench=None, approach=None, start=None):
         suggested.append(sess.view.suggestion.robot_xy.copy())
-        out = real(position, source, wrench, approach)
+        out = real(position, source, wrench, approach, start)
         if len(sess.contacts) >= 4:
             app.commands.motion_stop.set()
         return out
@@ -261,6 +261,10 @@ def test_automatic_mode_descends_at_the_selected_xy(make_app):
     np.testing.assert_array_equal(sess.filt.approach_array, np.array([c.approach for c in sess.contacts]))
     logged = [e for e in read_log(sess.log.path) if e["event"] == "contact"]
     assert logged and all(e["approach"] == [0.0, 0.0, -1.0] for e in logged)
+    # ... and where its descent began (straight above it: the free path the filter weighs)
+    for c in sess.contacts:
+        assert c.start[2] > c.position[2] and np.allclose(c.start[:2], c.position[:2], atol=0.1)
+    assert all(len(e["start"]) == 3 for e in logged)
 
 
 def test_automatic_mode_approaches_along_the_selected_normal(make_app):
@@ -270,9 +274,9 @@ def test_automatic_mode_approaches_along_the_selected_normal(make_app):
     planned = []
     real = sess.add_contact
 
-    def spy(position, source="operator", wrench=None, approach=None):
+    def spy(position, source="operator", wrench=None, approach=None, start=None):
         planned.append(sess.view.suggestion.touch)
-        out = real(position, source, wrench, approach)
+        out = real(position, source, wrench, approach, start)
         if len(sess.contacts) >= 4:
             app.commands.motion_stop.set()
         return out
@@ -288,6 +292,7 @@ def test_automatic_mode_approaches_along_the_selected_normal(make_app):
         assert v @ t.direction > 0 and np.linalg.norm(np.cross(v, t.direction)) < 0.1  # on the planned line
         assert abs(float(app.rig.world.true_distance(c.position)[0])) < 0.5  # at the true surface
         np.testing.assert_allclose(c.approach, t.direction / np.linalg.norm(t.direction), atol=1e-12)
+        np.testing.assert_allclose(c.start, t.start, atol=0.1)  # the guarded move began at the planned start
 
 
 def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
@@ -565,3 +570,43 @@ def test_the_default_workspace_holds_the_automatic_start_height(obj):
     start = np.array([*world.c0_true[:2], op.auto_height(world.c0_true)])
     assert rig.workspace.contains(start), (start, rig.workspace)
     assert rig.workspace.contains(rig.state().tip)
+
+
+def test_a_descent_that_finds_nothing_is_a_miss_the_filter_uses(make_app):
+    """The Descend button beside the part, after the start: 'No contact', and its free path goes to the session
+    as a miss (logged, shown in the status), from where the descent began, as long as the tip travelled."""
+    app = make_app()
+    sess = app.session
+    first_touch(app)
+    T = app.rig.world.T_robot_object
+    v = sess.model.vertices @ T[:3, :3].T + T[:3, 3]
+    beside = np.array([v[:, 0].max() + sess.model.probe_radius + 1.0, v[:, 1].mean(), v[:, 2].max() + 5.0])
+    app.rig.move_to([*app.rig.state().tip[:2], beside[2]])  # up, then across: the operator's jog
+    app.rig.move_to(beside)
+    def crossed() -> float:  # the posterior share of poses whose part the descent's line crosses
+        from touchreg.core.free_space import penetration
+
+        f, down = sess.filt, np.array([[0.0, 0.0, -1.0]])
+        eta = penetration(f.model, f.particles.anchor, f.particles.rotation, f.c0, beside[None], down,
+                          np.array([sess.model.scale]))[1][:, 0]
+        return float(f.particles.weights @ (eta > 3.0 * np.sqrt(f.config.measurement.variance)))
+
+    before = crossed()
+    app.descend(None).join()
+    app.commands.worker.submit(lambda: None).result()  # the miss is computed in the worker
+    assert any(title == "No contact" for _, title, _ in app.notes)
+    assert len(sess.misses) == 1
+    m = sess.misses[0]
+    np.testing.assert_allclose(m.start, beside, atol=0.1)
+    np.testing.assert_allclose(m.direction, [0.0, 0.0, -1.0])
+    assert m.length == pytest.approx(min(sess.model.scale, beside[2] - app.rig.workspace.lo[2]), abs=0.1)
+    after = crossed()
+    assert before > 0.05 and after < before / 3.0, (before, after)
+    assert [e["id"] for e in read_log(sess.log.path) if e["event"] == "miss"] == [m.id]
+    assert "**no contact** 1 (free space)" in app_text_status(app)
+
+
+def app_text_status(app: WebApp) -> str:
+    from touchreg.app.web import text
+
+    return text.status(app.session.view, [])
