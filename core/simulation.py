@@ -353,7 +353,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     world, prior, c0 = (world_factory or draw_world)(model, scenario, rng)
     filt = initialize(model, prior, c0, settings.config, rng, first_approach=world.first_approach,
                       first_start=getattr(world, "first_start", None))
-    start_of = getattr(world, "start", None)  # (a cell's world makes its own moves: no free paths from it)
+    start_of = getattr(world, "start", None)  # where each touch's straight path began (None: no free path known)
     t_start = time.perf_counter()
     tol_t, tol_r = settings.tol_translation, settings.tol_rotation_deg
     errors_t, errors_r, p_within, n_particles = [], [], [], []

@@ -56,6 +56,8 @@ class CellWorld:
         self.rig, self.operator = rig, operator
         self.c0 = np.asarray(c0_measured, float)
         self.z_start = operator.auto_height(self.c0)
+        self.first_start: np.ndarray | None = None  # where the first descent began (its free path)
+        self._last = None  # the last touch's guarded-move result (its free path: start, free_travel)
         self.compensate = compensate
         self.depth_raw: list[float] = []
         self.depth: list[float] = []
@@ -88,6 +90,7 @@ class CellWorld:
         return out
 
     def touch(self, t: Touch) -> np.ndarray | None:
+        self._last = None
         if t.start is not None and t.direction is not None:
             # --approach normal / normal-wide, as the app's automatic mode (ScriptedOperator.approach_along): to
             # the planned start (up to the automatic height, across, down), then a guarded move along the
@@ -108,6 +111,7 @@ class CellWorld:
         self.operator.stats.touches += 1
         try:
             res = self.rig.guarded(direction, max_travel=2.0 * self.operator.model.scale)
+            self._last = res
         except HardwareError as exc:
             fault = self._recover(exc)
             if fault is None:
@@ -143,6 +147,18 @@ class CellWorld:
 
     def approach(self, t: Touch) -> np.ndarray:
         return DOWN.copy() if t.direction is None else np.asarray(t.direction, float).copy()
+
+    # The free paths of the touches, for the filter's free-space term (run_trial reads them after each touch): the
+    # guarded move's own start, and for a move that found nothing the length it travelled free (None, so no path,
+    # when the move did not run, ended pressed across its approach, or failed otherwise).
+    def start(self, t: Touch) -> np.ndarray | None:
+        r = self._last
+        if r is None or r.start is None or not (r.ok or r.free_travel is not None):
+            return None
+        return np.asarray(r.start, float).copy()
+
+    def miss_length(self, t: Touch) -> float:
+        return float(self._last.free_travel)
 
 
 class CellTrial:
@@ -195,6 +211,7 @@ class CellTrial:
         self.world.failures.update(first_failures)
         c0 = self.world.measured(res)
         self.world.c0 = c0
+        self.world.first_start = None if res.start is None else np.asarray(res.start, float).copy()
         self.world.z_start = op.auto_height(c0)
         return self.world, prior, c0
 

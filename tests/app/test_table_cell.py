@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from touchreg.app.catalogue import get_model, get_scenario, make_selector
 from touchreg.app.experiments import table
-from touchreg.app.experiments.cell import CellTrial
+from touchreg.app.experiments.cell import DOWN, CellTrial
 from touchreg.app.experiments.simulate import Experiment, run_one, trial_seeds
 from touchreg.core.filter import FilterConfig, ParticleSchedule
 from touchreg.core.simulation import TrialSettings, run_trial
@@ -177,3 +177,50 @@ def test_a_fault_mid_descent_is_a_missed_touch_and_the_trial_goes_on(fault):
         assert c is not None and abs(c[2] - c0[2]) < 1.0 and len(world.depth) == 2
     finally:
         cell.close()
+
+
+def test_the_cell_gives_the_filter_each_guarded_moves_free_path():
+    """Each touch's guarded move in the cell reports where it began and, when it found nothing, how far it went
+    free: the trial's free-space evidence (``--free-space``), as the app's Session gets it. A fault leaves none."""
+    from touchreg.core.simulation import Touch
+
+    model = get_model("demo")
+    scenario = get_scenario("demo", model, "auto")
+    seed = trial_seeds(5, 1)[0]
+    cell = CellTrial("sim", seed)
+    try:
+        world, _, c0 = cell.draw(model, scenario, np.random.default_rng(seed))
+        assert world.first_start[2] > c0[2] and np.allclose(world.first_start[:2], c0[:2], atol=0.1)
+        t = Touch(xy_offset=np.zeros(2))
+        c = world.touch(t)
+        s = world.start(t)
+        assert c is not None and np.allclose(s, [*world.c0[:2], world.z_start], atol=0.1)  # straight above it
+        # far off the part (beside it, inside the workspace): nothing found, the move's own free length
+        T = cell.rig.world.T_robot_object
+        v = model.vertices @ T[:3, :3].T + T[:3, 3]
+        off = Touch(xy_offset=np.array([v[:, 0].max() + 10.0 - world.c0[0], 0.0]))
+        assert world.touch(off) is None
+        s, length = world.start(off), world.miss_length(off)
+        path = s + np.linspace(0.0, length, 100)[:, None] * DOWN
+        assert length > model.scale * 0.5 and np.all(cell.rig.world.true_distance(path) > 0.0)
+    finally:
+        cell.close()
+
+
+def test_a_cell_trial_with_free_space_uses_its_paths():
+    """The same seed with and without ``free_space``: the paths change the trial (with it off they are only
+    recorded, and the trial is the one without them)."""
+    model = get_model("demo")
+    scenario = get_scenario("demo", model, "auto")
+    seed = trial_seeds(5, 1)[0]
+    out = {}
+    for fs in (False, True):
+        settings = TrialSettings(max_contacts=3, stop="cap", config=FilterConfig(
+            schedule=ParticleSchedule(initial=100, floor=100), free_space=fs))
+        cell = CellTrial("sim", seed)
+        try:
+            out[fs] = run_trial(model, scenario, make_selector("random"), settings, seed, world_factory=cell.draw)
+        finally:
+            cell.close()
+    # the same hidden pose and first descent; with the term, its path weighs the prior sample from the start
+    assert out[False]["errors_translation"][0] != out[True]["errors_translation"][0]
