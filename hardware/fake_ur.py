@@ -406,6 +406,7 @@ class FakeURController:
     def __init__(self, world: SimulatedWorld, *, series: str = "e", tcp_offset: tuple[float, float, float] = (
             0.0, 0.0, 0.12), rotvec: tuple[float, float, float] = (0.0, np.pi, 0.0),
             protective_stop_force: float | None = 150.0, program_start_delay: float = 0.02,
+            decelerate: bool = False,
             force_bias: tuple[float, float, float] = (0.3, -0.2, 0.5), seed: int = 0,
             host: str = "127.0.0.1", physics_hz: float = 500.0) -> None:
         if series not in ("e", "cb3"):
@@ -419,6 +420,10 @@ class FakeURController:
         self._R = Rotation.from_rotvec(self.rotvec).as_matrix()
         self.protective_stop_force = protective_stop_force
         self.program_start_delay = program_start_delay
+        # a stop ramps the speed down, as a controller does (the arm moves on for v / a): stopl(a) at a, blocking
+        # its program until the arm is still, and a new program that replaces a moving one at 0.5 m/s²; False: both
+        # stop at once (what the tests of the contact chain were written against)
+        self.decelerate = decelerate
         self.force_bias = np.asarray(force_bias, float)
         self.rng = np.random.default_rng(seed)
         self.host = host
@@ -443,6 +448,8 @@ class FakeURController:
         self._hold_until = 0.0
         self.programs: list[str] = []  # every program received (text)
         self.statements: list[tuple[str, list, dict]] = []  # every statement run (calls; run/kill by name)
+        # every program received: (its text, the arm's speed then, mm/s): a host sends a motion while the arm is still
+        self.received: list[tuple[str, float]] = []
         self.frames_run = 0  # controller frames in which a program ran
         self.errors: list[str] = []  # program errors (not started)
         self.handshakes: list[dict] = []  # per RTDE setup: protocol, names, frequency
@@ -829,6 +836,11 @@ class FakeURController:
                 th.wait_motion = True
                 return True
         elif name == "stopl":
+            a = float(self._eval(pos[0])) if pos else 0.0
+            if self.decelerate and a > 0 and arm.is_moving():
+                arm.stop(a * MM_PER_M)
+                th.wait_motion = True
+                return True
             arm.stop()
         elif name == "set_tcp":
             self.tcp_offset = self._eval(pos[0])[:3].copy()  # the ball stays; the reported TCP moves
@@ -849,10 +861,11 @@ class FakeURController:
         with self._lock:
             for body, prog in zip(progs, compiled, strict=True):
                 self.programs.append("\n".join(body))
+                self.received.append((self.programs[-1], self.speed_mm_s()))
                 if self.safety_mode != SafetyMode.NORMAL or self.robot_mode != RobotMode.RUNNING:
                     self.errors.append(f"program refused in {self.safety_mode.name} / {self.robot_mode.name}")
                     continue
-                self.world.arm.stop()  # a new program replaces the running one
+                self.world.arm.stop(500.0 if self.decelerate else None)  # a new program replaces the running one
                 self._program = prog
                 self._script_threads = [_ScriptThread("", [_Frame(prog.main)])]
                 self._globals = {}

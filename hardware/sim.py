@@ -323,12 +323,21 @@ class SimulatedArm:
         while self.is_moving():
             self.world.sleep(min(0.01, max(1e-4, self._t1 - self.world.time)))
 
-    def stop(self) -> None:
+    def stop(self, deceleration: float | None = None) -> None:
+        """Stop the move: at once, or (``deceleration``, mm/s²) as a controller's ramp does — the arm goes on for
+        ``v / a`` seconds and ``v² / 2a`` further along its path (modelled at the ramp's mean speed ``v / 2``)."""
         with self.world._lock:
             now = self.world.time
             if now < self._t1:
-                self._p0 = self.positions_at(np.array(now))
-                self._t0 = self._t1 = now
+                p = self.positions_at(np.array(now))
+                v = float(np.linalg.norm(self._vel))
+                if deceleration is not None and deceleration > 0 and v > 0:
+                    ramp = min(v / float(deceleration), self._t1 - now)  # (a move that ends sooner ends as planned)
+                    self._p0, self._t0, self._t1 = p, now, now + ramp
+                    self._vel = 0.5 * self._vel
+                else:
+                    self._p0 = p
+                    self._t0 = self._t1 = now
 
     def teleport(self, position: np.ndarray) -> None:
         """Put the tip somewhere instantly (test set-up; a real arm cannot do this)."""

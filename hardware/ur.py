@@ -972,21 +972,23 @@ class URArm:
     def _wait_idle(self) -> None:
         """Before a new motion program: let the previous one end (stopping our own move first), so that
         the next ``PLAYING`` on the stream is the new program's."""
-        st = self.conn.state
-        c = self._cmd
-        if not ((st is not None and st.runtime_state != RuntimeState.STOPPED) or (c is not None and not c.done)):
-            return
+        def still(s: URState | None, after: float) -> bool:  # no program running (nor paused), the arm still
+            # (still: a stopped program leaves the arm decelerating — stopl(0.5) from 100 mm/s for 0.2 s — and that
+            # motion, seen after the next program is sent, would count as the next program running; it then "ended"
+            # short of its target, planned from where the arm was not going to stop)
+            return (s is not None and s.t > after and s.runtime_state == RuntimeState.STOPPED
+                    and float(np.linalg.norm(s.tcp_speed[:3])) <= 1e-4)
+
+        c, st = self._cmd, self.conn.state
+        if (c is None and (st is None or still(st, -np.inf))) or (c is not None and c.done and still(st, c.sent)):
+            return  # still in a package since our last command (or before any: no one else's program runs)
         if c is not None and c.kind == "move" and not c.done:
             self.stop()
 
         since = time.monotonic()
 
-        def idle() -> bool:  # a package received after now: no program running (nor paused), the arm still
-            # (still: a program that stopped leaves the arm decelerating, and that motion, seen after the next
-            # program is sent, would count as the next program running; it then "ended" short of its target)
-            s = self.conn.state
-            return (s is not None and s.t > since and s.runtime_state == RuntimeState.STOPPED
-                    and float(np.linalg.norm(s.tcp_speed[:3])) <= 1e-4)
+        def idle() -> bool:  # a package received after now
+            return still(self.conn.state, since)
 
         if not self.conn.wait_for(idle, self.config.start_timeout + self.config.deadline):
             raise HardwareError(f"a program is running on the robot ({self.config.host}) — stop it on the teach "

@@ -832,3 +832,24 @@ def test_a_loop_without_sync_is_a_runtime_error(cell):
     assert "used too much time" in cell.fake.errors[-1]
     assert wait_for(lambda: cell.fake.runtime_state == 1)  # halted: STOPPED
     cell.arm.move_relative(np.array([1.0, 0.0, 0.0]), 20.0)  # and the next program runs
+
+
+def test_the_next_move_waits_until_a_decelerating_arm_is_still(model):
+    """A real controller's stop ramps the speed down (stopl(0.5) from 100 mm/s: 0.2 s, 10 mm): the next motion
+    program is sent only once the arm is still, so each move is planned from where the arm really stopped."""
+    c = Cell(model)
+    c.fake.decelerate = True
+    try:
+        for _ in range(3):
+            c.arm.start_move(np.array([0.0, 0.0, 60.0]), 100.0)
+            assert wait_for(lambda: c.fake.speed_mm_s() > 90.0, step=0.002)
+            c.arm.stop()
+            c.arm.move_relative(np.array([0.0, 0.0, -30.0]), 50.0)  # at once: the arm is still ramping down
+            assert c.fake.speed_mm_s() == 0.0
+        moves = [(text, v) for text, v in c.fake.received if "movel" in text]
+        assert len(moves) == 6
+        assert all(v == 0.0 for _, v in moves), [v for _, v in moves]  # every motion sent to a still arm
+        assert any(v > 0.0 for text, v in c.fake.received if "stopl" in text)  # (the stops were sent mid-move)
+        assert c.fake.errors == []
+    finally:
+        c.close()
