@@ -1,8 +1,9 @@
-"""The app's automatic registration end to end, over seeds: the Session, the scripted operator and the simulated rig
-(arm, F/T sensor, contact detector, guarded moves), as ``touchreg serve`` runs it without a browser.
+"""The app's registration end to end, over seeds (automatic by default; ``--mode human``: the scripted operator):
+the Session, the scripted operator and the simulated rig (arm, F/T sensor, contact detector, guarded moves), as
+``touchreg serve`` runs it without a browser.
 
-    python bench/app_auto.py --seeds 0-15 [--object demo] [--approach normal-wide] [--set free_space=false]
-                             [--workers 2] [--json out.json]
+    python bench/app_auto.py --seeds 0-15 [--object demo] [--mode auto|human] [--approach normal-wide]
+                             [--set free_space=false] [--workers 2] [--json out.json]
 
 Per seed: declared or not (and why not), contacts, guarded moves that found nothing, suggestions skipped, the true
 errors at the end, and the wall time. ``--set KEY=VALUE`` overrides a session setting (e.g. ``free_space=false``).
@@ -29,13 +30,13 @@ def _value(text: str):
     return text
 
 
-def run_seed(seed: int, obj: str, approach: str, overrides: dict, max_contacts: int) -> dict:
+def run_seed(seed: int, obj: str, approach: str, overrides: dict, max_contacts: int, mode: str = "auto") -> dict:
     from touchreg.app.operator import register
     from touchreg.app.rig import simulated_rig
     from touchreg.app.session import Session, SessionSettings
     from touchreg.core.estimate import true_errors
 
-    settings = SessionSettings(object=obj, mode="auto", seed=seed, probe_radius=1.0, approach=approach, **overrides)
+    settings = SessionSettings(object=obj, mode=mode, seed=seed, probe_radius=1.0, approach=approach, **overrides)
     sess = Session(settings)
     rig = simulated_rig(sess.model, sess.scenario, seed=seed, realtime=False).start()
     t0 = time.perf_counter()
@@ -74,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", default="0-7")
     p.add_argument("--object", default="demo")
     p.add_argument("--approach", default="normal-wide")
+    p.add_argument("--mode", default="auto", choices=("auto", "human"))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--max-contacts", type=int, default=60)
     p.add_argument("--workers", type=int, default=1)
@@ -88,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = _seeds(args.seeds)
     rows = []
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
-        futs = [pool.submit(run_seed, s, args.object, args.approach, overrides, args.max_contacts) for s in seeds]
+        futs = [pool.submit(run_seed, s, args.object, args.approach, overrides, args.max_contacts, args.mode)
+                for s in seeds]
         for f in futs:
             r = f.result()
             rows.append(r)
@@ -104,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(summary))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"settings": {"object": args.object, "approach": args.approach, **overrides},
+            json.dump({"settings": {"object": args.object, "mode": args.mode, "approach": args.approach, **overrides},
                        "summary": summary, "rows": rows}, fh, indent=1)
     return 0
 

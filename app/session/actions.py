@@ -273,11 +273,8 @@ class Session:
         return auto_prior(sc.center_xy, sc.prior_halfwidth, sc.auto_angle_deg, sc.auto_faces)
 
     def _initialize(self, prior: Prior, first: ContactRecord) -> RBPF:
-        filt = initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id),
-                          first_approach=first.approach)
-        if first.start is not None:
-            filt.set_first_start(first.start)
-        return filt
+        return initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id),
+                          first_approach=first.approach, first_start=first.start)
 
     def _check_position(self, position) -> np.ndarray:
         try:
