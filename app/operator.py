@@ -110,6 +110,7 @@ class ScriptedOperator:
         self.last_start: np.ndarray | None = None  # where it began
         # (start, direction, free length) of the last guarded move when it found nothing on a free path, else None
         self.last_miss: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._clear_above: np.ndarray | None = None  # an approach start the probe went back to: clear straight up
 
     # -- geometry through the operator's eyes --------------------------------------------------------------
     def to_robot(self, p_object) -> np.ndarray:
@@ -169,9 +170,10 @@ class ScriptedOperator:
                 return start
         return None
 
-    def touch_surface(self, point_object, normal_object) -> np.ndarray | None:
+    def touch_surface(self, point_object, normal_object, leave: bool = True) -> np.ndarray | None:
         """Approach a surface point (object frame) along its normal, landing within ``miss_distance``.
-        Returns the contact (robot frame) or None (blocked or missed)."""
+        Returns the contact (robot frame) or None (blocked or missed). ``leave``: then go back along the approach to
+        its start (False: the probe stays at the contact, for the operator to confirm it there)."""
         n_o = np.asarray(normal_object, float)
         n_o = n_o / np.linalg.norm(n_o)
         # uniform offset in the disc of radius miss_distance in the tangent plane
@@ -189,6 +191,12 @@ class ScriptedOperator:
         self.travel_to(start)
         self.stats.touches += 1
         res = self._guarded(-n_r, max_travel=float(np.linalg.norm(start - p_r)) + 2.0 * self.standoff)
+        if leave and res.reason not in ("stale", "sensor"):  # (blind after stale force data: the arm stays)
+            # leave the way the probe came, back to the start, whose drop from above was checked clear: the next
+            # travel goes straight up from there (out along the nearest face's normal, in a concave corner, ran into
+            # the next face)
+            self.rig.move_to(start, self.speed)
+            self._clear_above = start
         if not res.ok:
             self.stats.misses += 1
             return None
@@ -248,10 +256,18 @@ class ScriptedOperator:
         along its true normal (after a touch on a wall, straight up in the robot frame can run into the
         part: the part is tilted). Automatic mode: the last move was a descent; up is the way out."""
         tip = self.rig.arm.tip_position()
-        if z_safe is None:
-            q = self.model.query(self.to_object(tip)[None])
+        at_start, self._clear_above = (self._clear_above is not None
+                                       and np.linalg.norm(tip - self._clear_above) < 0.1), None
+        if z_safe is None and not at_start:
+            p = self.to_object(tip)
+            q = self.model.query(p[None])
             if q.distance[0] < self.standoff:
-                out = tip + (self.standoff - q.distance[0]) * (self._robot_from_object.rotation @ q.normal[0])
+                # away from the nearest surface point (the distance's gradient; a face normal, at an edge or in a
+                # corner, can point into the next face)
+                away = p - q.closest[0]
+                outside = np.linalg.norm(away) > 1e-9 and self.model.signed_distance(p[None])[0] > 0.0
+                n = away / np.linalg.norm(away) if outside else q.normal[0]  # (pressed in: the face's normal)
+                out = tip + (self.standoff - q.distance[0]) * (self._robot_from_object.rotation @ n)
                 self.rig.move_to(out, self.speed)
                 tip = out
         z_safe = max(self.safe_z() if z_safe is None else z_safe, target[2])

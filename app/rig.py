@@ -454,6 +454,9 @@ class Rig:
             raise HardwareError(self._monitor_stop_message(), ErrorKind.ARM)
         if self._generation != gen:
             raise HardwareError("stopped by the operator (Stop motion)")
+        if getattr(self.arm, "protective_stop", False):  # (the simulated arm's: it ends the move and says nothing)
+            raise HardwareError("the arm stopped itself (protective stop: the contact force passed its limit) — the "
+                                "probe ran into something on the way; jog it clear and check the path", ErrorKind.ARM)
 
     def _monitor_stop_message(self) -> str:
         ev = self._monitor_stop

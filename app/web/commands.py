@@ -535,7 +535,7 @@ class Commands:
             return None
 
         def go():
-            if self._operator(miss_distance=miss_distance).touch_surface(sug.point, sug.normal) is None:
+            if self._operator(miss_distance=miss_distance).touch_surface(sug.point, sug.normal, leave=False) is None:
                 self.clients.notify(client_id, "No contact", "The approach found no contact there: press New "
                                     "suggestion.", "orange")
 

@@ -65,3 +65,37 @@ def test_operator_misses_within_the_configured_distance():
     q = sess.model.query(p[None])
     assert np.linalg.norm(q.closest[0] - sug.point) <= 2.0 + 0.3  # + detection overtravel along the normal
     assert abs(q.distance[0]) < 0.3
+
+
+def test_the_operator_leaves_a_touch_the_way_it_came_and_a_protective_stop_is_a_fault():
+    """Human-guided, demo part (seed 8): the probe goes back along each approach to its start. Out along the nearest
+    face's normal ran into the next face of a concave corner once; the simulated arm's protective stop then ended
+    every later move without a word, and 50 suggestions in a row "could not be touched". Now that registration
+    declares, and a free move the arm stops itself is an error that says so."""
+    from touchreg.hardware.errors import HardwareError
+
+    sess = Session(SessionSettings(object="demo", particles=3200, seed=8, probe_radius=1.0, free_space=False))
+    rig = simulated_rig(sess.model, sess.scenario, seed=8, realtime=False).start()
+    try:
+        op = ScriptedOperator(SessionTarget(sess), rig, seed=8)
+        c0 = op.first_touch()
+        sess.start(c0, op.indicate(c0), approach=op.last_approach, start=op.last_start)
+        for _ in range(10):  # (a suggestion can be blocked or missed: the next one, as the loop does)
+            sug = sess.view.suggestion
+            c = op.touch_surface(sug.point, sug.normal)
+            if c is not None:
+                break
+            sess.skip_suggestion()
+        assert c is not None
+        assert np.allclose(rig.arm.true_tip_position(), op.last_start, atol=0.05)  # back at the approach's start
+        sess.add_contact(c, approach=op.last_approach, start=op.last_start)
+        view, _ = register(sess, rig, max_contacts=40)
+        assert view.converged
+        # straight through the part: the arm's own stop (45 N) ends the move, and the rig says so
+        T = rig.world.T_robot_object
+        centre = T[:3, :3] @ sess.model.reference_point + T[:3, 3]
+        rig.move_to([*centre[:2], rig.arm.true_tip_position()[2]])
+        with pytest.raises(HardwareError, match="protective stop"):
+            rig.move_to(centre - [0.0, 0.0, 0.0], 20.0)
+    finally:
+        rig.stop()

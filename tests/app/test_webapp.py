@@ -80,7 +80,7 @@ def test_human_guided_flow_click_start_confirm(make_app):
     op = ScriptedOperator(SessionTarget(sess), app.rig, seed=2)
     for k in range(3):
         before = sess.view.suggestion.point.copy()
-        assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
+        assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal, leave=False) is not None
         app.tick()  # the detection starts the speculative update
         fut = app.confirm(None)
         assert fut is not None
@@ -106,7 +106,7 @@ def test_contact_labels_are_made_once_and_follow_the_estimate(make_app):
     op = ScriptedOperator(SessionTarget(sess), app.rig, seed=2)
     labels = []
     for _ in range(3):
-        assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
+        assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal, leave=False) is not None
         app.tick()
         app.confirm(None).result()
         labels.append(dict(app.layers.contacts.labels))
@@ -300,7 +300,7 @@ def test_export_and_resume_through_the_cli_builder(make_app, tmp_path):
     first_touch(app)
     op = ScriptedOperator(SessionTarget(app.session), app.rig, seed=3)
     sug = app.session.view.suggestion
-    op.touch_surface(sug.point, sug.normal)
+    op.touch_surface(sug.point, sug.normal, leave=False)  # the probe stays there to be confirmed
     app.confirm(None).result()
     out = tmp_path / "reg.json"  # next to the log
     app.export(None, "reg.json").result()
@@ -395,7 +395,7 @@ def test_auto_confirm_after_a_steady_contact(make_app):
     app.panels.registration.auto_confirm.value = True
     sess = app.session
     op = ScriptedOperator(SessionTarget(sess), app.rig, seed=5)
-    assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal) is not None
+    assert op.touch_surface(sess.view.suggestion.point, sess.view.suggestion.normal, leave=False) is not None
     for _ in range(40):  # 0.5 s of a steady, detected contact (the guarded move's, here)
         app.rig.world.step(0.025)
         app.tick()
