@@ -14,7 +14,7 @@ import pytest
 from touchreg.app import replay as replay_mod
 from touchreg.app.operator import ScriptedOperator, SessionTarget
 from touchreg.app.rig import simulated_rig
-from touchreg.app.session import Session, SessionError, SessionSettings, parse_log, read_log
+from touchreg.app.session import MissRecord, Session, SessionError, SessionSettings, parse_log, read_log
 from touchreg.core.free_space import penetration
 from touchreg.core.simulation import draw_world
 
@@ -45,6 +45,20 @@ def _crossing(filt, start, direction, length) -> np.ndarray:
     _, eta = penetration(filt.model, ps.anchor, ps.rotation, filt.c0, start[None], direction[None], np.array([length]))
     guard = filt.config.measurement.free_space_guard * np.sqrt(filt.config.measurement.variance)
     return eta[:, 0] > guard
+
+
+def _fed(tmp_path, name: str, src: Session) -> Session:
+    """A fresh session with ``src``'s settings fed ``src``'s contacts and misses by hand, in their id order."""
+    sess = Session(src.settings, log=tmp_path / name)
+    first = src.contacts[0]
+    sess.start(first.position, None, approach=first.approach, start=first.start)
+    for rec in sorted([*src.contacts[1:], *src.misses], key=lambda r: r.id):
+        sess._next_id = rec.id
+        if isinstance(rec, MissRecord):
+            sess.miss(rec.start, rec.direction, rec.length)
+        else:
+            sess.add_contact(rec.position, approach=rec.approach, start=rec.start)
+    return sess
 
 
 def test_a_miss_moves_the_posterior_off_the_poses_the_free_path_crosses(tmp_path):
@@ -121,30 +135,13 @@ def test_misses_survive_undo_and_reject_and_resume_and_replay_exactly(tmp_path):
     again.reject(second)
     assert len(again.misses) == 2 and second not in [c.id for c in again.contacts]
     # a fresh session fed the same sequence by hand reaches the same state
-    fresh = _auto(tmp_path, "fresh.jsonl", method="weight-targeted")
-    first = again.contacts[0]
-    fresh.start(first.position, None, approach=first.approach, start=first.start)
-    for rec in sorted([*again.contacts[1:], *again.misses], key=lambda r: r.id):
-        fresh._next_id = rec.id
-        if hasattr(rec, "length"):
-            fresh.miss(rec.start, rec.direction, rec.length)
-        else:
-            fresh.add_contact(rec.position, approach=rec.approach, start=rec.start)
-    same(fresh, again)
+    same(_fed(tmp_path, "fresh.jsonl", again), again)
     # undo after a miss: the saved filter lacks it, so the session re-runs; the miss stays
     again.miss(*_beside(again.model, world.truth, c0, gap=3.0, side=0, sign=-1.0))
     last = again.contacts[-1].id
     again.undo()
     assert len(again.misses) == 3 and last not in [c.id for c in again.contacts]
-    replayed = _auto(tmp_path, "replayed.jsonl", method="weight-targeted")
-    replayed.start(first.position, None, approach=first.approach, start=first.start)
-    for rec in sorted([*again.contacts[1:], *again.misses], key=lambda r: r.id):
-        replayed._next_id = rec.id
-        if hasattr(rec, "length"):
-            replayed.miss(rec.start, rec.direction, rec.length)
-        else:
-            replayed.add_contact(rec.position, approach=rec.approach, start=rec.start)
-    same(replayed, again)
+    same(_fed(tmp_path, "replayed.jsonl", again), again)
     # the log folds to that state; the export lists the misses; the replay reproduces every logged step
     again.close()
     state = parse_log(tmp_path / "s.jsonl")

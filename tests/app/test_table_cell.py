@@ -181,7 +181,7 @@ def test_a_fault_mid_descent_is_a_missed_touch_and_the_trial_goes_on(fault):
 
 def test_the_cell_gives_the_filter_each_guarded_moves_free_path():
     """Each touch's guarded move in the cell reports where it began and, when it found nothing, how far it went
-    free: the trial's free-space evidence (``--free-space``), as the app's Session gets it. A fault leaves none."""
+    free: the trial's free-space evidence (``--free-space``), as the app's Session gets it."""
     from touchreg.core.simulation import Touch
 
     model = get_model("demo")
