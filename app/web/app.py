@@ -22,6 +22,7 @@ from .layers import (
     ContactsLayer,
     HolesLayer,
     IndicatedLayer,
+    MissesLayer,
     ObjectLayer,
     ParticlesLayer,
     PointerLayer,
@@ -53,6 +54,7 @@ class Layers:
     candidates: CandidatesLayer
     suggestion: SuggestionLayer
     contacts: ContactsLayer
+    misses: MissesLayer
     indicated: IndicatedLayer
     holes: HolesLayer
     probe: ProbeLayer
@@ -231,6 +233,7 @@ class WebApp:
             candidates=CandidatesLayer(stage, show=g.value(d.candidates)),
             suggestion=SuggestionLayer(stage),
             contacts=ContactsLayer(stage),
+            misses=MissesLayer(stage),
             indicated=IndicatedLayer(stage, sc.prior_halfwidth if sc is not None else 3.0),
             holes=HolesLayer(stage, self.session),
             probe=ProbeLayer(stage, self.rig.can_move))
@@ -249,7 +252,7 @@ class WebApp:
         v = self.session.view
         if self.layers is not None:
             L = self.layers
-            for layer in (L.object, L.particles, L.contacts, L.holes):
+            for layer in (L.object, L.particles, L.contacts, L.misses, L.holes):
                 layer.update(v)
             L.indicated.update(v, self.commands.indicated)
         self.refresh_panels()

@@ -40,6 +40,7 @@ COLORS = {
     "indicated": (255, 120, 0),
     "hole": (0, 170, 200),
     "rejected": (150, 150, 150),
+    "miss": (120, 120, 135),
 }
 
 
@@ -285,6 +286,36 @@ class ContactsLayer:
         for h in self.labels.values():
             remove(h)
         self.spheres, self.labels = None, {}
+
+
+class MissesLayer:
+    """The guarded moves that found nothing, as grey lines from each start (the free space they showed), mapped by
+    the current estimate as the contacts are: every one of them should pass beside the drawn part."""
+
+    def __init__(self, stage: Stage) -> None:
+        self.stage = stage
+        self.lines: viser.LineSegmentsHandle | None = None
+        self._drawn: tuple | None = None
+
+    def update(self, view: View) -> None:
+        est = view.estimate
+        if est is None or not view.misses:
+            self.clear()
+            return
+        key = (tuple(m.id for m in view.misses), est.T_robot_object.tobytes())
+        if key == self._drawn:
+            return
+        starts = np.array([m.start for m in view.misses])
+        ends = starts + np.array([m.length * m.direction for m in view.misses])
+        seg = np.stack([est.to_object(starts), est.to_object(ends)], axis=1).astype(np.float32)
+        remove(self.lines)
+        self.lines = self.stage.scene.add_line_segments("/misses", seg, COLORS["miss"], thickness=2.0,
+                                                        thickness_units="screen")
+        self._drawn = key
+
+    def clear(self) -> None:
+        remove(self.lines)
+        self.lines, self._drawn = None, None
 
 
 class IndicatedLayer:

@@ -604,6 +604,11 @@ def test_a_descent_that_finds_nothing_is_a_miss_the_filter_uses(make_app):
     assert before > 0.05 and after < before / 3.0, (before, after)
     assert [e["id"] for e in read_log(sess.log.path) if e["event"] == "miss"] == [m.id]
     assert "**no contact** 1 (free space)" in app_text_status(app)
+    # drawn: a grey line from the descent's start, down its free length, mapped by the estimate as the contacts are
+    seg = np.asarray(app.layers.misses.lines.points)
+    est = sess.view.estimate
+    np.testing.assert_allclose(seg, [[est.to_object(m.start), est.to_object(m.start + m.length * m.direction)]],
+                               atol=1e-3)
 
 
 def app_text_status(app: WebApp) -> str:
