@@ -159,6 +159,21 @@ def estimate(regs: list[Registration], confidence: float = 0.95) -> PooledNoise:
         raise CellNoiseError(f"{len(regs)} registrations, but {exc}") from exc
 
 
+def model_noise(paths: list[Path], obj: str | None, sigma_z: float,
+                confidence: float = 0.95) -> tuple[float, PooledNoise, list[Registration]]:
+    """The ``sigma_f`` to run with beside ``sigma_z``, from the registrations of part ``obj`` (None: all) in ``paths``:
+    the one-sided upper bound of their pooled noise, as ``touchreg cell-noise`` prints it (at least 0.01, the app's
+    smallest). Raises :class:`CellNoiseError` when there is none to pool."""
+    regs, _ = collect(paths)
+    if obj is not None:
+        regs = [r for r in regs if r.object == obj]
+        if not regs:
+            raise CellNoiseError(f"no registration of {obj!r} in {', '.join(str(p) for p in paths)}")
+    est = estimate(regs, confidence)
+    # (the app's settings take sigma_f >= 0.01; below that only the total matters and 0.01 adds 0.5% to it at 0.1)
+    return max(est.feature_sigma(sigma_z, est.upper), 0.01), est, regs
+
+
 def simulated_bias(regs: list[Registration], sigma_hat: float, n: int, workers: int, seed: int = 0,
                    progress: bool = True, iterations: int = 3) -> tuple[float, PooledNoise]:
     """The estimate's bias ``b`` by simulation, and the last simulated estimate: the noise ``sigma`` whose simulated

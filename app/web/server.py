@@ -97,9 +97,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="random seed (default: new each run; logged)")
     p.add_argument("--probe-radius", type=float, default=1.0, help="probe ball radius, mesh units (default 1)")
     add_units_argument(p)
-    p.add_argument("--sigma-f", type=float, default=SessionSettings.sigma_f, metavar="S",
-                   help="the model's feature noise (mesh units; default %(default)s; `touchreg cell-noise` measures "
-                        "a cell's)")
+    p.add_argument("--sigma-f", type=float, default=None, metavar="S",
+                   help=f"the model's feature noise (mesh units; default {SessionSettings.sigma_f}; `touchreg "
+                        "cell-noise` measures a cell's)")
+    p.add_argument("--noise-from", type=Path, action="append", default=[], metavar="PATH",
+                   help="take --sigma-f from this cell's past registrations of the part (exports, or directories "
+                        "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it")
     p.add_argument("--sigma-z", type=float, default=SessionSettings.sigma_z, metavar="S",
                    help="the model's contact noise (mesh units; default %(default)s)")
     p.add_argument("--tol-translation", type=float, default=1.0)
@@ -141,11 +144,24 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         except (MeshLoadError, SessionError, ValueError, KeyError) as exc:
             raise SystemExit(f"touchreg serve: cannot resume {args.resume}: {exc}") from exc
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
+    sigma_f = SessionSettings.sigma_f if args.sigma_f is None else args.sigma_f
+    if args.noise_from:
+        if args.sigma_f is not None:
+            raise SystemExit("touchreg serve: give --sigma-f or --noise-from, not both")
+        from ..cell_noise import CellNoiseError, model_noise
+
+        try:
+            sigma_f, est, regs = model_noise(args.noise_from, args.object, args.sigma_z)
+        except CellNoiseError as exc:
+            raise SystemExit(f"touchreg serve: --noise-from: {exc}") from exc
+        print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees of "
+              f"freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f {sigma_f:.3f} "
+              f"--sigma-z {args.sigma_z:g}")
     try:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
-                                   sigma_f=args.sigma_f, sigma_z=args.sigma_z,
+                                   sigma_f=sigma_f, sigma_z=args.sigma_z,
                                    units=args.units, approach=args.approach, free_space=args.free_space)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc

@@ -52,6 +52,25 @@ def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
     assert "ran with a model noise of 0.316" in text.out and "noisier than the model" in text.out
     assert est["sigma_f"] == pytest.approx(np.sqrt(est["upper"] ** 2 - 0.1**2))
     assert f"--sigma-f {est['sigma_f']:.3f} --sigma-z 0.1" in text.out
+    # serve --noise-from: the same pooling (its 95% bound) sets the session's model, said on the console
+    import argparse
+
+    from touchreg.app.web import server
+
+    assert cli(["cell-noise", str(tmp_path / "exports"), "--json", str(out)]) == 0
+    expected = json.loads(out.read_text())["sigma_f"]
+    p = argparse.ArgumentParser(prog="touchreg")
+    server.add_parser(p.add_subparsers(dest="command"))
+    capsys.readouterr()
+    args = p.parse_args(["serve", "--noise-from", str(tmp_path / "exports"), "--log", str(tmp_path / "n.jsonl")])
+    sess = server._session(args, "weight-targeted")
+    assert sess.settings.sigma_f == pytest.approx(expected, abs=1e-12) and sess.settings.sigma_z == 0.1
+    assert f"-> --sigma-f {expected:.3f} --sigma-z 0.1" in capsys.readouterr().out
+    sess.close()
+    with pytest.raises(SystemExit, match="not both"):
+        server._session(p.parse_args(["serve", "--noise-from", str(tmp_path), "--sigma-f", "0.2"]), "random")
+    with pytest.raises(SystemExit, match="no registration of 'A'"):
+        server._session(p.parse_args(["serve", "--object", "A", "--noise-from", str(tmp_path / "exports")]), "random")
 
 
 def test_cell_noise_from_a_table_run(tmp_path, capsys):
