@@ -170,8 +170,13 @@ def model_noise(paths: list[Path], obj: str | None, sigma_z: float,
         if not regs:
             raise CellNoiseError(f"no registration of {obj!r} in {', '.join(str(p) for p in paths)}")
     est = estimate(regs, confidence)
-    # (the app's settings take sigma_f >= 0.01; below that only the total matters and 0.01 adds 0.5% to it at 0.1)
-    return max(est.feature_sigma(sigma_z, est.upper), 0.01), est, regs
+    return feature_sigma(est, sigma_z, est.upper), est, regs
+
+
+def feature_sigma(est: PooledNoise, sigma_z: float, total: float) -> float:
+    """The ``sigma_f`` that with ``sigma_z`` makes the model's noise ``total``; at least 0.01 (the app's settings take
+    no less; below it only the total matters, and 0.01 adds 0.5% to it at 0.1)."""
+    return max(est.feature_sigma(sigma_z, total), 0.01)
 
 
 def simulated_bias(regs: list[Registration], sigma_hat: float, n: int, workers: int, seed: int = 0,
@@ -272,8 +277,7 @@ def main(args: argparse.Namespace) -> int:
         extra = {"bias": b, "sigma_corrected": est.sigma / b, "upper_corrected": upper, "simulated": sim.to_dict()}
         print(f"simulated {args.simulate} registrations per step, {args.iterations} steps: the estimate reads {b:.2f}x "
               f"the noise; corrected sigma {est.sigma / b:.3f}, upper bound {upper:.3f}")
-    # (the app's settings take sigma_f >= 0.01; below that only the total matters and 0.01 adds 0.5% to it at 0.1)
-    sf = max(est.feature_sigma(sigma_z, upper), 0.01)
+    sf = feature_sigma(est, sigma_z, upper)
     print(f"run with: touchreg serve --sigma-f {sf:.3f} --sigma-z {sigma_z:g}  (total {upper:.3f}, the "
           f"{'corrected ' if args.simulate else ''}upper bound)")
     if est.dof < 20:

@@ -257,3 +257,32 @@ def test_automatic_approaches_start_inside_the_reach_box(tmp_path):
     np.testing.assert_array_equal(sess.view.suggestion.touch.start, free)
     with pytest.raises(SessionError, match="lo < hi"):
         sess.set_reach(hi, lo)
+
+
+def test_a_miss_that_fails_while_computing_is_marked_failed_and_not_resumed(tmp_path):
+    sess = _auto(tmp_path)
+    world, _, c0 = draw_world(sess.model, sess.scenario, np.random.default_rng(3))
+    sess.start(c0, None)
+    before, held = sess.view, sess.filt
+    real, calls = sess._missed, []
+
+    def failing(filt, rec):
+        if not calls:
+            calls.append(rec.id)
+            raise RuntimeError("the miss update failed (injected)")
+        return real(filt, rec)
+
+    sess._missed = failing
+    path = _beside(sess.model, world.truth, c0, gap=1.0)
+    with pytest.raises(RuntimeError, match="injected"):
+        sess.miss(*path)
+    assert not sess.misses and sess.view.estimate is before.estimate and sess.filt is held
+    events = list(read_log(tmp_path / "s.jsonl"))
+    assert events[-1]["event"] == "failed" and events[-1]["action"] == "miss"
+    assert parse_log(tmp_path / "s.jsonl").misses == []
+    sess.miss(*path)  # the next one gets a new id and counts
+    assert [m.id for m in sess.misses] == [calls[0] + 1]
+    sess.close()
+    again = Session.resume(tmp_path / "s.jsonl")
+    assert [m.id for m in again.misses] == [calls[0] + 1]
+    np.testing.assert_array_equal(again.filt.particles.log_weight, sess.filt.particles.log_weight)
