@@ -372,9 +372,10 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
     ex = ey = ez = 0.0
     dlx = dly = dlz = 0.0
     for _ in range(max(1, iterations)):
-        for a_ in range(3):
-            for c_ in range(3):
-                A[a_, c_] = P0[a_, c_]
+        # A = P0 + sum_t W_t H_t^T H_t in scalars (the same sums in the same order as A[a, c] += W H_a H_c)
+        a00, a01, a02 = P0[0, 0], P0[0, 1], P0[0, 2]
+        a10, a11, a12 = P0[1, 0], P0[1, 1], P0[1, 2]
+        a20, a21, a22 = P0[2, 0], P0[2, 1], P0[2, 2]
         g0 = g1 = g2 = 0.0
         for t in range(T):
             vx = R[0, 0] * U[t, 0] + R[0, 1] * U[t, 1] + R[0, 2] * U[t, 2]
@@ -402,20 +403,33 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
             ny = plane_n[t, 1]
             nz = plane_n[t, 2]
             r = nx * x0 + ny * x1 + nz * x2 - plane_o[t]
-            H[t, 0] = vy * nz - vz * ny  # d r / d delta = (R u x n)^T
-            H[t, 1] = vz * nx - vx * nz
-            H[t, 2] = vx * ny - vy * nx
+            h0 = vy * nz - vz * ny  # d r / d delta = (R u x n)^T
+            h1 = vz * nx - vx * nz
+            h2 = vx * ny - vy * nx
+            H[t, 0] = h0
+            H[t, 1] = h1
+            H[t, 2] = h2
             # IRLS weight 1 / (R / inlier responsibility)
             log_in = log_in0 - 0.5 * r * r / R_noise
             rr = _inlier_responsibility(log_in, log_out)
-            W[t] = 1.0 / (R_noise / max(rr, 1e-12))
+            wt = 1.0 / (R_noise / max(rr, 1e-12))
+            W[t] = wt
             res[t] = r
-            for a_ in range(3):
-                for c_ in range(3):
-                    A[a_, c_] += W[t] * H[t, a_] * H[t, c_]
-            g0 += W[t] * H[t, 0] * r
-            g1 += W[t] * H[t, 1] * r
-            g2 += W[t] * H[t, 2] * r
+            a00 += wt * h0 * h0
+            a01 += wt * h0 * h1
+            a02 += wt * h0 * h2
+            a10 += wt * h1 * h0
+            a11 += wt * h1 * h1
+            a12 += wt * h1 * h2
+            a20 += wt * h2 * h0
+            a21 += wt * h2 * h1
+            a22 += wt * h2 * h2
+            g0 += wt * h0 * r
+            g1 += wt * h1 * r
+            g2 += wt * h2 * r
+        A[0, 0], A[0, 1], A[0, 2] = a00, a01, a02
+        A[1, 0], A[1, 1], A[1, 2] = a10, a11, a12
+        A[2, 0], A[2, 1], A[2, 2] = a20, a21, a22
         # prior error e = Log(R R0^T)
         for a_ in range(3):
             for c_ in range(3):
@@ -453,25 +467,41 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
         for c_ in range(3):
             out_cov[a_, c_] = 0.5 * (tmp[a_, c_] + tmp[c_, a_])
     # joint information of (p0, delta); residuals and prior error predicted linearly at the solution
-    for a_ in range(6):
-        for c_ in range(6):
-            out_info[a_, c_] = 0.0
-    for a_ in range(3):
-        for c_ in range(3):
-            out_info[a_, c_] = P0_anchor[a_, c_]
-            out_info[3 + a_, 3 + c_] = A[a_, c_]
+    # the (p0, p0) block P0_anchor + sum W n n^T and the (p0, delta) block sum W n H, in scalars (the same sums in
+    # the same order as accumulating into out_info)
+    p00, p01, p02 = P0_anchor[0, 0], P0_anchor[0, 1], P0_anchor[0, 2]
+    p10, p11, p12 = P0_anchor[1, 0], P0_anchor[1, 1], P0_anchor[1, 2]
+    p20, p21, p22 = P0_anchor[2, 0], P0_anchor[2, 1], P0_anchor[2, 2]
+    x00 = x01 = x02 = x10 = x11 = x12 = x20 = x21 = x22 = 0.0
     log_lik = 0.0
     for t in range(T):
-        out_noise[t] = 1.0 / W[t]
+        wt = W[t]
+        out_noise[t] = 1.0 / wt
         n0 = plane_n[t, 0]
         n1 = plane_n[t, 1]
         n2 = plane_n[t, 2]
-        nv = (n0, n1, n2)
-        for a_ in range(3):
-            for c_ in range(3):
-                out_info[a_, c_] += W[t] * nv[a_] * nv[c_]
-                out_info[a_, 3 + c_] += W[t] * nv[a_] * H[t, c_]
-        r = res[t] + H[t, 0] * dlx + H[t, 1] * dly + H[t, 2] * dlz
+        h0 = H[t, 0]
+        h1 = H[t, 1]
+        h2 = H[t, 2]
+        p00 += wt * n0 * n0
+        p01 += wt * n0 * n1
+        p02 += wt * n0 * n2
+        p10 += wt * n1 * n0
+        p11 += wt * n1 * n1
+        p12 += wt * n1 * n2
+        p20 += wt * n2 * n0
+        p21 += wt * n2 * n1
+        p22 += wt * n2 * n2
+        x00 += wt * n0 * h0
+        x01 += wt * n0 * h1
+        x02 += wt * n0 * h2
+        x10 += wt * n1 * h0
+        x11 += wt * n1 * h1
+        x12 += wt * n1 * h2
+        x20 += wt * n2 * h0
+        x21 += wt * n2 * h1
+        x22 += wt * n2 * h2
+        r = res[t] + h0 * dlx + h1 * dly + h2 * dlz
         log_in = log_in0 - 0.5 * r * r / R_noise
         log_lik += _logaddexp(log_in, log_out)
         if has_approach[t]:  # facing term under the final rotation: n . (R a)
@@ -479,8 +509,15 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
             ay = R[1, 0] * approaches[t, 0] + R[1, 1] * approaches[t, 1] + R[1, 2] * approaches[t, 2]
             az = R[2, 0] * approaches[t, 0] + R[2, 1] * approaches[t, 1] + R[2, 2] * approaches[t, 2]
             log_lik += log_facing(n0 * ax + n1 * ay + n2 * az, facing_floor, facing_width)
+    out_info[0, 0], out_info[0, 1], out_info[0, 2] = p00, p01, p02
+    out_info[1, 0], out_info[1, 1], out_info[1, 2] = p10, p11, p12
+    out_info[2, 0], out_info[2, 1], out_info[2, 2] = p20, p21, p22
+    out_info[0, 3], out_info[0, 4], out_info[0, 5] = x00, x01, x02
+    out_info[1, 3], out_info[1, 4], out_info[1, 5] = x10, x11, x12
+    out_info[2, 3], out_info[2, 4], out_info[2, 5] = x20, x21, x22
     for a_ in range(3):
         for c_ in range(3):
+            out_info[3 + a_, 3 + c_] = A[a_, c_]
             out_info[3 + c_, a_] = out_info[a_, 3 + c_]
     ex += dlx
     ey += dly
@@ -757,3 +794,60 @@ def prescreen_rows_serial(anchor, rotation, cov, disp, approach, R_noise, log_ep
         _prescreen_block(b, anchor, rotation, cov, disp, approach, R_noise, log_eps_in, log_out, facing_floor,
                          facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
                          feature_tol, normal_eps, radius, out_d, out_hsh, out_ll, st_node, st_d)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# leave-one-out inlier responsibilities of every stored contact (RBPF.outlier_probabilities)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def _loo_inlier_chunk(ci, anchor, rotation, cov, U, plane_n, plane_o, noise, weight, R_noise, log_eps_in, log_out,
+                      out):
+    """Particles of chunk ``ci``: ``out[t] += w_j r_jt`` (``out`` is this chunk's own row of sums)."""
+    T = U.shape[0]
+    for j in range(ci * CHUNK, min(anchor.shape[0], (ci + 1) * CHUNK)):
+        Rj = rotation[j]
+        Cj = cov[j]
+        wj = weight[j]
+        for t in range(T):
+            vx = Rj[0, 0] * U[t, 0] + Rj[0, 1] * U[t, 1] + Rj[0, 2] * U[t, 2]
+            vy = Rj[1, 0] * U[t, 0] + Rj[1, 1] * U[t, 1] + Rj[1, 2] * U[t, 2]
+            vz = Rj[2, 0] * U[t, 0] + Rj[2, 1] * U[t, 1] + Rj[2, 2] * U[t, 2]
+            nx = plane_n[j, t, 0]
+            ny = plane_n[j, t, 1]
+            nz = plane_n[j, t, 2]
+            r = nx * (vx + anchor[j, 0]) + ny * (vy + anchor[j, 1]) + nz * (vz + anchor[j, 2]) - plane_o[j, t]
+            hx = vy * nz - vz * ny  # h = R_bar u x n
+            hy = vz * nx - vx * nz
+            hz = vx * ny - vy * nx
+            q = (hx * (Cj[0, 0] * hx + Cj[0, 1] * hy + Cj[0, 2] * hz)
+                 + hy * (Cj[1, 0] * hx + Cj[1, 1] * hy + Cj[1, 2] * hz)
+                 + hz * (Cj[2, 0] * hx + Cj[2, 1] * hy + Cj[2, 2] * hz))
+            N = noise[j, t]
+            gain = N / max(N - q, 1e-12 * N)  # N / (N - q): the rank-one downdate of contact t
+            r_loo = r * gain
+            S = R_noise + q * gain
+            log_in = log_eps_in - 0.5 * (LOG_2PI + math.log(S) + r_loo * r_loo / S)
+            out[t] += wj * _inlier_responsibility(log_in, log_out)
+
+
+@njit(**_JIT, parallel=True)
+def loo_inlier(anchor, rotation, cov, U, plane_n, plane_o, noise, weight, R_noise, log_eps_in, log_out):
+    """``sum_j w_j r_jt`` (T,): each stored contact's inlier responsibility under every particle's leave-one-out
+    predictive, weighted (:meth:`touchreg.core.filter.RBPF.outlier_probabilities` has the equations)."""
+    n_chunks = (anchor.shape[0] + CHUNK - 1) // CHUNK
+    part = np.zeros((n_chunks, U.shape[0]))
+    for ci in prange(n_chunks):
+        _loo_inlier_chunk(ci, anchor, rotation, cov, U, plane_n, plane_o, noise, weight, R_noise, log_eps_in,
+                          log_out, part[ci])
+    return part.sum(axis=0)
+
+
+@njit(**_JIT)
+def loo_inlier_serial(anchor, rotation, cov, U, plane_n, plane_o, noise, weight, R_noise, log_eps_in, log_out):
+    """Single-threaded twin of :func:`loo_inlier` (the same chunked sums, so the same numbers)."""
+    n_chunks = (anchor.shape[0] + CHUNK - 1) // CHUNK
+    part = np.zeros((n_chunks, U.shape[0]))
+    for ci in range(n_chunks):
+        _loo_inlier_chunk(ci, anchor, rotation, cov, U, plane_n, plane_o, noise, weight, R_noise, log_eps_in,
+                          log_out, part[ci])
+    return part.sum(axis=0)

@@ -100,13 +100,19 @@ def posterior_samples(
     post = filt.noise_posterior()
     if post is None:
         j = rng.choice(len(ps), size=n, p=ps.weights)
-        mean, cov = None, ps.cov[j]
+        mean = None
     else:
         K = post.pair_weight.shape[1]
         jk = rng.choice(len(ps) * K, size=n, p=post.pair_weight.ravel())
         j, k = jk // K, jk % K
-        mean, cov = post.delta[j, k], post.cov[j, k]
-    L = np.linalg.cholesky(cov + 1e-15 * np.eye(3))
+        mean = post.delta[j, k]
+    # one factorization per distinct (particle, hypothesis) drawn, not per sample (the same factors)
+    if post is None:
+        u, inv = np.unique(j, return_inverse=True)
+        L = np.linalg.cholesky(ps.cov[u] + 1e-15 * np.eye(3))[inv]
+    else:
+        u, inv = np.unique(jk, return_inverse=True)
+        L = np.linalg.cholesky(post.cov.reshape(-1, 3, 3)[u] + 1e-15 * np.eye(3))[inv]
     delta = np.einsum("nab,nb->na", L, rng.standard_normal((n, 3)))
     if mean is not None:
         delta = delta + mean

@@ -820,17 +820,14 @@ class RBPF:
         rotation with ``R`` alone, as before, called a healthy contact an outlier while the rotation was still
         wide (10 of 20 registrations on A in human mode at their 3rd contact)."""
         ps = self.particles
-        R = self.config.measurement.variance
-        # (J,3,T) points as one matrix product (a batched (T,3)x(3,3) matmul is twice as slow)
-        v = (ps.rotation.reshape(-1, 3) @ self.displacements.T).reshape(len(ps), 3, -1)  # R_bar u_t
-        n = ps.plane_n.transpose(0, 2, 1)  # (J,3,T)
-        r = np.einsum("jat,jat->jt", n, v + ps.anchor[:, :, None]) - ps.plane_o
-        h = np.cross(v, n, axis=1)  # (J,3,T): d r / d delta
-        q = np.einsum("jat,jab,jbt->jt", h, ps.cov, h)
-        N = ps.noise
-        gain = N / np.maximum(N - q, 1e-12 * N)  # N / (N - q) >= 1
-        r_loo, S = r * gain, R + q * gain
-        return 1.0 - ps.weights @ inlier_responsibility(r_loo, self.config.measurement, S)
+        m = self.config.measurement
+        # Compiled, one pass over (particle, contact) without (J, T) temporaries (the numpy form:
+        # tests/core/reference_filter.py::outlier_probabilities_reference)
+        U = np.ascontiguousarray(self.displacements)
+        args = [np.ascontiguousarray(a, dtype=float) for a in (ps.anchor, ps.rotation, ps.cov)]
+        args += [U] + [np.ascontiguousarray(a, dtype=float) for a in (ps.plane_n, ps.plane_o, ps.noise, ps.weights)]
+        kernel = self.model.pick_kernel(FK.loo_inlier, FK.loo_inlier_serial, len(ps) * len(U))
+        return 1.0 - kernel(*args, m.variance, float(np.log1p(-m.outlier_prob)), m.log_outlier_density)
 
     def consistency(self) -> tuple[int, float]:
         """(number of contacts the posterior explains as outliers, P(K >= that number) for

@@ -188,3 +188,22 @@ def move_anchors_reference(ps: ParticleSet, displacements, prior_info_rotation, 
     for name in ("anchor", "rotation", "plane_n", "plane_o", "lin_point", "cov", "noise", "info", "log_evidence"):
         getattr(ps, name)[accept] = getattr(prop, name)[accept]
     return float(accept.mean())
+
+
+def outlier_probabilities_reference(filt) -> np.ndarray:
+    """``RBPF.outlier_probabilities`` as whole-array numpy (the form before it was compiled): ``1 - sum_j w_j
+    r_jt`` with ``r_jt`` the inlier responsibility of contact ``t``'s residual on its stored plane under particle
+    ``j``'s leave-one-out predictive (residual ``r N / (N - q)``, variance ``R + q N / (N - q)``)."""
+    from touchreg.core.filter import inlier_responsibility
+
+    ps = filt.particles
+    R = filt.config.measurement.variance
+    v = (ps.rotation.reshape(-1, 3) @ filt.displacements.T).reshape(len(ps), 3, -1)  # (J,3,T) R_bar u_t
+    n = ps.plane_n.transpose(0, 2, 1)  # (J,3,T)
+    r = np.einsum("jat,jat->jt", n, v + ps.anchor[:, :, None]) - ps.plane_o
+    h = np.cross(v, n, axis=1)  # (J,3,T): d r / d delta
+    q = np.einsum("jat,jab,jbt->jt", h, ps.cov, h)
+    N = ps.noise
+    gain = N / np.maximum(N - q, 1e-12 * N)
+    r_loo, S = r * gain, R + q * gain
+    return 1.0 - ps.weights @ inlier_responsibility(r_loo, filt.config.measurement, S)

@@ -103,6 +103,26 @@ def test_outlier_probabilities_match_exact_residuals(converged, model):
     assert filt.consistency() == (0, 1.0)
 
 
+def test_compiled_outlier_probabilities_equal_the_numpy_form(converged):
+    """The compiled leave-one-out pass (one thread and two) gives the numpy form's probabilities to round-off, on
+    the converged filter and with two contacts lifted off the surface (outliers: probabilities near 1)."""
+    import numba
+    from reference_filter import outlier_probabilities_reference
+
+    lifted, _ = _with_outliers(converged, [3.0, 6.0], recover=False)
+    for filt in (converged[0], lifted):
+        ref = outlier_probabilities_reference(filt)
+        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            before = numba.get_num_threads()
+            numba.set_num_threads(threads)
+            try:
+                got = filt.outlier_probabilities()
+            finally:
+                numba.set_num_threads(before)
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-13)
+    assert np.sum(outlier_probabilities_reference(lifted) > 0.5) == 2
+
+
 def _with_outliers(converged, offsets: list[float], recover: bool):
     """The converged filter plus one true touch per offset, moved that far up (off the surface)."""
     filt0, world, sc = converged
