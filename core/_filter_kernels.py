@@ -358,11 +358,12 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
                      P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
                      facing_width,
                      box, child, count, tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
-                     out_cov, out_noise, out_info, st_node, st_d, R, E, tmp, A, L, H, res, W):
+                     evidence, out_cov, out_noise, out_info, st_node, st_d, R, E, tmp, A, L, H, res, W):
     """Batch Gauss-Newton of one particle: ``anchor`` (3,), ``rotation`` (3, 3) and its contact planes
     ``plane_n`` (T, 3), ``plane_o`` (T,), ``lin_point`` (T, 3) are updated in place; ``out_cov`` (3, 3),
     ``out_noise`` (T,), ``out_info`` (6, 6) written. The rest are scratch. Returns
-    ``(Laplace log-evidence, number of re-queried planes)``."""
+    ``(Laplace log-evidence, number of re-queried planes)``. Without ``evidence`` the evidence (NaN) and
+    ``out_info`` (left as it is) are not computed: only the move step reads them."""
     T = U.shape[0]
     log_in0 = log_eps_in - 0.5 * (LOG_2PI + math.log(R_noise))  # inlier log-density at zero residual
     requeried = 0
@@ -466,6 +467,10 @@ def _refine_particle(anchor, rotation, prior_rotation, U, approaches, has_approa
     for a_ in range(3):
         for c_ in range(3):
             out_cov[a_, c_] = 0.5 * (tmp[a_, c_] + tmp[c_, a_])
+    if not evidence:
+        for t in range(T):
+            out_noise[t] = 1.0 / W[t]
+        return math.nan, requeried
     # joint information of (p0, delta); residuals and prior error predicted linearly at the solution
     # the (p0, p0) block P0_anchor + sum W n n^T and the (p0, delta) block sum W n H, in scalars (the same sums in
     # the same order as accumulating into out_info)
@@ -540,7 +545,7 @@ def _gn_scratch(T, stack_size):
 def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o, lin_point,
                   P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
                   facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid,
-                  feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
+                  feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried, evidence):
     J = anchor.shape[0]
     T = U.shape[0]
     scratch = _gn_scratch(T, stack_size)
@@ -550,7 +555,7 @@ def _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_appro
             lin_point[j], P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out,
             facing_floor,
             facing_width, box, child, count, tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps,
-            radius, out_cov[j], out_noise[j], out_info[j], *scratch)
+            radius, evidence, out_cov[j], out_noise[j], out_info[j], *scratch)
 
 
 @njit(**_JIT, parallel=True)
@@ -558,14 +563,14 @@ def refine(anchor, rotation, prior_rotation, U, approaches, has_approach, plane_
            P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
            facing_width, box,
            child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius,
-           out_cov, out_noise, out_info, out_log_ev, out_requeried):
+           out_cov, out_noise, out_info, out_log_ev, out_requeried, evidence):
     """Batch Gauss-Newton over every particle's contacts; ``rotation`` and the planes are updated in place."""
     for ci in prange((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
                       lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
                       vert_normal, grid, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
-                      out_requeried)
+                      out_requeried, evidence)
 
 
 @njit(**_JIT)
@@ -573,14 +578,14 @@ def refine_serial(anchor, rotation, prior_rotation, U, approaches, has_approach,
                   P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor,
                   facing_width,
                   box, child, count, tri, stack_size, prim_topo, edge_normal, vert_normal, grid, feature_tol,
-                  normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried):
+                  normal_eps, radius, out_cov, out_noise, out_info, out_log_ev, out_requeried, evidence):
     """Single-threaded twin of :func:`refine`."""
     for ci in range((anchor.shape[0] + CHUNK - 1) // CHUNK):
         _refine_chunk(ci, anchor, rotation, prior_rotation, U, approaches, has_approach, plane_n, plane_o,
                       lin_point, P0, P0_anchor, logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out,
                       facing_floor, facing_width, box, child, count, tri, stack_size, prim_topo, edge_normal,
                       vert_normal, grid, feature_tol, normal_eps, radius, out_cov, out_noise, out_info, out_log_ev,
-                      out_requeried)
+                      out_requeried, evidence)
 
 
 @njit(**_JIT)
@@ -611,7 +616,7 @@ def _move_chunk(ci, prop_anchor, prop_rotation, allowed, log_u, anchor, rotation
             prop_anchor[j], rot, prior_rotation[j], U, approaches, has_approach, pn, po, lp, P0, P0_anchor,
             logdet_P0, iterations, tol2, step_tol2, R_noise, log_eps_in, log_out, facing_floor, facing_width, box,
             child, count,
-            tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, c3, nz, i6, *scratch)
+            tri, prim_topo, edge_normal, vert_normal, grid, feature_tol, normal_eps, radius, True, c3, nz, i6, *scratch)
         if log_u[j] < ev - log_ev[j]:  # Metropolis-Hastings with the Laplace evidences
             accepted[j] = True
             anchor[j, :] = prop_anchor[j]

@@ -318,6 +318,7 @@ def refine_rotations(
     reassociate: float = np.inf,
     approaches: np.ndarray | None = None,
     step_tol: float = 0.0,
+    evidence: bool = True,
 ) -> int:
     """Batch Gauss-Newton re-linearization of every particle's rotation over all its contacts.
 
@@ -332,21 +333,23 @@ def refine_rotations(
     nearest). A particle stops iterating once its Gauss-Newton step ``|delta|`` is below ``step_tol``
     (at most ``iterations``; the covariance and evidence then come from its last linearization, as after
     the last iteration). Also sets the joint information of (p0, delta) and the Laplace log-evidence
-    ``log p(z_0:t | p0)`` of every particle (used by the move step). Returns the number of re-queried
-    (particle, contact) pairs.
+    ``log p(z_0:t | p0)`` of every particle (used by the move step); without ``evidence`` those two are left
+    NaN (the move step refuses them): an update that does not resample never reads them before the next
+    re-linearization overwrites them, and they are a third of the cost (a log-mixture and a facing term per
+    contact). Returns the number of re-queried (particle, contact) pairs.
     """
     J, T = len(ps), len(displacements)
     _writable(ps, ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point"))
     cov = np.empty((J, 3, 3))
     noise = np.empty((J, T))
-    info = np.empty((J, 6, 6))
+    info = np.empty((J, 6, 6)) if evidence else np.full((J, 6, 6), np.nan)
     log_ev = np.empty(J)
     requeried = np.zeros(J, dtype=np.int64)
     kernel = model.pick_kernel(FK.refine, FK.refine_serial, J * max(T, 1))
     kernel(ps.anchor, ps.rotation, ps.prior_rotation,
            *_history_args(ps, displacements, prior_info_rotation, prior_info_anchor, measurement, model, iterations,
                           reassociate, approaches, step_tol),
-           cov, noise, info, log_ev, requeried)
+           cov, noise, info, log_ev, requeried, bool(evidence))
     ps.cov, ps.noise, ps.info, ps.log_evidence = cov, noise, info, log_ev
     return int(requeried.sum())
 
@@ -413,6 +416,9 @@ def move_anchors(
     Returns the acceptance rate.
     """
     J = len(ps)
+    if np.isnan(ps.log_evidence).any():
+        raise ValueError("the particles' evidence was not computed (refine_rotations(..., evidence=False)): "
+                         "re-linearize them with it before a move")
     _writable(ps, ("anchor", "rotation", "prior_rotation", "plane_n", "plane_o", "lin_point", "cov", "noise",
                    "info", "log_evidence"))
     prop = replace(ps)  # roughen replaces prop's anchor and rotation, ps keeps its own
@@ -702,7 +708,8 @@ class RBPF:
                 ancestors = systematic_resample(ps.weights, target, self.rng)
                 unique, copies = np.unique(ancestors, return_inverse=True)
                 ps = ps.take(unique)
-            self._refine(ps)
+            # the evidence and the joint information only feed a move: now, or after a miss (free space on)
+            self._refine(ps, evidence=resampled or cfg.free_space)
             if resampled:
                 self._move(ps.take(copies), steps)
         else:
@@ -777,11 +784,11 @@ class RBPF:
         """Re-query a stored contact plane once its predicted point moved this far (mesh units)."""
         return self.config.reassociate * float(np.sqrt(self.config.measurement.variance))
 
-    def _refine(self, ps: ParticleSet) -> None:
+    def _refine(self, ps: ParticleSet, evidence: bool = True) -> None:
         cfg = self.config
         refine_rotations(ps, self.displacements, self.prior_info_rotation, self.prior_info_anchor, cfg.measurement,
                          self.model, cfg.refine_iterations, self.reassociate_distance, self.approach_array,
-                         cfg.refine_tol)
+                         cfg.refine_tol, evidence)
 
     def _move_steps(self, ps: ParticleSet) -> int:
         """Resample-move steps: ``log2(J / ESS)``, at least one, at most ``move_steps``."""

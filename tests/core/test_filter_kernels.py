@@ -285,3 +285,53 @@ def test_prescreen_kernel_matches_numpy(obj, mode):
     assert _close(out[0], d, rel=1e-12, abs_=1e-12)
     assert _close(out[1], HSH, rel=1e-12, abs_=1e-15)
     assert _close(out[2], ll, rel=1e-12, abs_=1e-12)
+
+
+@pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
+def test_refine_without_evidence_gives_the_same_state(obj, mode):
+    """``refine_rotations(..., evidence=False)`` (an update that does not resample): the same rotations, covariances,
+    noises and planes bit for bit as with the evidence, its evidence and joint information left NaN, and a move on
+    such a set is refused rather than run on NaN evidences."""
+    filt, _, rng = filter_after(obj, mode, 6)
+    ps = filt.particles
+    full, lean = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
+    args = (filt.displacements, filt.prior_info_rotation, filt.prior_info_anchor, filt.config.measurement,
+            filt.model, 3, filt.reassociate_distance, filt.approach_array, 1e-9)
+    n_full = refine_rotations(full, *args)
+    n_lean = refine_rotations(lean, *args, evidence=False)
+    assert n_full == n_lean
+    for f in ("anchor", "rotation", "cov", "noise", "plane_n", "plane_o", "lin_point"):
+        assert np.array_equal(getattr(full, f), getattr(lean, f)), f
+    assert np.isfinite(full.log_evidence).all() and np.isnan(lean.log_evidence).all() and np.isnan(lean.info).all()
+    with pytest.raises(ValueError, match="evidence"):
+        move_anchors(lean, *args[:6], rng)
+
+
+def test_an_update_without_resampling_skips_only_what_no_one_reads():
+    """Two filters with the same seed, one computing the evidence at every update: after contacts with and without
+    resampling, every field the filter reads (state, weights, planes, noises) is the same bit for bit; the evidence
+    and information are equal whenever the last update resampled (the move needed them) and NaN otherwise."""
+    filt, _, _ = filter_after("A", "auto", 2)
+    other = filt.snapshot()
+    other.rng = np.random.default_rng(11)
+    filt.rng = np.random.default_rng(11)
+    refine_all = other._refine
+    other._refine = lambda ps, evidence=True: refine_all(ps, True)
+    model, sc = filt.model, get_scenario("A", filt.model, "auto")
+    world_rng = np.random.default_rng(5)
+    world, _, _ = draw_world(model, sc, np.random.default_rng(3))
+    seen = set()
+    while len(seen) < 2 or filt.n_contacts < 8:
+        t = RandomSelector().select(filt, sc, world_rng)
+        c = world.touch(t)
+        if c is None:
+            continue
+        r1, r2 = filt.update(c, world.approach(t)), other.update(c, world.approach(t))
+        assert r1 == r2
+        seen.add(r1.resampled)
+        for f in ("anchor", "rotation", "cov", "log_weight", "plane_n", "plane_o", "lin_point", "noise"):
+            assert np.array_equal(getattr(filt.particles, f), getattr(other.particles, f)), f
+        for f in ("info", "log_evidence"):
+            a, b = getattr(filt.particles, f), getattr(other.particles, f)
+            assert np.array_equal(a, b) if r1.resampled else np.isnan(a).all(), f
+        assert filt.n_contacts < 30
