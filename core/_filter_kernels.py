@@ -856,3 +856,23 @@ def loo_inlier_serial(anchor, rotation, cov, U, plane_n, plane_o, noise, weight,
         _loo_inlier_chunk(ci, anchor, rotation, cov, U, plane_n, plane_o, noise, weight, R_noise, log_eps_in,
                           log_out, part[ci])
     return part.sum(axis=0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the pose estimate's mode search (touchreg.core.estimate.estimate_pose)
+# ----------------------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def mode_kernel(sq, top, dot_t, dot_q, bt2, br2):
+    """``exp(max(-0.5 d2 / bt2 - 0.5 a2 / br2, -60))`` (len(top), J) with ``d2 = max(sq_c + sq_j - 2 dot_t, 0)`` and
+    ``a2 = 4 max(1 - dot_q^2, 0)``: estimate_pose's kernel between its candidate centres and every particle, the
+    same operations in the same order as its numpy form (one pass instead of a dozen (len(top), J) temporaries)."""
+    n, J = dot_t.shape
+    out = np.empty((n, J))
+    for i in range(n):
+        s = sq[top[i]]
+        for j in range(J):
+            d2 = max(s + sq[j] - 2.0 * dot_t[i, j], 0.0)
+            q = dot_q[i, j]
+            a2 = 4.0 * max(1.0 - q * q, 0.0)
+            out[i, j] = math.exp(max(-0.5 * d2 / bt2 - 0.5 * a2 / br2, -60.0))
+    return out

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._filter_kernels import mode_kernel
 from .filter import RBPF, MeasurementModel
 from .pose import Pose
 from .rotations import exp_so3, relative_angle, weighted_chordal_mean
@@ -74,10 +75,10 @@ def estimate_pose(
     # Squared distances as matrix products; squared angles from quaternion dots,
     # theta^2 ~ 4 (1 - (q_i . q_c)^2) = 4 sin^2(theta / 2), exact enough inside the kernel's reach.
     sq = np.einsum("ja,ja->j", refs, refs)
-    d2 = np.maximum(sq[top, None] + sq[None, :] - 2.0 * refs[top] @ refs.T, 0.0)
-    a2 = 4.0 * np.maximum(1.0 - (quats[top] @ quats.T) ** 2, 0.0)
-    # (clamped: denormal results of exp() are very slow)
-    dens = np.exp(np.maximum(-0.5 * d2 / bw_t**2 - 0.5 * a2 / bw_r**2, -60.0)) @ w
+    # kernel exp(max(-0.5 d2 / bw_t^2 - 0.5 a2 / bw_r^2, -60)) with d2 = max(sq_c + sq_j - 2 refs_c . refs_j, 0) and
+    # a2 = 4 max(1 - (q_c . q_j)^2, 0), compiled in one pass (clamped: denormal results of exp() are very slow)
+    kernel = mode_kernel(sq, top, refs[top] @ refs.T, quats[top] @ quats.T, bw_t**2, bw_r**2)
+    dens = kernel @ w
     c = top[int(np.argmax(dens))]
     near = (np.sum((refs - refs[c]) ** 2, axis=-1) <= (3 * bw_t) ** 2) & (
         4.0 * (1.0 - (quats @ quats[c]) ** 2) <= (3 * bw_r) ** 2

@@ -173,3 +173,35 @@ def test_declared_convergence_is_calibrated_on_fixed_seeds(model, mode):
     assert sum(t["false_convergence"] for t in trials) <= 1
     assert s["success_rate"] >= 11 / 12
     assert s["median_translation_error"] < 0.5 and s["median_rotation_error_deg"] < 0.5
+
+
+def test_compiled_mode_kernel_equals_its_numpy_form(model):
+    """``estimate_pose``'s kernel between its candidate centres and the particles (``_filter_kernels.mode_kernel``)
+    equals its numpy form bit for bit, on filter states before and after the posterior concentrates, and the
+    estimate's centre is the one the numpy density picks."""
+    from scipy.spatial.transform import Rotation
+    from touchreg.core._filter_kernels import mode_kernel
+
+    sc = Scenario.for_model(model, "auto")
+    for seed in (1, 2):
+        rng = np.random.default_rng(seed)
+        world, prior, c0 = draw_world(model, sc, rng)
+        filt = initialize(model, prior, c0, FilterConfig(), rng)
+        for _ in range(8):
+            c = world.touch(RandomSelector().select(filt, sc, rng))
+            if c is not None:
+                filt.update(c)
+            ps, w = filt.particles, filt.particles.weights
+            refs = reference_in_robot(ps.rotation, ps.translations(filt.c0), model.reference_point)
+            quats = Rotation.from_matrix(ps.rotation).as_quat()
+            top = np.argsort(w)[::-1][:64]
+            bw_t, bw_r = 2.0, np.radians(2.0)
+            sq = np.einsum("ja,ja->j", refs, refs)
+            d2 = np.maximum(sq[top, None] + sq[None, :] - 2.0 * refs[top] @ refs.T, 0.0)
+            a2 = 4.0 * np.maximum(1.0 - (quats[top] @ quats.T) ** 2, 0.0)
+            numpy_form = np.exp(np.maximum(-0.5 * d2 / bw_t**2 - 0.5 * a2 / bw_r**2, -60.0))
+            compiled = mode_kernel(sq, top, refs[top] @ refs.T, quats[top] @ quats.T, bw_t**2, bw_r**2)
+            assert np.array_equal(compiled, numpy_form)
+            est = estimate_pose(filt)
+            c_hat = top[int(np.argmax(numpy_form @ w))]
+            assert np.linalg.norm(refs[c_hat] - est.reference_robot) <= 3 * bw_t
