@@ -117,6 +117,7 @@ def test_refine_rotations_matches_numpy_reference(obj, mode):
 @pytest.mark.parametrize("obj,mode", [("A", "auto"), ("C", "human")])
 def test_roughen_matches_numpy_reference(obj, mode):
     filt, _, _ = filter_after(obj, mode, 6)
+    filt._refine(filt.particles)  # the joint information a move reads (an update that does not resample leaves it out)
     ps = filt.particles
     jitter = np.arange(len(ps)) % 3 != 1  # a subset of rows: the others must not move
     p_ref, p_new = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
@@ -139,6 +140,7 @@ def test_move_step_matches_numpy_reference(obj, mode):
     """The fused resample-move step (roughen, re-solve on a copy of the planes, accept, write back) against
     roughen + refine + merge in numpy, from the same random draws; with an anchor region that rejects some."""
     filt, _, _ = filter_after(obj, mode, 6)
+    filt._refine(filt.particles)  # the evidence a move reads (an update that does not resample leaves it out)
     ps = filt.particles
     p_ref, p_new = ps.take(np.arange(len(ps))), ps.take(np.arange(len(ps)))
     cut = float(np.median(ps.anchor[:, 0]))
