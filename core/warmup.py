@@ -22,6 +22,7 @@ import numba
 import numpy as np
 import trimesh
 
+from .estimate import estimate_pose, uncertainty
 from .filter import FilterConfig, ParticleSchedule
 from .geometry import MeshModel
 from .prior import initialize
@@ -61,6 +62,7 @@ def warmup(methods: Iterable[str] | None = None, modes: Iterable[str] = ("auto",
                 if progress is not None:
                     progress(label)
                 filt = initialize(model, prior, c0, config, rng, first_approach=world.first_approach)
+                uncertainty(filt, estimate_pose(filt))  # the estimate and the stopping rule after every contact
                 times[label] = time.perf_counter() - t0
                 for method in methods:
                     label = f"{method} {mode}, {n_threads} thread{'s' if n_threads > 1 else ''}"

@@ -16,6 +16,11 @@ def test_warmup_runs_every_stage_and_restores_threads():
         expected |= {f"{s} auto, {threads} threads" for s in ("filter", "random", "weight")}
     assert set(times) == expected and seen == list(times)
     assert all(t >= 0 for t in times.values())
+    # the estimate's and the stopping rule's kernels too (the app runs them after every contact)
+    from touchreg.core import _filter_kernels as FK
+
+    kernels = [FK.mode_kernel, FK.loo_inlier_serial] + ([FK.loo_inlier] if threads > 1 else [])
+    assert all(k.signatures for k in kernels)
 
 
 def test_tiny_model_is_a_closed_solid_with_a_grid():
