@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import _filter_kernels as FK
+from .force_normal import force_normal_log_likelihood
 from .free_space import free_space_log_likelihood
 from .noise import NoiseGrid, NoisePosterior, history_terms, hypotheses, noise_posterior
 
@@ -89,6 +90,14 @@ class MeasurementModel:
     free_space_floor: float = 0.02
     free_space_guard: float = 3.0
     free_space_width: float = 0.5
+    # Force-normal term (touchreg.core.force_normal; on with FilterConfig.force_normal): the measured contact force
+    # lies within the friction cone, half-angle atan(mu), around the outward normal of the touched surface; past
+    # atan(mu) + margin its likelihood falls off over width (rad), to the floor: the chance that a force is no
+    # contact normal (a slipping tip, a snag on an edge). mu = 0.4 covers the trials' 0.3 and dry steel on steel.
+    force_normal_friction: float = 0.4
+    force_normal_margin: float = 0.05
+    force_normal_width: float = 0.035
+    force_normal_floor: float = 0.05
 
     @property
     def log_outlier_density(self) -> float:
@@ -151,6 +160,9 @@ class FilterConfig:
     # Free-space evidence (docs/design.md, Estimator: free space): weigh particles by the paths the probe travelled
     # without a contact (the approach before each contact whose start is known, and guarded moves that missed).
     free_space: bool = False
+    # Force-normal evidence (docs/design.md, Estimator: force normal): weigh particles by the angle between each
+    # contact's measured force direction and the normal of the surface they put it on.
+    force_normal: bool = False
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -536,6 +548,9 @@ class RBPF:
         # that found no contact, (start, unit direction, length): the free paths (docs/design.md, free space)
         self.starts: list[np.ndarray] = [np.full(3, np.nan)]
         self.missed: list[tuple[np.ndarray, np.ndarray, float]] = []
+        # the measured force direction at each contact (robot frame, unit: the part's push on the tip), NaN where
+        # unknown (docs/design.md, force normal)
+        self.forces: list[np.ndarray] = [np.full(3, np.nan)]
         self.history: list[UpdateReport] = []
         self.prior_info_rotation = (
             np.linalg.inv(particles.cov[0]) if prior_info_rotation is None else prior_info_rotation
@@ -602,11 +617,40 @@ class RBPF:
         """The free-space term is on and some path is known (the move step's target then includes it)."""
         return self.config.free_space and (not np.isnan(np.asarray(self.starts)).all() or bool(self.missed))
 
+    def log_force_normal(self, anchor: np.ndarray, rotation: np.ndarray, contacts=None) -> np.ndarray:
+        """(J,) force-normal log-likelihood of the states ``(anchor, rotation)`` over the contacts with indices
+        ``contacts`` (default: all; those without a force direction count nothing)
+        (:func:`touchreg.core.force_normal.force_normal_log_likelihood`)."""
+        c, f = np.asarray(self.contacts), np.asarray(self.forces)
+        if contacts is not None:
+            c, f = c[contacts], f[contacts]
+        return force_normal_log_likelihood(self.model, anchor, rotation, self.c0, c, f, self.config.measurement)
+
+    @property
+    def uses_force_normal(self) -> bool:
+        """The force-normal term is on and some contact's force direction is known."""
+        return self.config.force_normal and not np.isnan(np.asarray(self.forces)).all()
+
+    def _log_extra(self, anchor: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """The terms beyond the contacts' distances that the resample-move target includes: free space and force
+        normal, where on and known."""
+        out = np.zeros(len(anchor))
+        if self.uses_free_space:
+            out = out + self.log_free_space(anchor, rotation)
+        if self.uses_force_normal:
+            out = out + self.log_force_normal(anchor, rotation)
+        return out
+
     def _reweigh_free(self, path) -> tuple[float, float]:
         """``w_j <- w_j f_j`` for one free path (no resampling); returns (log mean f under the previous weights,
         the effective sample size after)."""
         ps = self.particles
-        log_f = self.log_free_space(ps.anchor, ps.rotation, tuple(np.reshape(x, (1, -1)) for x in path))
+        return self._reweigh(self.log_free_space(ps.anchor, ps.rotation, tuple(np.reshape(x, (1, -1)) for x in path)))
+
+    def _reweigh(self, log_f: np.ndarray) -> tuple[float, float]:
+        """``w_j <- w_j exp(log_f_j)`` (no resampling); returns (log mean of ``exp(log_f)`` under the previous
+        weights, the effective sample size after)."""
+        ps = self.particles
         w_prev = ps.weights
         top = float(log_f.max())
         log_marg = float(np.log(np.sum(w_prev * np.exp(log_f - top)))) + top
@@ -623,6 +667,14 @@ class RBPF:
         if self.config.free_space:
             u, length = _approach_path(self.contacts[0], self.approaches[0], start)
             self._reweigh_free((start, u, np.array([length])))
+
+    def set_first_force(self, direction: np.ndarray) -> None:
+        """The force direction measured at the first contact (robot frame): with the force-normal term on, the
+        particles are weighed by it."""
+        self.forces[0] = _unit(_finite3(direction, "force direction"))
+        if self.config.force_normal:
+            ps = self.particles
+            self._reweigh(self.log_force_normal(ps.anchor, ps.rotation, [0]))
 
     def miss(self, start: np.ndarray, direction: np.ndarray, length: float) -> UpdateReport | None:
         """A guarded move from ``start`` (robot frame) along ``direction`` that travelled ``length`` without a
@@ -649,12 +701,14 @@ class RBPF:
         return self.particles.positions(self.contacts[-1] - self.c0)
 
     def update(self, contact: np.ndarray, approach: np.ndarray | None = None,
-               start: np.ndarray | None = None) -> UpdateReport:
+               start: np.ndarray | None = None, force_direction: np.ndarray | None = None) -> UpdateReport:
         """Absorb one contact (ball-centre position in robot coordinates), optionally with the direction
         the probe approached it from (robot frame; e.g. -z for a descending probe, or minus the
         measured contact force direction) and the point ``start`` (robot frame) where its straight approach
         began: with ``FilterConfig.free_space`` the weight then includes the free-space term of that path,
-        evaluated at the updated rotation (None: unknown, no term).
+        evaluated at the updated rotation (None: unknown, no term). ``force_direction``: the measured contact force
+        (robot frame, the part's push on the tip); with ``FilterConfig.force_normal`` the weight then includes the
+        force-normal term of this contact at the updated rotation (None: unknown, no term).
 
         The new contact is weighed and associated by the iterated EKF (:func:`contact_update`); then
         every particle's rotation is re-linearized over its whole history (:func:`refine_rotations`).
@@ -669,12 +723,16 @@ class RBPF:
             approach = np.asarray(approach, float).reshape(3)
             approach = approach / np.linalg.norm(approach)
         start = np.full(3, np.nan) if start is None else _finite3(start, "start")
+        force = np.full(3, np.nan) if force_direction is None else _unit(_finite3(force_direction, "force direction"))
         up = contact_update(ps.anchor, ps.rotation, ps.cov, disp, self.model, cfg.measurement, cfg.iekf_passes,
                             approach)
         log_lik = up.log_likelihood
         if cfg.free_space and not np.isnan(start).any():  # times f(eta_j) of the approach, at the updated rotation
             u, length = _approach_path(contact, approach, start)
             log_lik = log_lik + self.log_free_space(ps.anchor, up.rotation, (start[None], u[None], np.array([length])))
+        if cfg.force_normal and force_direction is not None:  # times g(theta_j) of this contact's force
+            log_lik = log_lik + force_normal_log_likelihood(self.model, ps.anchor, up.rotation, self.c0, contact[None],
+                                                            force[None], cfg.measurement)
         w_prev = ps.weights
         lmax = float(log_lik.max())
         lik = np.exp(log_lik - lmax)
@@ -688,6 +746,7 @@ class RBPF:
         self.contacts.append(contact)
         self.approaches.append(np.full(3, np.nan) if approach is None else approach)
         self.starts.append(start)
+        self.forces.append(force)
         self.log_likelihood += log_marg
         grid = cfg.noise
         target = cfg.schedule.count(self.n_contacts)
@@ -796,8 +855,9 @@ class RBPF:
         """The resampled set ``new``: equal weights, then ``steps`` resample-move steps; it becomes the filter's."""
         new.log_weight[:] = 0.0
         cfg = self.config
-        # the target includes the free-space terms of every past path, else moves walk back into forbidden poses
-        log_extra = self.log_free_space if self.uses_free_space else None
+        # the target includes the free-space terms of every past path, else moves walk back into forbidden poses,
+        # and the force-normal terms of every contact (the same reason)
+        log_extra = self._log_extra if self.uses_free_space or self.uses_force_normal else None
         extra = None if log_extra is None else log_extra(new.anchor, new.rotation)  # of the current states
         for _ in range(steps):
             self.acceptance = move_anchors(new, self.displacements, self.prior_info_rotation,
@@ -876,9 +936,12 @@ class RBPF:
         fresh.approaches[0] = self.approaches[0]
         if not np.isnan(self.starts[0]).any():
             fresh.set_first_start(self.starts[0])
+        if not np.isnan(self.forces[0]).any():
+            fresh.set_first_force(self.forces[0])
         for t in order:
-            a, s = self.approaches[t], self.starts[t]
-            fresh.update(self.contacts[t], None if np.isnan(a).any() else a, None if np.isnan(s).any() else s)
+            a, s, f = self.approaches[t], self.starts[t], self.forces[t]
+            fresh.update(self.contacts[t], None if np.isnan(a).any() else a, None if np.isnan(s).any() else s,
+                         None if np.isnan(f).any() else f)
         for m in self.missed:  # (the order of the evidence does not change the posterior)
             fresh.miss(*m)
         new = fresh.particles
@@ -889,6 +952,7 @@ class RBPF:
             fresh.contacts = [fresh.contacts[0]] + [self.contacts[t] for t in range(1, T)]
             fresh.approaches = list(self.approaches)
             fresh.starts = list(self.starts)
+            fresh.forces = list(self.forces)
             fresh.set_noise_index(self.noise_index)
             new = fresh.particles
         old = self.particles
@@ -910,6 +974,7 @@ class RBPF:
         other.contacts = [c.copy() for c in self.contacts]
         other.approaches = [a.copy() for a in self.approaches]
         other.starts = [s.copy() for s in self.starts]
+        other.forces = [f.copy() for f in self.forces]
         other.missed = list(self.missed)
         other.history = list(self.history)
         return other

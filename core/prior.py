@@ -107,10 +107,12 @@ def initialize(
     n: int | None = None,
     first_approach: np.ndarray | None = None,
     first_start: np.ndarray | None = None,
+    first_force: np.ndarray | None = None,
 ) -> RBPF:
     """An RBPF whose particles follow ``prior``, anchored at ``first_contact`` (robot coordinates);
     ``first_approach`` is the direction the probe approached it from (robot frame), if known, and ``first_start``
-    where that straight approach began (:meth:`RBPF.set_first_start`: the free-space term)."""
+    where that straight approach began (:meth:`RBPF.set_first_start`: the free-space term), ``first_force`` the force
+    direction measured at it (:meth:`RBPF.set_first_force`: the force-normal term)."""
     config = config or FilterConfig()
     rng = rng if rng is not None else np.random.default_rng()
     n = n or config.schedule.initial
@@ -146,4 +148,6 @@ def initialize(
                      approaches=filt.approach_array)
     if first_start is not None:
         filt.set_first_start(first_start)
+    if first_force is not None:
+        filt.set_first_force(first_force)
     return filt

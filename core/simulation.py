@@ -222,12 +222,35 @@ class World:
         self.rng = rng
         self.first_approach: np.ndarray | None = None
         self.first_start: np.ndarray | None = None  # where the first contact's descent began (automatic mode)
+        # The measured contact force direction (robot frame, unit), simulated only once ``force_rng`` is set (its own
+        # generator: with it unset the world draws exactly the numbers it always did): the true outward normal
+        # at the true contact, tilted against the approach's tangential part by a friction angle drawn uniformly
+        # in [0, atan(friction)], plus isotropic sensor noise of force_noise (rad) per component.
+        self.force_rng: np.random.Generator | None = None
+        self.friction = 0.3
+        self.force_noise = float(np.radians(1.0))
+        self.first_force: np.ndarray | None = None
+        self.last_force: np.ndarray | None = None  # of the latest contact made by ``touch``
 
     def _noisy(self, c: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
         c = c + self.scenario.noise * self.rng.standard_normal(3)
         if self.scenario.bias != 0.0:  # (skipped at 0: the default trials stay bit for bit as they were)
             c = c + self.scenario.bias * approach
         return c
+
+    def measure_force(self, ball_robot: np.ndarray, approach: np.ndarray) -> np.ndarray:
+        """The measured force direction (robot frame) of a contact whose exact ball centre is ``ball_robot`` and whose
+        probe moved along ``approach`` (robot frame) into it (class docstring; needs ``force_rng``)."""
+        g = self.force_rng
+        n = self.model.query(self.truth.to_object(ball_robot)[None]).normal[0] @ self.truth.R  # outward, robot
+        a = np.asarray(approach, float) / np.linalg.norm(approach)
+        a_t = a - (a @ n) * n
+        if np.linalg.norm(a_t) < 1e-6:  # straight in along the normal: friction can lean any way
+            a_t = np.cross(n, g.standard_normal(3))
+        t = -a_t / np.linalg.norm(a_t)  # friction opposes the tip's tangential motion
+        phi = g.uniform(0.0, np.arctan(self.friction))
+        f = np.cos(phi) * n + np.sin(phi) * t + self.force_noise * g.standard_normal(3)
+        return f / np.linalg.norm(f)
 
     def descent_start(self, xy_robot: np.ndarray) -> np.ndarray:
         """Where a descent at robot x-y begins: one part diagonal above the first contact."""
@@ -279,13 +302,17 @@ class World:
         if t.direction is not None:
             d = np.asarray(t.direction, float)
             c = self.straight(np.asarray(t.start, float), d)
-            return None if c is None else self._noisy(c, d)
-        if t.xy_offset is not None:
+        elif t.xy_offset is not None:
+            d = np.array([0.0, 0.0, -1.0])
             c = self.descend(self.c0_true[:2] + t.xy_offset)
-            return None if c is None else self._noisy(c, np.array([0.0, 0.0, -1.0]))
-        q = self.model.query(np.asarray(t.surface_point)[None])
-        ball = q.closest[0] + self.model.probe_radius * q.normal[0]
-        return self._noisy(self.truth.to_robot(ball), -(q.normal[0] @ self.truth.R))
+        else:
+            q = self.model.query(np.asarray(t.surface_point)[None])
+            c = self.truth.to_robot(q.closest[0] + self.model.probe_radius * q.normal[0])
+            d = -(q.normal[0] @ self.truth.R)
+        if c is None:
+            return None
+        self.last_force = None if self.force_rng is None else self.measure_force(c, d)
+        return self._noisy(c, d)
 
 
 def draw_world(model, scenario: Scenario, rng: np.random.Generator) -> tuple[World, Prior, np.ndarray]:
@@ -351,8 +378,15 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     arm, F/T sensor and contact detector), with the same ``truth``, ``first_approach`` and ``approach``."""
     rng = np.random.default_rng(seed)
     world, prior, c0 = (world_factory or draw_world)(model, scenario, rng)
+    force_normal = settings.config.force_normal
+    if force_normal:  # (its own stream: the world's draws stay as they are without the term)
+        if not hasattr(world, "measure_force"):
+            raise ValueError("the force-normal term needs a world that simulates the force direction")
+        world.force_rng = np.random.default_rng([seed, 0xF0])
+        world.first_force = world.measure_force(world.c0_true, world.first_approach)
     filt = initialize(model, prior, c0, settings.config, rng, first_approach=world.first_approach,
-                      first_start=getattr(world, "first_start", None))
+                      first_start=getattr(world, "first_start", None),
+                      first_force=world.first_force if force_normal else None)
     start_of = getattr(world, "start", None)  # where each touch's straight path began (None: no free path known)
     t_start = time.perf_counter()
     tol_t, tol_r = settings.tol_translation, settings.tol_rotation_deg
@@ -401,7 +435,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
                 if start is not None:  # the free-space evidence of the miss (recorded only, with the term off)
                     filt.miss(start, world.approach(touch), world.miss_length(touch))
         t0 = time.perf_counter()
-        filt.update(contact, world.approach(touch), start)
+        filt.update(contact, world.approach(touch), start, world.last_force if force_normal else None)
         update_s += time.perf_counter() - t0
     false_conv = None
     if m_declared is not None:

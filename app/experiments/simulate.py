@@ -324,6 +324,7 @@ def add_parser(sub) -> None:
     add_noise_arguments(p)
     add_approach_argument(p)
     add_free_space_argument(p)
+    add_force_normal_argument(p)
     p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes")
     add_scheduler_argument(p)
     p.add_argument("--json", type=Path, default=None, help="write trials and summary to this file")
@@ -379,6 +380,14 @@ def add_free_space_argument(p, default=None) -> None:
                         "Estimator: free space; off by default)")
 
 
+def add_force_normal_argument(p, default=None) -> None:
+    """``--force-normal``: weigh the particles by the measured contact force directions."""
+    p.add_argument("--force-normal", action="store_true", default=False if default is None else default,
+                   help="force-normal evidence: each contact's measured force direction (simulated: the true normal "
+                        "tilted within a friction cone, mu 0.3) rules out the poses that put it on a surface facing "
+                        "elsewhere (docs/design.md, Estimator: force normal; off by default; not with --hardware)")
+
+
 def add_scheduler_argument(p) -> None:
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
                    help="run the trials on this Dask scheduler's workers (pip install 'touchreg[cluster]'; "
@@ -390,7 +399,8 @@ def settings_from_args(args) -> TrialSettings:
                           schedule=ParticleSchedule(initial=args.particles,
                                                     floor=min(args.particle_floor, args.particles)),
                           noise=NoiseGrid() if args.noise_model == "learned" else None,
-                          free_space=bool(getattr(args, "free_space", False)))
+                          free_space=bool(getattr(args, "free_space", False)),
+                          force_normal=bool(getattr(args, "force_normal", False)))
     return TrialSettings(
         max_contacts=args.max_contacts,
         tol_translation=args.tol_translation,
@@ -429,6 +439,10 @@ def main(args: argparse.Namespace) -> int:
     if args.method not in METHODS:
         print(f"touchreg simulate: unknown method {args.method!r}; choose from {', '.join(METHODS)}",
               file=sys.stderr)
+        return 2
+    if args.hardware != "none" and args.force_normal:
+        print(f"touchreg simulate: --force-normal needs the simulated force direction of --hardware none (not "
+              f"{args.hardware})", file=sys.stderr)
         return 2
     if args.hardware != "none" and args.mode != "auto":
         print(f"touchreg simulate: --hardware {args.hardware} runs the automatic mode only: give --mode auto",

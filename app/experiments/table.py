@@ -51,6 +51,7 @@ from .simulate import (
     ClusterError,
     Experiment,
     add_approach_argument,
+    add_force_normal_argument,
     add_free_space_argument,
     add_noise_arguments,
     add_scheduler_argument,
@@ -116,6 +117,7 @@ SETTING_DEFAULTS: dict[str, object] = {
     **NOISE_DEFAULTS,
     "approach": "vertical",
     "free_space": False,
+    "force_normal": False,
 }
 SETTING_FLAGS = {k: "--" + k.replace("_", "-") for k in SETTING_DEFAULTS} | {"selector_options": "--selector-option"}
 RUN_FILE = "table1_run.json"  # the settings, written before the first trial
@@ -156,6 +158,7 @@ def add_parser(sub) -> None:
     add_noise_arguments(p, S)
     add_approach_argument(p, S)
     add_free_space_argument(p, S)
+    add_force_normal_argument(p, S)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -226,6 +229,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
     if meta.get("free_space"):
         lines += ["", "The filter weighs the particles by the free paths of the automatic approaches and the missed "
                       "guarded moves (--free-space; docs/design.md, Estimator: free space)."]
+    if meta.get("force_normal"):
+        lines += ["", "The filter weighs the particles by each contact's measured force direction (--force-normal; "
+                      "docs/design.md, Estimator: force normal)."]
     if meta.get("approach", "vertical") != "vertical":
         lines += ["", f"Automatic touches approach along the inward surface normal (--approach {meta['approach']}; "
                       "the paper's are vertical descents)."]
@@ -400,7 +406,8 @@ def read_run_file(out: Path) -> dict:
     try:
         run = json.loads(path.read_text())
         # a run started before a setting existed ran with its default (hardware, units and the noise came later)
-        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS, "approach": "vertical", "free_space": False}
+        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS, "approach": "vertical", "free_space": False,
+                 "force_normal": False}
         missing = set(SETTING_DEFAULTS) - set(run["settings"])
         if run.get("format") != 1 or set(run["settings"]) - set(SETTING_DEFAULTS) or missing - set(later):
             raise ValueError("unknown format")
@@ -452,6 +459,8 @@ def _invalid(s: dict) -> str | None:
             NOISE_DEFAULTS["contact_noise"], NOISE_DEFAULTS["contact_bias"]):
         return (f"with --hardware {s['hardware']} the contact error comes out of the cell; --contact-noise and "
                 "--contact-bias set the Gaussian draw only (--hardware none)")
+    if s["hardware"] != "none" and s["force_normal"]:
+        return f"--force-normal needs the simulated force direction of --hardware none (not {s['hardware']})"
     if s["approach"] not in APPROACHES:
         return f"unknown approach {s['approach']!r}; choose from {', '.join(APPROACHES)}"
     try:
@@ -554,6 +563,7 @@ def main(args: argparse.Namespace) -> int:
         "wall_seconds": wall, "settings": settings.config.to_dict(), "selector_options": s["selector_options"],
         "hardware": s["hardware"], "units": s["units"],
         **{k: s[k] for k in NOISE_DEFAULTS}, "approach": s["approach"], "free_space": s["free_space"],
+        "force_normal": s["force_normal"],
     }
     rows = cell_rows(records, s["objects"], s["modes"], s["methods"], s["max_contacts"], s["hardware"])
     for p in write_outputs(out, rows, records, meta):
