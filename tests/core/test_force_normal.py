@@ -222,3 +222,30 @@ def test_the_force_needs_its_own_stream(big_box):
         outs.append(np.array([np.full(3, np.nan) if c is None else c for c in cs]))
         assert (world.last_force is None) != with_force
     np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_the_move_target_combines_free_space_and_force_normal(plate_model):
+    """With both terms on, the resample-move target's extra term is the sum of both over every stored path and
+    contact; with one of them on, that one alone."""
+    flat = np.abs(plate_model.face_normals[:, 2]) > 0.9
+    prior = auto_prior((0.0, 0.0), halfwidth=8.0, std_deg=2.0, face_mask=flat)
+    c0 = np.array([0.0, 0.0, 2.5])
+    filters = {}
+    for fs, fn in ((True, True), (True, False), (False, True)):
+        config = FilterConfig(schedule=ParticleSchedule(initial=300, floor=300), free_space=fs, force_normal=fn)
+        filt = initialize(plate_model, prior, c0, config, np.random.default_rng(3), first_approach=-UP,
+                          first_start=c0 + 20.0 * UP, first_force=UP)
+        for k in range(3):
+            c = c0 + np.array([3.0 * k - 4.0, 2.0 - k, 0.0])
+            filt.update(c, -UP, c + 20.0 * UP, UP)
+        filters[fs, fn] = filt
+    both = filters[True, True]
+    ps = both.prior_particles  # (top and underside states: both terms vary over them)
+    fs_term, fn_term = both.log_free_space(ps.anchor, ps.rotation), both.log_force_normal(ps.anchor, ps.rotation)
+    assert np.ptp(fs_term) > 1.0 and np.ptp(fn_term) > 1.0
+    np.testing.assert_allclose(both._log_extra(ps.anchor, ps.rotation), fs_term + fn_term, rtol=0, atol=1e-12)
+    only_fs, only_fn = filters[True, False], filters[False, True]
+    assert only_fs.uses_free_space and not only_fs.uses_force_normal
+    assert only_fn.uses_force_normal and not only_fn.uses_free_space
+    np.testing.assert_allclose(only_fs._log_extra(ps.anchor, ps.rotation), fs_term, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(only_fn._log_extra(ps.anchor, ps.rotation), fn_term, rtol=0, atol=1e-12)
