@@ -671,7 +671,7 @@ class RBPF:
     def set_first_force(self, direction: np.ndarray) -> None:
         """The force direction measured at the first contact (robot frame): with the force-normal term on, the
         particles are weighed by it."""
-        self.forces[0] = _unit(_finite3(direction, "force direction"))
+        self.forces[0] = _unit(_finite3(direction, "force direction"), "a force direction")
         if self.config.force_normal:
             ps = self.particles
             self._reweigh(self.log_force_normal(ps.anchor, ps.rotation, [0]))
@@ -723,7 +723,8 @@ class RBPF:
             approach = np.asarray(approach, float).reshape(3)
             approach = approach / np.linalg.norm(approach)
         start = np.full(3, np.nan) if start is None else _finite3(start, "start")
-        force = np.full(3, np.nan) if force_direction is None else _unit(_finite3(force_direction, "force direction"))
+        force = (np.full(3, np.nan) if force_direction is None
+                 else _unit(_finite3(force_direction, "force direction"), "a force direction"))
         up = contact_update(ps.anchor, ps.rotation, ps.cov, disp, self.model, cfg.measurement, cfg.iekf_passes,
                             approach)
         log_lik = up.log_likelihood
@@ -987,10 +988,10 @@ def _finite3(x, name: str) -> np.ndarray:
     return x
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
+def _unit(x: np.ndarray, name: str = "a path direction") -> np.ndarray:
     n = float(np.linalg.norm(x))
     if not n > 0.0:
-        raise ValueError("a path direction must be non-zero")
+        raise ValueError(f"{name} must be non-zero")
     return x / n
 
 

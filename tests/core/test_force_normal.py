@@ -147,8 +147,11 @@ def test_force_normal_off_only_records(plate_model):
     np.testing.assert_array_equal(a.particles.log_weight, b.particles.log_weight)
     np.testing.assert_array_equal(a.particles.anchor, b.particles.anchor)
     assert np.isnan(np.asarray(b.forces)).all() and not np.isnan(np.asarray(a.forces)).any()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="a force direction must be non-zero"):
         a.update(c0, -UP, None, np.zeros(3))
+    with pytest.raises(ValueError, match="force direction must be a finite"):
+        a.update(c0, -UP, None, np.array([0.0, np.nan, 1.0]))
+    assert a.n_contacts == 5  # (refused before anything was absorbed)
 
 
 BIG = np.array([20.0, 15.0, 10.0])  # half extents of the simulated part
