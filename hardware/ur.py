@@ -403,6 +403,7 @@ class URConnection:
         self._stop = threading.Event()
         self._users = 0
         self.state: URState | None = None
+        self.clock_offset: float | None = None  # smallest (receipt - controller timestamp) seen: generated()
         self.connected = False
         self.version: tuple[int, int, int, int] | None = None
         self.names: tuple[str, ...] = ()
@@ -673,6 +674,11 @@ class URConnection:
         force = vals.get("actual_TCP_force")
         with self._cond:
             self.seq += 1
+            offset = now - float(vals["timestamp"])
+            prev = self.state
+            if self.clock_offset is None or offset < self.clock_offset or (
+                    prev is not None and float(vals["timestamp"]) < prev.timestamp):  # (a controller restart)
+                self.clock_offset = offset
             st = URState(now, self.seq, float(vals["timestamp"]), np.array(vals["actual_TCP_pose"]),
                          np.array(vals["actual_TCP_speed"]), None if force is None else np.array(force),
                          int(vals["robot_mode"]), int(vals["safety_mode"]), vals.get("safety_status"),
@@ -685,6 +691,12 @@ class URConnection:
             self._cond.notify_all()
         for fn in self._listeners:
             fn(st)
+
+    def generated(self, st: URState) -> float:
+        """When the controller made package ``st``, on this host's clock (``time.monotonic()``): its timestamp plus
+        the smallest receipt delay seen. Not the receipt time: a reader thread that ran late on a busy host receives
+        a backlog of old packages at once, and an old "stopped, still" received after a command is no news of it."""
+        return st.timestamp + (self.clock_offset if self.clock_offset is not None else st.t - st.timestamp)
 
     def _lost(self, err: HardwareError) -> None:
         """Connection lost or corrupt: stop the arm through the script socket, drop RTDE, reconnect later."""
@@ -976,7 +988,7 @@ class URArm:
             # (still: a stopped program leaves the arm decelerating — stopl(0.5) from 100 mm/s for 0.2 s — and that
             # motion, seen after the next program is sent, would count as the next program running; it then "ended"
             # short of its target, planned from where the arm was not going to stop)
-            return (s is not None and s.t > after and s.runtime_state == RuntimeState.STOPPED
+            return (s is not None and self.conn.generated(s) > after and s.runtime_state == RuntimeState.STOPPED
                     and float(np.linalg.norm(s.tcp_speed[:3])) <= 1e-4)
 
         c, st = self._cmd, self.conn.state
