@@ -110,7 +110,6 @@ class ScriptedOperator:
         self.last_start: np.ndarray | None = None  # where it began
         # (start, direction, free length) of the last guarded move when it found nothing on a free path, else None
         self.last_miss: tuple[np.ndarray, np.ndarray, float] | None = None
-        self._clear_above: np.ndarray | None = None  # an approach start the probe went back to: clear straight up
 
     # -- geometry through the operator's eyes --------------------------------------------------------------
     def to_robot(self, p_object) -> np.ndarray:
@@ -142,9 +141,17 @@ class ScriptedOperator:
         """The rig's guarded move, its unit direction kept as the contact's approach (the filter's facing term)."""
         res = self.rig.guarded(direction, max_travel=max_travel)
         self.last_approach, self.last_start = res.direction, res.start
-        free = res.reason == "no_contact" and res.start is not None and res.free_travel is not None
-        self.last_miss = (res.start, res.direction, res.free_travel) if free else None
+        self.last_miss = None if res.free_travel is None else (res.start, res.direction, res.free_travel)
         return res
+
+    def _retrace(self, res, start: np.ndarray) -> None:
+        """After a guarded move from ``start``: back along it to the start, the way the probe came (its drop from
+        above and its approach were just travelled, so the next travel goes straight up from there). Up from where
+        the touch ended is not that: a touch that ran under an edge of the true part (no table under a simulated one)
+        has the part above it, and out along the nearest face's normal, in a concave corner, runs into the next
+        face. After stale force data the arm stays (blind)."""
+        if res.reason not in ("stale", "sensor"):
+            self.rig.move_to(start, self.speed)
 
     def indicate(self, contact_robot: np.ndarray) -> np.ndarray:
         """The point the operator clicks: within +-click_error (x, y) of the true contact, on the surface."""
@@ -191,12 +198,8 @@ class ScriptedOperator:
         self.travel_to(start)
         self.stats.touches += 1
         res = self._guarded(-n_r, max_travel=float(np.linalg.norm(start - p_r)) + 2.0 * self.standoff)
-        if leave and res.reason not in ("stale", "sensor"):  # (blind after stale force data: the arm stays)
-            # leave the way the probe came, back to the start, whose drop from above was checked clear: the next
-            # travel goes straight up from there (out along the nearest face's normal, in a concave corner, ran into
-            # the next face)
-            self.rig.move_to(start, self.speed)
-            self._clear_above = start
+        if leave:
+            self._retrace(res, start)
         if not res.ok:
             self.stats.misses += 1
             return None
@@ -239,11 +242,7 @@ class ScriptedOperator:
         self.travel_to(start, z_safe=z)
         self.stats.touches += 1
         res = self._guarded(direction, max_travel=2.0 * self.model.scale)
-        if res.reason not in ("stale", "sensor"):  # (after stale force data the arm stays: blind)
-            # Leave the way the probe came: back along the approach to its start, whose drop and approach were just
-            # travelled. Up from where the touch ended is not that: a touch that ran under an edge of the true part
-            # (no table under a simulated one) has the part above it, and the next travel starts with a move up.
-            self.rig.move_to(start, self.speed)
+        self._retrace(res, start)
         if not res.ok:
             self.stats.misses += 1
             return None
@@ -256,8 +255,8 @@ class ScriptedOperator:
         along its true normal (after a touch on a wall, straight up in the robot frame can run into the
         part: the part is tilted). Automatic mode: the last move was a descent; up is the way out."""
         tip = self.rig.arm.tip_position()
-        at_start, self._clear_above = (self._clear_above is not None
-                                       and np.linalg.norm(tip - self._clear_above) < 0.1), None
+        # back at the start of the last guarded move (_retrace): straight up is clear from there
+        at_start = self.last_start is not None and np.linalg.norm(tip - self.last_start) < 0.1
         if z_safe is None and not at_start:
             p = self.to_object(tip)
             q = self.model.query(p[None])

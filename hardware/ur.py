@@ -1136,8 +1136,8 @@ class URForceSensor(BufferedSensor):
 
     On e-Series this is the wrist sensor, payload-compensated; on CB3 it is estimated from the joint
     currents (coarse: use an external sensor there).  Sample times are the controller's timestamps mapped to
-    ``time.monotonic()`` with the smallest receipt offset seen, so a burst after a network hiccup keeps the
-    controller's spacing.
+    ``time.monotonic()`` with the smallest receipt offset seen (:meth:`URConnection.generated`), so a burst after a
+    network hiccup keeps the controller's spacing.
     """
 
     device_name = "UR wrist F/T"
@@ -1147,7 +1147,6 @@ class URForceSensor(BufferedSensor):
         super().__init__(capacity=capacity)
         self.conn = config if isinstance(config, URConnection) else connect(config)
         self.url = f"ur:{self.conn.config.host}"
-        self._offset: float | None = None
         self._last_t = -np.inf
         self._running = False
         self.conn.add_listener(self._on_state)
@@ -1179,10 +1178,7 @@ class URForceSensor(BufferedSensor):
     def _on_state(self, st: URState) -> None:
         if not self._running or st.tcp_force is None:
             return
-        offset = st.t - st.timestamp
-        if self._offset is None or offset < self._offset:
-            self._offset = offset
-        t = max(st.timestamp + self._offset, self._last_t + 1e-6)
+        t = max(self.conn.generated(st), self._last_t + 1e-6)
         self._last_t = t
         v = np.asarray(st.tcp_force, float) * self.conn.config.force_sign
         self._publish(np.array([t]), v[None, :])

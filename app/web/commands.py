@@ -516,7 +516,7 @@ class Commands:
             if not res.ok:
                 self.clients.notify(client_id, "No contact", res.message, "orange")
                 started = self.session.view.phase in ("running", "converged")
-                if res.reason == "no_contact" and res.free_travel is not None and started:
+                if res.free_travel is not None and started:  # (set for a no_contact on a free path only)
                     self.miss(client_id, res.start, res.direction, res.free_travel)
 
         return self._run_motion(client_id, "descent", go)
