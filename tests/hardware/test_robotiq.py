@@ -74,10 +74,15 @@ def test_loop_backlog_with_faults_delivers_every_good_frame_in_order() -> None:
     feeder = threading.Thread(target=link.write, args=(b"".join(chunks),), daemon=True)
     feeder.start()  # loop:// holds 4 KB: the writer blocks until the driver reads
     try:
-        assert wait_for(lambda: sensor.health().frames >= len(good))
+        # the health when the last good frame is in: the feed then ends, and 0.2 s later the sensor rightly reports
+        # a stall (read after the checks below it could say STALLED on a busy machine)
+        def all_in():
+            h = sensor.health()
+            return h if h.frames >= len(good) else None
+
+        h = wait_for(all_in)
         idx, _ = delivered_indices(sensor)
         assert idx.tolist() == good  # every good frame, nothing else, in order
-        h = sensor.health()
         assert n_corrupt >= 30 and h.crc_errors >= n_corrupt
         assert h.state is SensorState.STREAMING
     finally:
