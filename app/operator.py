@@ -45,10 +45,11 @@ class Target(Protocol):
     def view(self) -> View: ...
 
     def start(self, first_contact: np.ndarray, indicated_point: np.ndarray | None,
-              approach: np.ndarray | None = None, start: np.ndarray | None = None) -> None: ...
+              approach: np.ndarray | None = None, start: np.ndarray | None = None,
+              wrench: np.ndarray | None = None) -> None: ...
 
     def confirm(self, contact: np.ndarray, approach: np.ndarray | None = None,
-                start: np.ndarray | None = None) -> None: ...
+                start: np.ndarray | None = None, wrench: np.ndarray | None = None) -> None: ...
 
     def miss(self, start: np.ndarray, direction: np.ndarray, length: float) -> None: ...
 
@@ -65,11 +66,12 @@ class SessionTarget:
     def view(self) -> View:
         return self.session.view
 
-    def start(self, first_contact, indicated_point, approach=None, start=None) -> None:
-        self.session.start(first_contact, indicated_point, source=self.source, approach=approach, start=start)
+    def start(self, first_contact, indicated_point, approach=None, start=None, wrench=None) -> None:
+        self.session.start(first_contact, indicated_point, source=self.source, wrench=wrench, approach=approach,
+                           start=start)
 
-    def confirm(self, contact, approach=None, start=None) -> None:
-        self.session.add_contact(contact, source=self.source, approach=approach, start=start)
+    def confirm(self, contact, approach=None, start=None, wrench=None) -> None:
+        self.session.add_contact(contact, source=self.source, wrench=wrench, approach=approach, start=start)
 
     def miss(self, start, direction, length) -> None:
         self.session.miss(start, direction, length, source=self.source)
@@ -108,6 +110,7 @@ class ScriptedOperator:
         self.stats = OperatorStats()
         self.last_approach: np.ndarray | None = None  # unit direction of the last guarded move (robot frame)
         self.last_start: np.ndarray | None = None  # where it began
+        self.last_wrench: np.ndarray | None = None  # the wrench of its contact (the rig's pending one)
         # (start, direction, free length) of the last guarded move when it found nothing on a free path, else None
         self.last_miss: tuple[np.ndarray, np.ndarray, float] | None = None
 
@@ -141,6 +144,8 @@ class ScriptedOperator:
         """The rig's guarded move, its unit direction kept as the contact's approach (the filter's facing term)."""
         res = self.rig.guarded(direction, max_travel=max_travel)
         self.last_approach, self.last_start = res.direction, res.start
+        pending = self.rig.pending if res.ok else None  # (not rig.state(): it reads the arm, a noise draw)
+        self.last_wrench = None if pending is None else pending.wrench
         self.last_miss = None if res.free_travel is None else (res.start, res.direction, res.free_travel)
         return res
 
@@ -286,7 +291,8 @@ class ScriptedOperator:
         mode = view.settings.mode
         if view.phase == "ready":
             c0 = self.first_touch()
-            self.target.start(c0, self.indicate(c0) if mode == "human" else None, self.last_approach, self.last_start)
+            self.target.start(c0, self.indicate(c0) if mode == "human" else None, self.last_approach, self.last_start,
+                              self.last_wrench)
         skips = 0
         z_auto = None
         while not self.stop_event.is_set():
@@ -318,7 +324,7 @@ class ScriptedOperator:
                 self.target.skip()
                 continue
             skips = 0
-            self.target.confirm(contact, self.last_approach, self.last_start)
+            self.target.confirm(contact, self.last_approach, self.last_start, self.last_wrench)
         return self.target.view()
 
 

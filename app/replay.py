@@ -84,12 +84,14 @@ def replay(log: str | Path, suggest: bool | None = None, **overrides) -> ReplayR
     first, rest = state.contacts[0], state.contacts[1:]
     sess._next_id = first.id
     indicated = state.indicated_point if settings.mode == "human" else None
-    sess.start(first.position, indicated, source=first.source, approach=first.approach, start=first.start)
+    sess.start(first.position, indicated, source=first.source, wrench=first.wrench, approach=first.approach,
+               start=first.start)
     recs = [first, *rest]
     for k, rec in enumerate(recs):
         if k > 0:
             sess._next_id = rec.id
-            sess.add_contact(rec.position, source=rec.source, approach=rec.approach, start=rec.start)
+            sess.add_contact(rec.position, source=rec.source, wrench=rec.wrench, approach=rec.approach,
+                             start=rec.start)
         # the misses after this contact, before the next: a status is logged after each, the last one for this step
         nxt = recs[k + 1].id if k + 1 < len(recs) else float("inf")
         for m in (m for m in state.misses if rec.id < m.id < nxt):

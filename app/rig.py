@@ -150,7 +150,10 @@ class PendingContact:
 
     serial: int  # increments with every detection
     position: np.ndarray | None  # tip (ball centre) at detection, robot frame; None: manual arm, not typed
-    wrench: np.ndarray  # (6,) bias-subtracted at detection
+    # (6,) bias-subtracted, robot axes: of the peak-force sample (a guarded move's, the probe pressed and settled; a
+    # monitor detection's, followed while the contact lasts), the contact force whose direction the force-normal
+    # term reads
+    wrench: np.ndarray
     t: float  # time.monotonic() of the detection
     source: str  # "detector" (monitor onset) | "guarded" (guarded move) | "manual"
     approach: np.ndarray | None = None  # unit direction of the guarded move that found it (robot frame), else None
@@ -200,6 +203,7 @@ class Rig:
         self.lock = threading.RLock()
         self.pending: PendingContact | None = None
         self._serial = 0
+        self._monitor_onset: tuple[int, object] = (-1, None)  # (pending serial, the monitor's onset event) it came from
         self._busy: str | None = None
         self._jogging = False
         self._abort_kind: ContactEventKind | None = None
@@ -280,7 +284,8 @@ class Rig:
                 if ev.kind is ContactEventKind.ONSET and self._busy is None:
                     if self._jogging and self.can_move:
                         self.arm.stop()  # a jog into the part stops at the contact, like a guarded jog
-                    self._set_pending(ev.wrench, "detector", self._tip_at(ev.t))
+                    pend = self._set_pending(ev.wrench, "detector", self._tip_at(ev.t))
+                    self._monitor_onset = (pend.serial, ev)
                 elif ev.is_abort:
                     self._abort_kind = ev.kind
                     self._abort_baseline = det.baseline.copy()
@@ -290,6 +295,9 @@ class Rig:
             if det.state is DetectorState.ABORTED:
                 self._maybe_rebias()
             p = self.pending
+            if (p is not None and det.state is DetectorState.CONTACT and self._monitor_onset[0] == p.serial
+                    and self._monitor_onset[1] is det.onset and not np.array_equal(p.wrench, det.peak_wrench)):
+                self.pending = p = replace(p, wrench=det.peak_wrench.copy())  # pressed harder: a clearer direction
             if p is not None and p.position is not None and det.state is not DetectorState.CONTACT:
                 tip = self._tip()
                 if tip is not None and np.linalg.norm(tip - self.pending.position) > self.pending_radius:
@@ -496,7 +504,8 @@ class Rig:
                                        f"({self.workspace.describe()})")
         if res.ok:
             with self.lock:
-                wr = res.onset.wrench if res.onset is not None else np.zeros(6)
+                wr = (res.peak_wrench if res.peak_wrench is not None
+                      else res.onset.wrench if res.onset is not None else np.zeros(6))
                 self._set_pending(wr, "guarded", res.position, res.direction, res.start)
         return res
 

@@ -3,7 +3,7 @@ the Session, the scripted operator and the simulated rig (arm, F/T sensor, conta
 ``touchreg serve`` runs it without a browser.
 
     python bench/app_auto.py --seeds 0-15 [--object demo] [--mode auto|human] [--approach normal-wide]
-                             [--set free_space=false] [--workers 2] [--json out.json]
+                             [--set free_space=false] [--rig-friction 0.3] [--workers 2] [--json out.json]
 
 Per seed: declared or not (and why not), contacts, guarded moves that found nothing, suggestions skipped, the true
 errors at the end, and the wall time. ``--set KEY=VALUE`` overrides a session setting (e.g. ``free_space=false``).
@@ -30,15 +30,18 @@ def _value(text: str):
     return text
 
 
-def run_seed(seed: int, obj: str, approach: str, overrides: dict, max_contacts: int, mode: str = "auto") -> dict:
+def run_seed(seed: int, obj: str, approach: str, overrides: dict, max_contacts: int, mode: str = "auto",
+             rig_friction: float = 0.0) -> dict:
     from touchreg.app.operator import register
     from touchreg.app.rig import simulated_rig
     from touchreg.app.session import Session, SessionSettings
     from touchreg.core.estimate import true_errors
+    from touchreg.hardware.sim import SimSensorConfig
 
     settings = SessionSettings(object=obj, mode=mode, seed=seed, probe_radius=1.0, approach=approach, **overrides)
     sess = Session(settings)
-    rig = simulated_rig(sess.model, sess.scenario, seed=seed, realtime=False).start()
+    rig = simulated_rig(sess.model, sess.scenario, seed=seed, realtime=False,
+                        sensor=SimSensorConfig(friction=rig_friction)).start()
     t0 = time.perf_counter()
     error = None
     op = None
@@ -78,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", default="auto", choices=("auto", "human"))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--max-contacts", type=int, default=60)
+    p.add_argument("--rig-friction", type=float, default=0.0, metavar="MU",
+                   help="the simulated contact's Coulomb friction against sliding (default 0: the force is normal)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -90,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = _seeds(args.seeds)
     rows = []
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
-        futs = [pool.submit(run_seed, s, args.object, args.approach, overrides, args.max_contacts, args.mode)
+        futs = [pool.submit(run_seed, s, args.object, args.approach, overrides, args.max_contacts, args.mode,
+                            args.rig_friction)
                 for s in seeds]
         for f in futs:
             r = f.result()
@@ -107,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(summary))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"settings": {"object": args.object, "mode": args.mode, "approach": args.approach, **overrides},
+            json.dump({"settings": {"object": args.object, "mode": args.mode, "approach": args.approach,
+                                    "rig_friction": args.rig_friction, **overrides},
                        "summary": summary, "rows": rows}, fh, indent=1)
     return 0
 

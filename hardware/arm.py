@@ -174,6 +174,9 @@ class GuardedMoveResult:
     coarse_position: np.ndarray | None = None
     onset: ContactEvent | None = None
     peak_force: float = 0.0
+    # the bias-subtracted wrench (robot axes as the sensor gives them) of the peak-force sample: the probe pressed and
+    # settled, so its force direction is the contact's (the onset's, at the threshold, is mostly noise)
+    peak_wrench: np.ndarray | None = None
     threshold: float = float("nan")  # F_on of the final approach
     sigma: float = float("nan")
     start: np.ndarray | None = None  # tip where the move began
@@ -374,8 +377,8 @@ def guarded_move(arm: MotionArm, sensor: ForceSensor, direction: np.ndarray,
         if cfg.back_off:
             arm.move_relative(-d * cfg.back_off, cfg.coarse_speed)
         return GuardedMoveResult(True, "contact", "contact", d, position=pos, coarse_position=coarse_pos,
-                                 onset=onset, peak_force=det.peak_force, threshold=det.f_on, sigma=det.sigma,
-                                 start=start)
+                                 onset=onset, peak_force=det.peak_force, peak_wrench=det.peak_wrench.copy(),
+                                 threshold=det.f_on, sigma=det.sigma, start=start)
     except _Abort as ab:
         message = ab.message
         if ab.reason == "overforce" and ab.event is not None:  # the detector's f_max: unload the probe

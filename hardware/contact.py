@@ -119,6 +119,7 @@ class ContactDetector:
         self._last_t: float | None = None
         self._filt: deque[float] = deque(maxlen=max(1, self.config.filter_taps))
         self.peak_force = 0.0
+        self.peak_wrench = np.zeros(6)  # the bias-subtracted wrench of the peak_force sample (its direction)
         self.onset: ContactEvent | None = None
         self.abort: ContactEvent | None = None  # what put the detector in ABORTED (overforce or stale)
 
@@ -224,7 +225,7 @@ class ContactDetector:
             if self._run >= cfg.debounce:
                 self.state = DetectorState.CONTACT
                 self._run = 0
-                self.peak_force = s
+                self.peak_force, self.peak_wrench = s, dv.copy()
                 ev = ContactEvent(ContactEventKind.ONSET, self._crossing(self.f_on), w.t, w.seq, s, dv.copy())
                 self.onset = ev
                 return ev
@@ -237,7 +238,8 @@ class ContactDetector:
         return None
 
     def _contact_step(self, w: Wrench, s: float, dv: np.ndarray) -> ContactEvent | None:
-        self.peak_force = max(self.peak_force, s)
+        if s > self.peak_force:
+            self.peak_force, self.peak_wrench = s, dv.copy()
         if s < self.f_off:
             if self._run == 0:
                 # interpolate the release crossing of F_off (signal falling): reuse _crossing on -s

@@ -184,7 +184,7 @@ class Session:
                 raise SessionError("the mesh units can only change before the first touch: reset first")
             refilter = any(getattr(new, k) != getattr(self.settings, k)
                            for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_z", "noise_model",
-                                     "probe_radius", "free_space"))
+                                     "probe_radius", "free_space", "force_normal", "friction"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
                 if (new.mode, new.probe_radius, new.units, new.approach) != (
                         self.settings.mode, self.settings.probe_radius, self.settings.units, self.settings.approach):
@@ -274,7 +274,11 @@ class Session:
 
     def _initialize(self, prior: Prior, first: ContactRecord) -> RBPF:
         return initialize(self.model, prior, first.position, self.settings.filter_config(), rng=self._rng(1, first.id),
-                          first_approach=first.approach, first_start=first.start)
+                          first_approach=first.approach, first_start=first.start, first_force=self._force(first))
+
+    def _force(self, rec: ContactRecord) -> np.ndarray | None:
+        """The force direction the filter reads for ``rec``: None unless the force-normal setting is on."""
+        return rec.force_direction() if self.settings.force_normal else None
 
     def _check_position(self, position) -> np.ndarray:
         try:
@@ -309,7 +313,7 @@ class Session:
     def _updated(self, filt: RBPF, rec: ContactRecord) -> RBPF:
         new = filt.snapshot()
         new.rng = self._rng(2, rec.id)
-        new.update(rec.position, rec.approach, rec.start)
+        new.update(rec.position, rec.approach, rec.start, force_direction=self._force(rec))
         return new
 
     def _missed(self, filt: RBPF, rec: MissRecord) -> RBPF:
@@ -323,7 +327,7 @@ class Session:
         """The id of the newest contact or miss: it keys the next suggestion."""
         return max([self.contacts[-1].id, *(m.id for m in self.misses[-1:])])
 
-    def prepare(self, position, source: str = "operator", approach=None, start=None) -> bool:
+    def prepare(self, position, source: str = "operator", approach=None, start=None, wrench=None) -> bool:
         """Speculatively compute what confirming a contact at ``position`` would give (see
         :mod:`touchreg.app.session`). Returns True if a result was prepared. Nothing is logged or committed."""
         with self.lock:
@@ -331,11 +335,11 @@ class Session:
                 return False
             p = self._check_position(position)
             a, s0 = self._check_approach(approach), self._check_start(start)
-            key = self._prepared_key(p, a, s0)
+            rec = ContactRecord(self._next_id, p, source, wrench_tuple(wrench), approach=a, start=s0)
+            key = self._prepared_key(rec)
             if self._prepared is not None and self._prepared[0] == key:
                 return True
             filt = self.filt.snapshot()  # computed outside the lock: the UI keeps reading the session
-            rec = ContactRecord(self._next_id, p, source, approach=a, start=s0)
         t0 = time.perf_counter()
         new = self._updated(filt, rec)
         derived = self._derive(new, rec.id, t0=t0)
@@ -345,14 +349,16 @@ class Session:
             self._prepared = (key, new, derived)
             return True
 
-    def _prepared_key(self, p: np.ndarray, a: np.ndarray | None, s0: np.ndarray | None) -> tuple:
-        return (self.version, self._next_id, p.tobytes(), None if a is None else a.tobytes(),
-                None if s0 is None else s0.tobytes())
+    def _prepared_key(self, rec: ContactRecord) -> tuple:
+        """What a prepared update depends on besides the state: the contact as the filter reads it."""
+        return (self.version, self._next_id, *(None if v is None else np.asarray(v, float).tobytes()
+                                               for v in (rec.position, rec.approach, rec.start, self._force(rec))))
 
     def add_contact(self, position, source: str = "operator", wrench=None, approach=None, start=None) -> Derived:
         """Absorb a contact (probe ball centre, robot frame; ``approach``: the unit direction the probe came
-        from, when known, and ``start`` where its guarded move began): logged first, then the filter update, the
-        estimate and the next suggestion. Returns the new :class:`Derived`."""
+        from, when known, and ``start`` where its guarded move began; ``wrench``: the bias-subtracted F/T reading in
+        robot axes, whose force direction the force-normal term reads when that setting is on): logged first, then
+        the filter update, the estimate and the next suggestion. Returns the new :class:`Derived`."""
         with self.lock:
             if self.filt is None:
                 raise SessionError("start the registration first (touch the part, click that spot, start)")
@@ -361,7 +367,7 @@ class Session:
                 raise SessionError(f"contact limit ({self.settings.max_contacts}) reached: export or reset")
             a, s0 = self._check_approach(approach), self._check_start(start)
             rec = ContactRecord(self._next_id, p, source, wrench_tuple(wrench), time.time(), a, s0)
-            key = self._prepared_key(p, a, s0)
+            key = self._prepared_key(rec)
             self._next_id += 1
             t0 = time.perf_counter()
             with self._logged("contact", **rec.to_json()):

@@ -58,8 +58,13 @@ LIMITS: dict[str, Limit] = {
     "sigma_f": Limit(0.01, 10.0, "mm"),
     "sigma_z": Limit(0.0, 10.0, "mm"),
     "max_contacts": Limit(2, 1000, "contacts", integer=True),
+    "friction": Limit(0.0, 1.5),
 }
 MODES = ("human", "auto")
+# The smallest contact force (N) whose direction the force-normal term reads. A guarded move settles at ~1.1 N on the
+# simulated rig (its detector fires at ~0.5-0.7 N); at 0.05 N of noise per axis that direction is within ~4 degrees,
+# well inside the friction cone (25 degrees at the default friction 0.4).
+FORCE_DIRECTION_MIN_N = 0.75
 NOISE_MODELS = ("fixed", "learned")
 
 
@@ -110,6 +115,13 @@ class SessionSettings:
     # finds nothing tells the filter nothing, and an automatic registration planned under a wrong pose can ask for the
     # same empty approach again and again.
     free_space: bool = True
+    # force-normal evidence (docs/design.md, "Estimator: force normal"): the direction of each contact's force says
+    # which way the touched face looks. Off by default: it is only as good as the friction cone, and a cone narrower
+    # than the real friction gave false declarations in simulation (docs/results/force-normal.md).
+    force_normal: bool = False
+    # the Coulomb coefficient between probe and part (the cone's half-angle is atan(friction)); set it no lower than
+    # the real one
+    friction: float = 0.4
 
     def __post_init__(self) -> None:
         from ..catalogue import METHODS, make_selector
@@ -130,8 +142,9 @@ class SessionSettings:
             object.__setattr__(self, name, _checked(name, value, limit))
         if self.approach not in APPROACHES:
             raise SettingsError(f"approach must be one of {', '.join(APPROACHES)}, got {self.approach!r}")
-        if not isinstance(self.free_space, bool):
-            raise SettingsError(f"free_space must be true or false, got {self.free_space!r}")
+        for name in ("free_space", "force_normal"):
+            if not isinstance(getattr(self, name), bool):
+                raise SettingsError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.noise_model not in NOISE_MODELS:
             raise SettingsError(f"noise_model must be one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
         if not isinstance(self.selector_options, dict):
@@ -146,9 +159,11 @@ class SessionSettings:
 
     def filter_config(self) -> FilterConfig:
         floor = self.particles if self.particle_floor is None else min(self.particle_floor, self.particles)
-        return FilterConfig(measurement=MeasurementModel(sigma_f=self.sigma_f, sigma_z=self.sigma_z),
+        return FilterConfig(measurement=MeasurementModel(sigma_f=self.sigma_f, sigma_z=self.sigma_z,
+                                                         force_normal_friction=self.friction),
                             schedule=ParticleSchedule(initial=self.particles, floor=floor),
-                            noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space)
+                            noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space,
+                            force_normal=self.force_normal)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -161,7 +176,7 @@ class SessionSettings:
     def from_dict(cls, d: dict) -> SessionSettings:
         """Settings from a dict (a log's): unknown keys are ignored (older or newer logs); a log from before the
         noise model was a setting ran with the fixed one, from before the approach with vertical descents, from before
-        free space without it."""
+        free space without it (and without the force normal, which is off by default)."""
         names = set(cls.names())
         return cls(**{"noise_model": "fixed", "approach": "vertical", "free_space": False,
                       **{k: v for k, v in d.items() if k in names}})
@@ -188,6 +203,16 @@ class ContactRecord:
     approach: np.ndarray | None = None
     # where that guarded move began (robot frame), None where unknown: the free path before the contact
     start: np.ndarray | None = None
+
+    def force_direction(self) -> np.ndarray | None:
+        """The unit direction of the contact force (the part's push on the probe, robot frame) from the logged
+        wrench, or None where it says little: no wrench, or a force below :data:`FORCE_DIRECTION_MIN_N`, whose
+        direction the sensor's noise blurs by more than the force-normal model's width."""
+        if self.wrench is None:
+            return None
+        f = np.asarray(self.wrench[:3], float)
+        n = float(np.linalg.norm(f))
+        return f / n if n >= FORCE_DIRECTION_MIN_N else None
 
     def to_json(self) -> dict:
         out = {"id": self.id, "position": [float(v) for v in self.position], "source": self.source,
@@ -320,6 +345,14 @@ def floats(a) -> list[float]:
 
 
 def wrench_tuple(w) -> tuple[float, ...] | None:
+    """A contact's wrench as six finite numbers (N, N m), None for none; anything else is a :class:`SessionError`
+    (a sensor reading that cannot be logged as it is must not reach the log or the filter)."""
     if w is None:
         return None
-    return tuple(float(v) for v in np.asarray(w, float).ravel()[:6])
+    try:
+        a = np.asarray(w, float).ravel()
+    except (TypeError, ValueError) as exc:
+        raise SessionError(f"a contact's wrench is six numbers (Fx, Fy, Fz, Tx, Ty, Tz), not {w!r}") from exc
+    if a.size != 6 or not np.all(np.isfinite(a)):
+        raise SessionError(f"a contact's wrench is six finite numbers (Fx, Fy, Fz, Tx, Ty, Tz), got {a.tolist()}")
+    return tuple(float(v) for v in a)

@@ -94,15 +94,17 @@ class AppTarget:
     def view(self) -> View:
         return self.commands.session.view
 
-    def start(self, first_contact, indicated_point, approach=None, start=None) -> None:
+    def start(self, first_contact, indicated_point, approach=None, start=None, wrench=None) -> None:
         if indicated_point is not None:
             self.commands.set_indicated(indicated_point)
-        fut = self.commands.start(None, contact=first_contact, source=self.source, approach=approach, start=start)
+        fut = self.commands.start(None, contact=first_contact, source=self.source, approach=approach, start=start,
+                                  wrench=wrench)
         if fut is not None:
             fut.result()
 
-    def confirm(self, contact, approach=None, start=None) -> None:
-        fut = self.commands.confirm(None, position=contact, source=self.source, approach=approach, start=start)
+    def confirm(self, contact, approach=None, start=None, wrench=None) -> None:
+        fut = self.commands.confirm(None, position=contact, source=self.source, approach=approach, start=start,
+                                    wrench=wrench)
         if fut is not None:
             fut.result()
 
@@ -238,7 +240,8 @@ class Commands:
         self.display.refresh()
         return self.indicated
 
-    def start(self, client_id, contact=None, source: str = "operator", approach=None, start=None) -> Future | None:
+    def start(self, client_id, contact=None, source: str = "operator", approach=None, start=None,
+              wrench=None) -> Future | None:
         v = self.session.view
         if v.phase != "ready":
             self.clients.notify(client_id, "Already started", "The registration is running: reset to start again.",
@@ -248,7 +251,6 @@ class Commands:
             self.clients.notify(client_id, "Where did it touch?", "Click the spot on the part where the probe "
                                 "touched, then press Start.", "orange")
             return None
-        wrench = None
         if contact is None:
             p = self.rig.state().pending
             if p is None or p.position is None:
@@ -262,8 +264,9 @@ class Commands:
                             lambda: self.session.start(contact, indicated, source, wrench, approach, start))
 
     def confirm(self, client_id, position=None, source: str = "operator", t0: float | None = None,
-                approach=None, start=None) -> Future | None:
-        """Confirm the detected contact (or ``position``, ``approach`` and ``start``, from the scripted operator).
+                approach=None, start=None, wrench=None) -> Future | None:
+        """Confirm the detected contact (or ``position``, ``approach``, ``start`` and ``wrench``, from the scripted
+        operator).
         ``t0``: when the operator pressed Confirm (the latency is measured from there)."""
         t0 = time.perf_counter() if t0 is None else t0
         v = self.session.view
@@ -274,7 +277,6 @@ class Commands:
         if v.phase == "empty":
             self.clients.notify(client_id, "No mesh", "Load a mesh first.")
             return None
-        wrench = None
         if position is None:
             p = self.rig.state().pending
             if p is None:
@@ -428,16 +430,16 @@ class Commands:
                 and v.phase in ("running", "converged") and self.busy is None):
             self._prepared_serial = p.serial
             self.worker.submit(self._prepare, p.position.copy(), None if p.approach is None else p.approach.copy(),
-                               None if p.start is None else p.start.copy())
+                               None if p.start is None else p.start.copy(), p.wrench.copy())
         if (auto_confirm and p is not None and p.position is not None and v.phase == "running" and self.busy is None
                 and (st.steady >= self.steady_seconds
                      or (p.source == "guarded" and time.monotonic() - p.t >= self.steady_seconds))):
             self.confirm(None)
 
     def _prepare(self, position: np.ndarray, approach: np.ndarray | None = None,
-                 start: np.ndarray | None = None) -> None:
+                 start: np.ndarray | None = None, wrench: np.ndarray | None = None) -> None:
         try:
-            self.session.prepare(position, approach=approach, start=start)
+            self.session.prepare(position, approach=approach, start=start, wrench=wrench)
         except SessionError:
             pass
 

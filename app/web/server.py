@@ -81,6 +81,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-free-space", dest="free_space", action="store_false",
                    help="do not use the free paths of guarded moves (the approach before a contact, a move that found "
                         "nothing) as evidence (docs/design.md, Free space); they are still logged")
+    p.add_argument("--force-normal", action="store_true",
+                   help="weigh the poses by the direction of each contact's force against the normal of the face it "
+                        "puts the contact on (docs/design.md, Estimator: force normal); off by default")
+    p.add_argument("--friction", type=float, default=SessionSettings.friction, metavar="MU",
+                   help="with --force-normal: the probe-part friction coefficient, the force cone's half-angle "
+                        "atan(MU) (default %(default)s; set it no lower than the real one)")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
     p.add_argument("--ft", default="sim",
@@ -162,7 +168,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
                                    sigma_f=sigma_f, sigma_z=args.sigma_z,
-                                   units=args.units, approach=args.approach, free_space=args.free_space)
+                                   units=args.units, approach=args.approach, free_space=args.free_space,
+                                   force_normal=args.force_normal, friction=args.friction)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:

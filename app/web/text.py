@@ -65,6 +65,8 @@ def status(v: View, holes: list[dict]) -> str:
     lines = [
         f"**Contacts** {v.n_contacts}"
         + (f" · **no contact** {len(v.misses)} (free space{'' if s.free_space else ', not used'})" if v.misses else "")
+        + (f" · **force normal** {sum(c.force_direction() is not None for c in v.contacts)} (μ {s.friction:g})"
+           if s.force_normal else "")
         + f" · **particles** {v.n_particles} · **mode** {s.mode} · **selection** {s.method}",
         f"**95% position radius** {u.translation_95:.3f} · **95% rotation** {u.rotation_95_deg:.2f}° · "
         f"**angle std** {u.angle_std_deg:.2f}°",

@@ -78,6 +78,13 @@ def test_status_shows_the_filters_numbers(world):
     assert "**Contacts** 1 · **no contact** 2 (free space) · **particles**" in text.status(missed, [])
     off = dataclasses.replace(missed, settings=dataclasses.replace(running.settings, free_space=False))
     assert "**no contact** 2 (free space, not used)" in text.status(off, [])
+    from touchreg.app.session import ContactRecord
+
+    pressed = ContactRecord(9, np.zeros(3), wrench=(0.0, 0.0, 1.2, 0.0, 0.0, 0.0))  # a direction to read
+    light = ContactRecord(10, np.zeros(3), wrench=(0.0, 0.0, 0.3, 0.0, 0.0, 0.0))  # too weak to read
+    forced = dataclasses.replace(running, contacts=(pressed, light), settings=dataclasses.replace(
+        running.settings, force_normal=True, friction=0.5))
+    assert "**Contacts** 2 · **force normal** 1 (μ 0.5) · **particles**" in text.status(forced, [])
     rejected = dataclasses.replace(running, rejected=running.contacts)
     assert f"Rejected: #{running.contacts[0].id}" in text.status(rejected, [])
     done = dataclasses.replace(running, phase="converged", derived=dataclasses.replace(

@@ -199,3 +199,28 @@ def test_filter_delay_is_half_the_taps() -> None:
     on5 = [e.t for e in run(ContactDetector(ContactConfig(filter_taps=5)), s) if e.kind is ContactEventKind.ONSET]
     assert len(on1) == len(on5) == 20
     assert np.mean(np.subtract(on5, on1)) / DT == pytest.approx(2.0, abs=0.5)  # (N-1)/2 samples
+
+
+def test_the_peak_wrench_is_the_bias_subtracted_sample_of_the_largest_signal() -> None:
+    """The force-normal term reads the contact's direction from ``peak_wrench`` (the onset's, at the threshold, is
+    mostly noise): the sample with the largest signal since the onset, bias subtracted, kept through the release and
+    cleared by a re-bias."""
+    touch = Touch(2.0, rate=40.0, peak=6.0, hold=0.5)
+    t, f = make_trace(5.0, [touch], seed=11)
+    det = ContactDetector(ContactConfig(direction=(0.0, 0.0, -1.0)))
+    events = run(det, to_wrenches(t, f))
+    assert [e.kind for e in events] == [ContactEventKind.ONSET, ContactEventKind.RELEASE]
+    onset, release = events
+    i_on = int(np.flatnonzero(t == onset.t_detected)[0])
+    dv = f - (f[i_on] - onset.wrench)  # against the bias at the onset (held through a contact)
+    s = -dv[:, :3] @ np.array([0.0, 0.0, -1.0])  # the projection signal, sample by sample
+    span = (t >= onset.t_detected) & (t <= release.t_detected)  # from the onset's sample to the release's
+    k = int(np.flatnonzero(span)[np.argmax(s[span])])
+    np.testing.assert_array_equal(det.peak_wrench, dv[k])
+    assert det.peak_force == pytest.approx(s[k])
+    # its direction: the trace's push (+z with 8% along x), within the noise at 6 N
+    true = np.array([0.08, 0.0, 1.0]) / np.hypot(0.08, 1.0)
+    assert np.degrees(np.arccos(det.peak_wrench[:3] @ true / np.linalg.norm(det.peak_wrench[:3]))) < 2.0
+    assert np.linalg.norm(onset.wrench[:3]) < 0.3 * np.linalg.norm(det.peak_wrench[:3])  # the onset is weak
+    det.rebias()
+    assert not det.peak_wrench.any() and det.peak_force == 0.0
