@@ -379,7 +379,8 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     rng = np.random.default_rng(seed)
     world, prior, c0 = (world_factory or draw_world)(model, scenario, rng)
     force_normal = settings.config.force_normal
-    if force_normal:  # (its own stream: the world's draws stay as they are without the term)
+    if force_normal and not getattr(world, "measures_force", False):  # (a cell's sensor measures its own)
+        # (its own stream: the world's draws stay as they are without the term)
         if not hasattr(world, "measure_force"):
             raise ValueError("the force-normal term needs a world that simulates the force direction")
         world.force_rng = np.random.default_rng([seed, 0xF0])

@@ -37,6 +37,7 @@ import numpy as np
 from ...core.simulation import Scenario, Touch, draw_world
 from ...hardware.errors import HardwareError
 from ...hardware.sim import SimSensorConfig, expected_overtravel
+from ..session.model import force_direction
 
 HARDWARE = ("none", "sim", "fake-ur")
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -48,6 +49,8 @@ class CellWorld:
     """:class:`touchreg.core.simulation.World`'s interface over an app rig: the truth is the simulated part's,
     each automatic touch a guarded move of the scripted operator: a descent at the selected x-y, or the selected
     straight approach."""
+
+    measures_force = True  # ``first_force``, ``last_force``: each contact's, from its guarded move's peak wrench
 
     def __init__(self, core_world, rig, operator, c0_measured: np.ndarray, compensate: bool = True) -> None:
         self.truth = core_world.truth
@@ -64,6 +67,8 @@ class CellWorld:
         self.offsets: list[float] = []
         self.directions: list[list[float]] = []  # each contact's guarded-move direction (robot frame)
         self.failures: Counter = Counter()
+        self.first_force: np.ndarray | None = None
+        self.last_force: np.ndarray | None = None
 
     def offset(self, threshold: float) -> float:
         """``s``: the expected travel past the surface along the approach when the fine detector fires."""
@@ -90,7 +95,7 @@ class CellWorld:
         return out
 
     def touch(self, t: Touch) -> np.ndarray | None:
-        self._last = None
+        self._last = self.last_force = None
         if t.start is not None and t.direction is not None:
             # --approach normal / normal-wide, as the app's automatic mode (ScriptedOperator.approach_along): to
             # the planned start (up to the automatic height, across, down), then a guarded move along the
@@ -121,6 +126,7 @@ class CellWorld:
         if not res.ok:
             self.failures[res.reason] += 1
             return None
+        self.last_force = force_direction(res.peak_wrench)
         return self.measured(res)
 
     def _recover(self, exc: HardwareError) -> str | None:
@@ -212,6 +218,7 @@ class CellTrial:
         c0 = self.world.measured(res)
         self.world.c0 = c0
         self.world.first_start = None if res.start is None else np.asarray(res.start, float).copy()
+        self.world.first_force = force_direction(res.peak_wrench)
         self.world.z_start = op.auto_height(c0)
         return self.world, prior, c0
 

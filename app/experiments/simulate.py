@@ -383,9 +383,10 @@ def add_free_space_argument(p, default=None) -> None:
 def add_force_normal_argument(p, default=None) -> None:
     """``--force-normal``: weigh the particles by the measured contact force directions."""
     p.add_argument("--force-normal", action="store_true", default=False if default is None else default,
-                   help="force-normal evidence: each contact's measured force direction (simulated: the true normal "
-                        "tilted within a friction cone, mu 0.3) rules out the poses that put it on a surface facing "
-                        "elsewhere (docs/design.md, Estimator: force normal; off by default; not with --hardware)")
+                   help="force-normal evidence: each contact's measured force direction (--hardware none: the true "
+                        "normal tilted within a friction cone, mu 0.3; a cell: its F/T sensor's peak wrench) rules "
+                        "out the poses that put it on a surface facing elsewhere (docs/design.md, Estimator: force "
+                        "normal; off by default)")
 
 
 def add_scheduler_argument(p) -> None:
@@ -439,10 +440,6 @@ def main(args: argparse.Namespace) -> int:
     if args.method not in METHODS:
         print(f"touchreg simulate: unknown method {args.method!r}; choose from {', '.join(METHODS)}",
               file=sys.stderr)
-        return 2
-    if args.hardware != "none" and args.force_normal:
-        print(f"touchreg simulate: --force-normal needs the simulated force direction of --hardware none (not "
-              f"{args.hardware})", file=sys.stderr)
         return 2
     if args.hardware != "none" and args.mode != "auto":
         print(f"touchreg simulate: --hardware {args.hardware} runs the automatic mode only: give --mode auto",

@@ -459,8 +459,6 @@ def _invalid(s: dict) -> str | None:
             NOISE_DEFAULTS["contact_noise"], NOISE_DEFAULTS["contact_bias"]):
         return (f"with --hardware {s['hardware']} the contact error comes out of the cell; --contact-noise and "
                 "--contact-bias set the Gaussian draw only (--hardware none)")
-    if s["hardware"] != "none" and s["force_normal"]:
-        return f"--force-normal needs the simulated force direction of --hardware none (not {s['hardware']})"
     if s["approach"] not in APPROACHES:
         return f"unknown approach {s['approach']!r}; choose from {', '.join(APPROACHES)}"
     try:

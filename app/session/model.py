@@ -205,14 +205,8 @@ class ContactRecord:
     start: np.ndarray | None = None
 
     def force_direction(self) -> np.ndarray | None:
-        """The unit direction of the contact force (the part's push on the probe, robot frame) from the logged
-        wrench, or None where it says little: no wrench, or a force below :data:`FORCE_DIRECTION_MIN_N`, whose
-        direction the sensor's noise blurs by more than the force-normal model's width."""
-        if self.wrench is None:
-            return None
-        f = np.asarray(self.wrench[:3], float)
-        n = float(np.linalg.norm(f))
-        return f / n if n >= FORCE_DIRECTION_MIN_N else None
+        """The contact force's unit direction from the logged wrench (:func:`force_direction`)."""
+        return force_direction(self.wrench)
 
     def to_json(self) -> dict:
         out = {"id": self.id, "position": [float(v) for v in self.position], "source": self.source,
@@ -342,6 +336,17 @@ class View:
 
 def floats(a) -> list[float]:
     return [float(v) for v in np.asarray(a, float).ravel()]
+
+
+def force_direction(wrench) -> np.ndarray | None:
+    """The unit direction of a contact's force (the part's push on the probe, robot frame) from its bias-subtracted
+    wrench, or None where it says little: no wrench, or a force below :data:`FORCE_DIRECTION_MIN_N`, whose direction
+    the sensor's noise blurs."""
+    if wrench is None:
+        return None
+    f = np.asarray(wrench, float).ravel()[:3]
+    n = float(np.linalg.norm(f))
+    return f / n if n >= FORCE_DIRECTION_MIN_N else None
 
 
 def wrench_tuple(w) -> tuple[float, ...] | None:
