@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
@@ -54,6 +54,8 @@ class Registration:
     residuals: np.ndarray  # of its contacts at its estimate (signed distances, mesh units)
     setup: Setup
     seed: int | None = None  # a table trial's seed
+    # degrees between each contact's force direction and the surface normal at its estimate (those with a direction)
+    force_angles: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def sigma_z(self) -> float | None:
@@ -87,11 +89,13 @@ def from_export(path: Path, doc: dict) -> Registration:
     r = np.asarray(r, float)
     if not np.all(np.isfinite(r)):
         raise CellNoiseError(f"{path}: a contact residual is not finite")
+    a = np.array([c["force_angle_deg"] for c in rows if isinstance(c.get("force_angle_deg"), (int, float))], float)
+    a = a[np.isfinite(a)]
     s = doc.get("settings") or {}
     obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
     setup = Setup(s.get("object", obj), s.get("mode"), s.get("method"), s.get("sigma_f"), s.get("sigma_z"),
                   s.get("approach", "vertical"), s.get("probe_radius", 0.0), s.get("units"))
-    return Registration(str(path), str(obj), r, setup)
+    return Registration(str(path), str(obj), r, setup, force_angles=a)
 
 
 def from_table(directory: Path) -> list[Registration]:
@@ -171,6 +175,17 @@ def model_noise(paths: list[Path], obj: str | None, sigma_z: float,
             raise CellNoiseError(f"no registration of {obj!r} in {', '.join(str(p) for p in paths)}")
     est = estimate(regs, confidence)
     return feature_sigma(est, sigma_z, est.upper), est, regs
+
+
+def friction_from_angles(angles: np.ndarray, step: float = 0.05) -> float:
+    """The friction coefficient whose cone holds every measured force angle (degrees): ``tan`` of the largest, rounded
+    up to ``step``. The force lies within ``atan(mu)`` of the normal wherever the tip slid or not, so the cell's
+    largest angle (with the sensor's noise and the estimate's error in it) is the cone the term must allow; one a
+    little narrower gave false declarations in simulation (docs/results/force-normal.md)."""
+    a = np.asarray(angles, float)
+    if a.size == 0:
+        raise CellNoiseError("no contact with a force direction (exports of registrations whose wrenches were logged)")
+    return float(np.ceil(np.tan(np.radians(min(float(a.max()), 89.0))) / step - 1e-9) * step)
 
 
 def feature_sigma(est: PooledNoise, sigma_z: float, total: float) -> float:
@@ -282,6 +297,15 @@ def main(args: argparse.Namespace) -> int:
           f"{'corrected ' if args.simulate else ''}upper bound)")
     if est.dof < 20:
         print(f"few degrees of freedom ({est.dof}): the bounds are wide; more registrations narrow them")
+    angles = np.concatenate([r.force_angles for r in regs])
+    if angles.size:
+        mu = friction_from_angles(angles)
+        extra["force_angles"] = {"n": int(angles.size), "median_deg": float(np.median(angles)),
+                                 "p95_deg": float(np.percentile(angles, 95)), "max_deg": float(angles.max()),
+                                 "friction": mu}
+        print(f"force directions: {angles.size} contacts, angle to the estimated normal median "
+              f"{np.median(angles):.1f}°, 95th percentile {np.percentile(angles, 95):.1f}°, largest "
+              f"{angles.max():.1f}° -> touchreg serve --force-normal --friction {mu:.2f}")
     if args.json is not None:
         args.json.write_text(json.dumps({**est.to_dict(), "sigma_z": sigma_z, "sigma_f": sf,
                                          "registrations": len(regs), **extra}, indent=1) + "\n")

@@ -14,6 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from ...core.force_normal import contact_angles
 from ...core.geometry import FEATURE_NAMES
 from .log import LOG_FORMAT, fsync_dir, json_default
 from .model import ContactRecord, Derived, MissRecord, SessionError, SessionSettings, floats
@@ -65,16 +68,35 @@ def software_version() -> str:
         return "unknown"
 
 
+def force_angles_deg(model, est, contacts: list[ContactRecord]) -> np.ndarray:
+    """(K,) degrees between each contact's force direction (:meth:`ContactRecord.force_direction`) and the outward
+    normal of the surface its ball centre is closest to under the estimate ``est``; NaN where it has none."""
+    out = np.full(len(contacts), np.nan)
+    known = [(i, f) for i, c in enumerate(contacts) if (f := c.force_direction()) is not None]
+    if known:
+        idx = [i for i, _ in known]
+        pos = np.array([contacts[i].position for i in idx])
+        c0 = pos[0]
+        theta = contact_angles(model, est.to_object(c0)[None], est.rotation[None], c0, pos,
+                               np.array([f for _, f in known]))
+        out[idx] = np.degrees(theta[0])
+    return out
+
+
 def document(settings: SessionSettings, derived: Derived, contacts: list[ContactRecord],
              rejected: list[ContactRecord], indicated_point, mesh_spec: str | None, model, holes: list[dict],
              log_path: Path | None, misses: list[MissRecord] = ()) -> dict:
     """The export document of a registration state (what ``Session.export`` writes)."""
     u, est, res = derived.uncertainty, derived.estimate, derived.residuals
+    angles = force_angles_deg(model, est, contacts)
     rows = []
     for i, c in enumerate(contacts):
         rows.append({**c.to_json(), "position_object": floats(est.to_object(c.position)),
                      "residual": float(res.distance[i]), "residual_sigma": float(res.normalized[i]),
-                     "outlier": bool(res.outlier[i]), "nearest_feature": FEATURE_NAMES[int(res.feature[i])]})
+                     "outlier": bool(res.outlier[i]), "nearest_feature": FEATURE_NAMES[int(res.feature[i])],
+                     # the force direction's angle to the normal of the surface at the contact under the estimate
+                     # (None: no direction): what `touchreg cell-noise` sets the friction cone from
+                     "force_angle_deg": None if np.isnan(angles[i]) else float(angles[i])})
     out = {
         "software": {"name": "touchreg", "version": software_version(), "log_format": LOG_FORMAT},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -112,3 +112,36 @@ def test_cell_noise_says_what_is_missing(tmp_path, capsys):
     assert cli(["cell-noise", str(tmp_path / "bad.json")]) == 2
     err = capsys.readouterr().err
     assert "contact 0 has no numeric residual" in err and "no registration found" in err
+
+
+def test_cell_noise_measures_the_friction_cone_from_the_exported_force_angles(tmp_path, capsys):
+    """Registrations whose contacts carry a wrench (core.simulation's force directions: the true normal tilted by a
+    friction angle uniform in [0, atan 0.3], plus 1 degree of noise): each export holds every contact's angle to the
+    normal at the estimate, and cell-noise's suggested friction holds them all, close to the simulated 0.3."""
+    from touchreg.app.cell_noise import friction_from_angles
+
+    for k in range(4):
+        sess = Session(SessionSettings(object="demo", particles=400, seed=20 + k, method="random"))
+        world, prior, c0 = draw_world(sess.model, sess.scenario, np.random.default_rng(30 + k))
+        world.force_rng = np.random.default_rng(40 + k)
+        approach = -(sess.model.query(world.truth.to_object(world.c0_true)[None]).normal[0] @ world.truth.R)
+        f0 = world.measure_force(world.c0_true, approach)
+        sess.start(c0, prior.center, wrench=np.r_[2.0 * f0, 0.0, 0.0, 0.0])
+        while sess.view.suggestion is not None and len(sess.contacts) < 20:
+            c = world.touch(sess.view.suggestion.touch)
+            if c is not None:
+                sess.add_contact(c, wrench=np.r_[2.0 * world.last_force, 0.0, 0.0, 0.0])
+        sess.export(tmp_path / "exports" / f"reg{k}.json")
+        doc = json.loads((tmp_path / "exports" / f"reg{k}.json").read_text())
+        T = np.asarray(doc["T_robot_object"])
+        for row in doc["contacts"]:  # the angle, recomputed from the exported numbers
+            f = np.asarray(row["wrench"][:3]) / np.linalg.norm(row["wrench"][:3])
+            n = T[:3, :3] @ sess.model.query(np.asarray(row["position_object"])[None]).normal[0]
+            assert row["force_angle_deg"] == pytest.approx(np.degrees(np.arccos(f @ n)), abs=1e-6)
+    out = tmp_path / "noise.json"
+    assert cli(["cell-noise", str(tmp_path / "exports"), "--json", str(out)]) == 0
+    angles = json.loads(out.read_text())["force_angles"]
+    assert angles["n"] >= 4 * 7 and angles["max_deg"] < np.degrees(np.arctan(0.3)) + 6.0
+    assert 0.2 <= angles["friction"] <= 0.45 and angles["friction"] >= np.tan(np.radians(angles["max_deg"]))
+    assert f"--force-normal --friction {angles['friction']:.2f}" in capsys.readouterr().out
+    assert friction_from_angles([10.0, 21.8]) == pytest.approx(0.40) and friction_from_angles([21.9]) == 0.45
