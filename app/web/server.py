@@ -84,9 +84,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--force-normal", action="store_true",
                    help="weigh the poses by the direction of each contact's force against the normal of the face it "
                         "puts the contact on (docs/design.md, Estimator: force normal); off by default")
-    p.add_argument("--friction", type=float, default=SessionSettings.friction, metavar="MU",
+    p.add_argument("--friction", type=float, default=None, metavar="MU",
                    help="with --force-normal: the probe-part friction coefficient, the force cone's half-angle "
-                        "atan(MU) (default %(default)s; set it no lower than the real one)")
+                        f"atan(MU) (default: from --noise-from's registrations when they measured force directions, "
+                        f"else {SessionSettings.friction}; set it no lower than the real one)")
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"touch selection: one of {', '.join(METHODS)} (default {DEFAULT_METHOD})")
     p.add_argument("--ft", default="sim",
@@ -151,6 +152,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
             raise SystemExit(f"touchreg serve: cannot resume {args.resume}: {exc}") from exc
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
     sigma_f = SessionSettings.sigma_f if args.sigma_f is None else args.sigma_f
+    friction = args.friction
     if args.noise_from:
         if args.sigma_f is not None:
             raise SystemExit("touchreg serve: give --sigma-f or --noise-from, not both")
@@ -163,13 +165,21 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees of "
               f"freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f {sigma_f:.3f} "
               f"--sigma-z {args.sigma_z:g}")
+        angles = np.concatenate([r.force_angles for r in regs])
+        if args.force_normal and friction is None and angles.size:
+            from ..cell_noise import friction_from_angles
+
+            friction = friction_from_angles(angles)
+            print(f"touchreg serve: friction cone from their {angles.size} force directions (largest angle "
+                  f"{angles.max():.1f}°) -> --friction {friction:.2f}")
+    friction = SessionSettings.friction if friction is None else friction
     try:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
                                    sigma_f=sigma_f, sigma_z=args.sigma_z,
                                    units=args.units, approach=args.approach, free_space=args.free_space,
-                                   force_normal=args.force_normal, friction=args.friction)
+                                   force_normal=args.force_normal, friction=friction)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:

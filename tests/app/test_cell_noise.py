@@ -145,3 +145,19 @@ def test_cell_noise_measures_the_friction_cone_from_the_exported_force_angles(tm
     assert 0.2 <= angles["friction"] <= 0.45 and angles["friction"] >= np.tan(np.radians(angles["max_deg"]))
     assert f"--force-normal --friction {angles['friction']:.2f}" in capsys.readouterr().out
     assert friction_from_angles([10.0, 21.8]) == pytest.approx(0.40) and friction_from_angles([21.9]) == 0.45
+    # serve --noise-from --force-normal: the same cone for the session, said on the console; --friction wins
+    import argparse
+
+    from touchreg.app.web import server
+
+    p = argparse.ArgumentParser(prog="touchreg")
+    server.add_parser(p.add_subparsers(dest="command"))
+    sess = server._session(p.parse_args(["serve", "--noise-from", str(tmp_path / "exports"), "--force-normal",
+                                         "--log", str(tmp_path / "n.jsonl")]), "random")
+    assert sess.settings.force_normal and sess.settings.friction == angles["friction"]
+    assert f"-> --friction {angles['friction']:.2f}" in capsys.readouterr().out
+    sess.close()
+    sess = server._session(p.parse_args(["serve", "--noise-from", str(tmp_path / "exports"), "--force-normal",
+                                         "--friction", "0.7", "--log", str(tmp_path / "m.jsonl")]), "random")
+    assert sess.settings.friction == 0.7
+    sess.close()
