@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from ._filter_kernels import mode_kernel
 from .filter import RBPF, MeasurementModel
@@ -49,7 +50,10 @@ class Uncertainty:
     angle_std_deg: float  # mean per-particle rotation std (deg), for display
     n_outliers: int = 0  # contacts the posterior explains with the outlier term
     outlier_p_value: float = 1.0  # P(Binomial(T, eps) >= n_outliers)
-    consistent: bool = True  # outlier_p_value >= the test level: the posterior is not a lost mode
+    consistent: bool = True  # both tests pass at their levels: the posterior is not a lost mode
+    fit_p_value: float = 1.0  # P(chi2(n - 6) >= the inlier residuals' chi-square at the estimate) (fit_test)
+    fit_rms: float = 0.0  # those residuals' rms (mesh units)
+    fit_ok: bool = True  # fit_p_value >= FilterConfig.fit_alpha (part of ``consistent``)
 
 
 def reference_in_robot(rotation: np.ndarray, translation: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -153,7 +157,9 @@ def uncertainty(
     ps = filt.particles
     ang_std = float(np.degrees(np.sqrt(np.einsum("jaa->j", ps.cov) / 3.0)) @ ps.weights)
     n_out, p_value = counts = filt.consistency()
-    consistent = filt.is_consistent(consistency_alpha, counts)
+    fit_p, fit_rms = fit_test(filt, estimate)
+    fit_ok = fit_p >= filt.config.fit_alpha
+    consistent = filt.is_consistent(consistency_alpha, counts) and fit_ok
     return Uncertainty(
         float(np.quantile(et, 0.95)),
         float(np.quantile(er, 0.95)),
@@ -165,7 +171,33 @@ def uncertainty(
         n_out,
         p_value,
         consistent,
+        fit_p,
+        fit_rms,
+        fit_ok,
     )
+
+
+FIT_INLIER_SIGMAS = 4.0  # residuals beyond this many model sigmas are the outlier test's, not the fit test's
+
+
+def fit_test(filt: RBPF, estimate: PoseEstimate) -> tuple[float, float]:
+    """(p-value, rms) of the residual fit test: the signed distances ``r_t`` of the contacts to the surface under the
+    estimate, the inliers (``|r_t| <= 4 sigma``), ``X = sum_t r_t^2 / sigma^2`` against ``chi2(n - 6)`` (six pose
+    parameters fitted; ``sigma`` the model's total noise). Under the model a registration's residuals give
+    ``X ~ chi2(n - 6)`` at most (its estimate is not the least-squares fit, which only makes ``X`` larger, and the
+    contacts are usually cleaner than the model), so a small p-value says the estimate explains the contacts worse
+    than the noise allows: a wrong pose that no single contact contradicts (docs/design.md, Stopping rule). Seen:
+    B, vertical descents, 42 contacts 15.6 deg off at 0.52 rms, p = 7e-10, while every healthy declaration of the
+    Table I re-run had p > 0.35. p = 1 with too few inliers (n <= 6) and with a learned noise (its own posterior
+    says how noisy the contacts are)."""
+    if filt.config.noise is not None or filt.n_contacts <= 6:
+        return 1.0, 0.0
+    sigma = float(np.sqrt(filt.config.measurement.variance))
+    r = filt.model.query(estimate.to_object(np.asarray(filt.contacts))).distance
+    r = r[np.abs(r) <= FIT_INLIER_SIGMAS * sigma]
+    if len(r) <= 6:
+        return 1.0, 0.0
+    return float(chi2.sf(np.sum((r / sigma) ** 2), len(r) - 6)), float(np.sqrt(np.mean(r**2)))
 
 
 @dataclass(frozen=True)

@@ -154,6 +154,10 @@ class FilterConfig:
     # one alone fails the test at the 2nd contact (p = 0.04 < 0.05), which is no evidence of a lost mode (the
     # restart already required two).
     min_outliers_lost: int = 2
+    # The residual fit test of the stopping rule (core.estimate.fit_test): no declaring while the inlier residuals at
+    # the estimate have a chi-square against the model's noise above its 1 - fit_alpha quantile: a pose that fits
+    # every contact a little (no outlier) but all of them worse than the noise allows. 0: off.
+    fit_alpha: float = 1e-3
     # The contact noise learned from the contacts (touchreg.core.noise): noise-scale hypotheses, or None for the
     # measurement model's fixed noise.
     noise: NoiseGrid | None = None

@@ -300,6 +300,7 @@ def status_record(derived: Derived, contacts: list[ContactRecord], restarts: int
             "T_robot_object": derived.estimate.T_robot_object.tolist(),
             "translation_95": u.translation_95, "rotation_95_deg": u.rotation_95_deg, "p_within": u.p_within,
             "converged": u.converged, "n_outliers": u.n_outliers, "consistent": u.consistent,
+            "fit_p_value": u.fit_p_value,
             "restarts": restarts, "n_particles": n_particles, "ms": round(1000 * derived.seconds, 2)}
 
 

@@ -237,3 +237,40 @@ def test_healthy_registrations_do_not_warn_early():
             if not filt.is_consistent():
                 warned.append((seed, filt.n_contacts, filt.consistency()))
     assert len(warned) <= 1, warned
+
+
+def test_the_fit_test_is_the_chi_square_tail_of_the_inlier_residuals(converged, model):
+    """``fit_test`` against an independent computation: the residuals from trimesh's signed distance (not the
+    model's query) and the chi-square tail as the regularized upper incomplete gamma ``Q(k/2, X/2)``."""
+    import trimesh
+    from scipy.special import gammaincc
+    from touchreg.core.estimate import fit_test
+
+    filt, world = _with_outliers(converged, [0.8, -0.8, 0.8, -0.8], recover=False)
+    est = estimate_pose(filt)
+    p, rms = fit_test(filt, est)
+    mesh = trimesh.Trimesh(model.vertices, model.faces)
+    r = -trimesh.proximity.signed_distance(mesh, est.to_object(np.asarray(filt.contacts)))  # (+ inside there)
+    sigma = np.sqrt(filt.config.measurement.variance)
+    r = r[np.abs(r) <= 4.0 * sigma]
+    assert len(r) == filt.n_contacts  # every residual an inlier here
+    assert rms == pytest.approx(np.sqrt(np.mean(r**2)), rel=1e-6)
+    assert p == pytest.approx(gammaincc((len(r) - 6) / 2.0, np.sum((r / sigma) ** 2) / 2.0), rel=1e-5)
+
+
+def test_contacts_that_all_fit_a_little_worse_than_the_noise_block_declaration(converged, model):
+    """Sixteen more true touches, each 1.0 (3.2 model sigmas) off the surface, up or down: none is an outlier, but
+    together their chi-square is far past what the model's noise allows, so the stopping rule does not declare
+    (the Table I re-run's false declaration: a wrong pose fitting 42 descents at 0.52 rms, p = 7e-10). The same
+    registration without them passes the test with room to spare."""
+    filt0, _, _ = converged
+    healthy = uncertainty(filt0, estimate_pose(filt0))
+    assert healthy.fit_ok and healthy.fit_p_value > 0.5 and healthy.converged
+    filt, world = _with_outliers(converged, [1.0, -1.0] * 8, recover=False)
+    unc = uncertainty(filt, estimate_pose(filt))
+    assert filt.is_consistent()  # the outlier-count test alone would let it declare
+    assert not unc.fit_ok and unc.fit_p_value < 1e-3 and not unc.consistent and not unc.converged
+    assert unc.fit_rms > 2.0 * np.sqrt(np.mean(contact_residuals(filt0, estimate_pose(filt0)).distance ** 2))
+    off = filt.snapshot()
+    off.config = type(off.config)(**{**off.config.__dict__, "fit_alpha": 0.0})
+    assert uncertainty(off, estimate_pose(off)).fit_ok  # fit_alpha 0: the test is off
