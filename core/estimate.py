@@ -44,16 +44,23 @@ class Uncertainty:
     translation_95: float  # 95% bound on the reference-point position error (mesh units)
     rotation_95_deg: float  # 95% bound on the rotation error (deg)
     p_within: float  # posterior probability that both errors are within the tolerances
-    converged: bool  # p_within >= confidence and consistent
+    converged: bool  # p_within >= confidence, consistent and fit_ok
     tol_translation: float
     tol_rotation_deg: float
     angle_std_deg: float  # mean per-particle rotation std (deg), for display
     n_outliers: int = 0  # contacts the posterior explains with the outlier term
     outlier_p_value: float = 1.0  # P(Binomial(T, eps) >= n_outliers)
-    consistent: bool = True  # both tests pass at their levels: the posterior is not a lost mode
+    consistent: bool = True  # outlier_p_value >= the test level: the posterior is not a lost mode
     fit_p_value: float = 1.0  # P(chi2(n - 6) >= the inlier residuals' chi-square at the estimate) (fit_test)
     fit_rms: float = 0.0  # those residuals' rms (mesh units)
-    fit_ok: bool = True  # fit_p_value >= FilterConfig.fit_alpha (part of ``consistent``)
+    fit_ok: bool = True  # fit_p_value >= FilterConfig.fit_alpha: a declaration needs it too
+    confidence: float = 0.95  # the confidence the rule was evaluated at
+
+    @property
+    def fit_blocks(self) -> bool:
+        """The residual fit test is what keeps the rule from declaring (the app warns then, not before: early in a
+        registration the estimate is not yet the fit and the test fails now and then on healthy contacts)."""
+        return not self.fit_ok and self.consistent and self.p_within >= self.confidence
 
 
 def reference_in_robot(rotation: np.ndarray, translation: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -159,12 +166,12 @@ def uncertainty(
     n_out, p_value = counts = filt.consistency()
     fit_p, fit_rms = fit_test(filt, estimate)
     fit_ok = fit_p >= filt.config.fit_alpha
-    consistent = filt.is_consistent(consistency_alpha, counts) and fit_ok
+    consistent = filt.is_consistent(consistency_alpha, counts)
     return Uncertainty(
         float(np.quantile(et, 0.95)),
         float(np.quantile(er, 0.95)),
         p,
-        p >= confidence and consistent,
+        p >= confidence and consistent and fit_ok,
         tol_translation,
         tol_rotation_deg,
         ang_std,
@@ -174,6 +181,7 @@ def uncertainty(
         fit_p,
         fit_rms,
         fit_ok,
+        confidence,
     )
 
 

@@ -398,6 +398,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     select_s = update_s = 0.0
     noise = None
     warned_at = []  # contact counts at which the posterior failed the outlier-consistency test (the app's warning)
+    fit_blocked_at = []  # ... at which only the residual fit test kept the rule from declaring (its warning)
     while True:
         if filt.config.noise is not None:
             noise = filt.noise_posterior()
@@ -411,6 +412,8 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
         n = filt.n_contacts
         if not unc.consistent:
             warned_at.append(n)
+        if unc.fit_blocks:
+            fit_blocked_at.append(n)
         if m_truth is None and et <= tol_t and er <= tol_r:
             m_truth = n
         if m_declared is None and unc.converged:
@@ -444,7 +447,7 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     n_up = max(filt.n_contacts - 1, 1)
     # the residuals at the final estimate: what a cell's noise is pooled from (core.noise.pooled_noise_of)
     res = contact_residuals(filt, est)
-    return {
+    record = {
         "seed": int(seed),
         "mode": scenario.mode,
         "method": selector.name,
@@ -471,6 +474,9 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
         "residuals": res.distance.tolist(),
     } | ({} if noise is None else {"noise_sigma_mean": noise.sigma_mean, "noise_sigma_std": noise.sigma_std,
                                    "noise_sigma_working": float(noise.sigma[noise.working])})
+    if fit_blocked_at:  # (absent when never: the records stay as they were)
+        record["fit_blocked_at"] = fit_blocked_at
+    return record
 
 
 def summarize(trials: list[dict], max_contacts: int = 100) -> dict:

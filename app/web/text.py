@@ -81,7 +81,7 @@ def status(v: View, holes: list[dict]) -> str:
     if d.noise is not None:
         lines.append(f"**contact noise** {d.noise['sigma_mean']:.3f} ± {d.noise['sigma_std']:.3f} (learned; the "
                      f"model's {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f})")
-    if not u.fit_ok:
+    if u.fit_blocks:
         lines.append(f"⚠ **the contacts fit the estimate worse than the model's noise allows** (residuals "
                      f"{u.fit_rms:.3f} rms against {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}, p = "
                      f"{u.fit_p_value:.2g}): a wrong pose, or contacts noisier than the model. It will not declare "

@@ -71,6 +71,13 @@ def test_status_shows_the_filters_numbers(world):
     lost = dataclasses.replace(running, derived=dataclasses.replace(d, uncertainty=dataclasses.replace(
         u, consistent=False, n_outliers=3, outlier_p_value=0.0123)))
     assert "⚠ **3 contacts are explained only as outliers** (p = 0.012)" in text.status(lost, [])
+    unfit = dataclasses.replace(running, derived=dataclasses.replace(d, uncertainty=dataclasses.replace(
+        u, p_within=0.97, fit_ok=False, fit_p_value=7e-10, fit_rms=0.518)))
+    assert "⚠ **the contacts fit the estimate worse than the model's noise allows** (residuals 0.518 rms against " \
+           "0.316, p = 7e-10)" in text.status(unfit, [])
+    early = dataclasses.replace(unfit, derived=dataclasses.replace(d, uncertainty=dataclasses.replace(
+        u, p_within=0.5, fit_ok=False, fit_p_value=1e-4)))
+    assert "fit the estimate worse" not in text.status(early, [])  # not what keeps it from declaring: no warning
     from touchreg.app.session import MissRecord
 
     miss = MissRecord(5, np.zeros(3), np.array([0.0, 0.0, -1.0]), 40.0)

@@ -269,7 +269,8 @@ def test_contacts_that_all_fit_a_little_worse_than_the_noise_block_declaration(c
     filt, world = _with_outliers(converged, [1.0, -1.0] * 8, recover=False)
     unc = uncertainty(filt, estimate_pose(filt))
     assert filt.is_consistent()  # the outlier-count test alone would let it declare
-    assert not unc.fit_ok and unc.fit_p_value < 1e-3 and not unc.consistent and not unc.converged
+    assert not unc.fit_ok and unc.fit_p_value < 1e-3 and unc.consistent and not unc.converged
+    assert unc.p_within >= 0.95 and unc.fit_blocks  # (it would have declared: the app says why it does not)
     assert unc.fit_rms > 2.0 * np.sqrt(np.mean(contact_residuals(filt0, estimate_pose(filt0)).distance ** 2))
     off = filt.snapshot()
     off.config = type(off.config)(**{**off.config.__dict__, "fit_alpha": 0.0})
