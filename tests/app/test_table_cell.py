@@ -207,20 +207,43 @@ def test_the_cell_gives_the_filter_each_guarded_moves_free_path():
         cell.close()
 
 
-def test_a_cell_trial_with_free_space_uses_its_paths():
-    """The same seed with and without ``free_space``: the paths change the trial (with it off they are only
-    recorded, and the trial is the one without them)."""
+@pytest.mark.parametrize("term", ["free_space", "force_normal"])
+def test_a_cell_trial_with_an_evidence_term_uses_it(term):
+    """The same seed with and without ``free_space`` (the guarded moves' paths) or ``force_normal`` (their peak
+    wrenches' directions): the term changes the trial from the first contact on (with it off the evidence is only
+    recorded, and the trial is the one without it)."""
     model = get_model("demo")
     scenario = get_scenario("demo", model, "auto")
     seed = trial_seeds(5, 1)[0]
     out = {}
-    for fs in (False, True):
+    for on in (False, True):
         settings = TrialSettings(max_contacts=3, stop="cap", config=FilterConfig(
-            schedule=ParticleSchedule(initial=100, floor=100), free_space=fs))
+            schedule=ParticleSchedule(initial=100, floor=100), **{term: on}))
         cell = CellTrial("sim", seed)
         try:
-            out[fs] = run_trial(model, scenario, make_selector("random"), settings, seed, world_factory=cell.draw)
+            out[on] = run_trial(model, scenario, make_selector("random"), settings, seed, world_factory=cell.draw)
         finally:
             cell.close()
-    # the same hidden pose and first descent; with the term, its path weighs the prior sample from the start
+    # the same hidden pose and first descent; with the term, its evidence weighs the prior sample from the start
     assert out[False]["errors_translation"][0] != out[True]["errors_translation"][0]
+
+
+def test_the_cell_measures_each_contacts_force_direction():
+    """``--hardware sim --force-normal``: each guarded move's contact carries its force direction (the peak wrench),
+    within a few degrees of the true normal (the simulated contact has no friction)."""
+    from touchreg.core.simulation import Touch
+
+    model = get_model("demo")
+    scenario = get_scenario("demo", model, "auto")
+    seed = trial_seeds(5, 1)[0]
+    cell = CellTrial("sim", seed)
+    try:
+        world, _, _ = cell.draw(model, scenario, np.random.default_rng(seed))
+        T = cell.rig.world.T_robot_object
+        for _ in range(3):
+            c = world.touch(Touch(xy_offset=np.zeros(2)))
+            n = T[:3, :3] @ model.query(cell.rig.world.to_object(c[None])).normal[0]
+            assert np.degrees(np.arccos(world.last_force @ n)) < 10.0
+        assert world.first_force is not None
+    finally:
+        cell.close()

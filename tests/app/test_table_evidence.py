@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
 import pytest
 from touchreg.app.cli import main as cli
 from touchreg.app.experiments import simulate, table
@@ -57,39 +56,3 @@ def test_simulate_takes_the_term(name, flag):
     simulate.add_parser(p.add_subparsers(dest="command"))
     assert getattr(simulate.settings_from_args(p.parse_args(["simulate", flag])).config, name) is True
     assert getattr(simulate.settings_from_args(p.parse_args(["simulate"])).config, name) is False
-
-
-def test_a_cell_measures_the_force_direction_the_filter_reads():
-    """``--hardware sim --force-normal``: the cell's guarded moves give each contact's force direction (the peak
-    wrench, within a few degrees of the true normal: the simulated contact has no friction), and the filter reads them
-    (the first contact's already: the same seed's first estimate differs from the trial without the term)."""
-    from touchreg.app.catalogue import get_model, get_scenario, make_selector
-    from touchreg.app.experiments.cell import CellTrial
-    from touchreg.app.experiments.simulate import trial_seeds
-    from touchreg.core.filter import FilterConfig, ParticleSchedule
-    from touchreg.core.simulation import Touch, TrialSettings, run_trial
-
-    model = get_model("demo")
-    scenario = get_scenario("demo", model, "auto")
-    seed = trial_seeds(5, 1)[0]
-    cell = CellTrial("sim", seed)
-    try:
-        world, _, _ = cell.draw(model, scenario, np.random.default_rng(seed))
-        T = cell.rig.world.T_robot_object
-        for _ in range(3):
-            c = world.touch(Touch(xy_offset=np.zeros(2)))
-            n = T[:3, :3] @ model.query(cell.rig.world.to_object(c[None])).normal[0]
-            assert np.degrees(np.arccos(world.last_force @ n)) < 10.0
-        assert world.first_force is not None
-    finally:
-        cell.close()
-    first = {}
-    for fn in (False, True):
-        settings = TrialSettings(max_contacts=2, stop="cap", config=FilterConfig(
-            schedule=ParticleSchedule(initial=100, floor=100), force_normal=fn))
-        cell = CellTrial("sim", seed)
-        try:
-            first[fn] = run_trial(model, scenario, make_selector("random"), settings, seed, world_factory=cell.draw)
-        finally:
-            cell.close()
-    assert first[False]["errors_translation"][0] != first[True]["errors_translation"][0]
