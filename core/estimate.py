@@ -191,10 +191,11 @@ FIT_INLIER_SIGMAS = 4.0  # residuals beyond this many model sigmas are the outli
 def fit_test(filt: RBPF, estimate: PoseEstimate) -> tuple[float, float]:
     """(p-value, rms) of the residual fit test: the signed distances ``r_t`` of the contacts to the surface under the
     estimate, the inliers (``|r_t| <= 4 sigma``), ``X = sum_t r_t^2 / sigma^2`` against ``chi2(n - 6)`` (six pose
-    parameters fitted; ``sigma`` the model's total noise). Under the model a registration's residuals give
-    ``X ~ chi2(n - 6)`` at most (its estimate is not the least-squares fit, which only makes ``X`` larger, and the
-    contacts are usually cleaner than the model), so a small p-value says the estimate explains the contacts worse
-    than the noise allows: a wrong pose that no single contact contradicts (docs/design.md, Stopping rule). Seen:
+    parameters fitted; ``sigma`` the model's total noise). Under the model, at the least-squares fit,
+    ``X ~ chi2(n - 6)``; the estimate is not that fit, which makes ``X`` larger (early in a registration the test
+    fails now and then on healthy contacts: the app warns only when it blocks a declaration), and contacts cleaner
+    than the model make it smaller. A small p-value says the estimate explains the contacts worse than the noise
+    allows: a wrong pose that no single contact contradicts (docs/design.md, Stopping rule). Seen:
     B, vertical descents, 42 contacts 15.6 deg off at 0.52 rms, p = 7e-10, while every healthy declaration of the
     Table I re-run had p > 0.35. p = 1 with too few inliers (n <= 6) and with a learned noise (its own posterior
     says how noisy the contacts are)."""
