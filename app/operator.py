@@ -263,15 +263,9 @@ class ScriptedOperator:
         # back at the start of the last guarded move (_retrace): straight up is clear from there
         at_start = self.last_start is not None and np.linalg.norm(tip - self.last_start) < 0.1
         if z_safe is None and not at_start:
-            p = self.to_object(tip)
-            q = self.model.query(p[None])
-            if q.distance[0] < self.standoff:
-                # away from the nearest surface point (the distance's gradient; a face normal, at an edge or in a
-                # corner, can point into the next face)
-                away = p - q.closest[0]
-                outside = np.linalg.norm(away) > 1e-9 and self.model.signed_distance(p[None])[0] > 0.0
-                n = away / np.linalg.norm(away) if outside else q.normal[0]  # (pressed in: the face's normal)
-                out = tip + (self.standoff - q.distance[0]) * (self._robot_from_object.rotation @ n)
+            q = self.model.query(self.to_object(tip)[None])
+            if q.distance[0] < self.standoff:  # out along the distance's gradient (MeshModel.query's normal)
+                out = tip + (self.standoff - q.distance[0]) * (self._robot_from_object.rotation @ q.normal[0])
                 self.rig.move_to(out, self.speed)
                 tip = out
         z_safe = max(self.safe_z() if z_safe is None else z_safe, target[2])
@@ -326,7 +320,6 @@ class ScriptedOperator:
             skips = 0
             self.target.confirm(contact, self.last_approach, self.last_start, self.last_wrench)
         return self.target.view()
-
 
     def _report_miss(self, start, direction, length) -> bool:
         """Tell the target about a guarded move that found nothing; False when it refused (the miss limit): then
