@@ -112,14 +112,18 @@ def test_hardware_needs_the_automatic_mode_and_old_runs_still_resume(tmp_path, c
     assert table.read_run_file(out)["settings"]["hardware"] == "none"
 
 
+def _demo_auto():
+    """The demo part's automatic scenario and the first trial seed of ``--seed 5``: the cell tests' set-up."""
+    model = get_model("demo")
+    return model, get_scenario("demo", model, "auto"), trial_seeds(5, 1)[0]
+
+
 def test_a_fake_ur_trial_goes_through_the_rtde_driver():
     """``--hardware fake-ur``: the first contact of a trial through URArm / URForceSensor against the fake
     controller on loopback (real time; the later touches run CellWorld.touch, the code of the simulated chain)."""
     from touchreg.hardware.ur import URArm, URForceSensor
 
-    model = get_model("demo")
-    scenario = get_scenario("demo", model, "auto")
-    seed = trial_seeds(5, 1)[0]
+    model, scenario, seed = _demo_auto()
     cell = CellTrial("fake-ur", seed)
     try:
         rec = run_trial(model, scenario, make_selector("random"), _settings(1), seed, world_factory=cell.draw)
@@ -148,9 +152,7 @@ def test_a_fault_mid_descent_is_a_missed_touch_and_the_trial_goes_on(fault):
 
     from touchreg.core.simulation import Touch
 
-    model = get_model("demo")
-    scenario = get_scenario("demo", model, "auto")
-    seed = trial_seeds(5, 1)[0]
+    model, scenario, seed = _demo_auto()
     cell = CellTrial("fake-ur", seed)
     try:
         world, _, c0 = cell.draw(model, scenario, np.random.default_rng(seed))
@@ -184,9 +186,7 @@ def test_the_cell_gives_the_filter_each_guarded_moves_free_path():
     free: the trial's free-space evidence (``--free-space``), as the app's Session gets it."""
     from touchreg.core.simulation import Touch
 
-    model = get_model("demo")
-    scenario = get_scenario("demo", model, "auto")
-    seed = trial_seeds(5, 1)[0]
+    model, scenario, seed = _demo_auto()
     cell = CellTrial("sim", seed)
     try:
         world, _, c0 = cell.draw(model, scenario, np.random.default_rng(seed))
@@ -212,9 +212,7 @@ def test_a_cell_trial_with_an_evidence_term_uses_it(term):
     """The same seed with and without ``free_space`` (the guarded moves' paths) or ``force_normal`` (their peak
     wrenches' directions): the term changes the trial from the first contact on (with it off the evidence is only
     recorded, and the trial is the one without it)."""
-    model = get_model("demo")
-    scenario = get_scenario("demo", model, "auto")
-    seed = trial_seeds(5, 1)[0]
+    model, scenario, seed = _demo_auto()
     out = {}
     for on in (False, True):
         settings = TrialSettings(max_contacts=3, stop="cap", config=FilterConfig(
@@ -233,9 +231,7 @@ def test_the_cell_measures_each_contacts_force_direction():
     within a few degrees of the true normal (the simulated contact has no friction)."""
     from touchreg.core.simulation import Touch
 
-    model = get_model("demo")
-    scenario = get_scenario("demo", model, "auto")
-    seed = trial_seeds(5, 1)[0]
+    model, scenario, seed = _demo_auto()
     cell = CellTrial("sim", seed)
     try:
         world, _, _ = cell.draw(model, scenario, np.random.default_rng(seed))
