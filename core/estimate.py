@@ -16,6 +16,7 @@ from scipy.stats import chi2
 
 from ._filter_kernels import mode_kernel
 from .filter import RBPF, MeasurementModel
+from .noise import ResidualNoise, residual_noise
 from .pose import Pose
 from .rotations import exp_so3, relative_angle, weighted_chordal_mean
 
@@ -55,6 +56,8 @@ class Uncertainty:
     fit_rms: float = 0.0  # those residuals' rms (mesh units)
     fit_ok: bool = True  # fit_p_value >= FilterConfig.fit_alpha: a declaration needs it too
     confidence: float = 0.95  # the confidence the rule was evaluated at
+    # the contacts' noise the rule marginalized out (FilterConfig.residual_noise_dof > 0), else None
+    residual_noise: ResidualNoise | None = None
 
     @property
     def fit_blocks(self) -> bool:
@@ -160,11 +163,18 @@ def uncertainty(
     refs = reference_in_robot(R, b, filt.model.reference_point)
     et = np.linalg.norm(refs - estimate.reference_robot, axis=1)
     er = np.degrees(relative_angle(R, estimate.rotation[None]))
+    r = inlier_residuals(filt, estimate)
+    noise = None
+    if filt.config.residual_noise_dof > 0 and filt.config.noise is None:
+        # the posterior at the model's noise, each sample's deviation scaled by a draw of sigma / sigma_m
+        noise = residual_noise(r, np.sqrt(filt.config.measurement.variance), filt.config.residual_noise_dof)
+        ratio = noise.draw_ratio(n_samples, rng)
+        et, er = et * ratio, er * ratio
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
     ps = filt.particles
     ang_std = float(np.degrees(np.sqrt(np.einsum("jaa->j", ps.cov) / 3.0)) @ ps.weights)
     n_out, p_value = counts = filt.consistency()
-    fit_p, fit_rms = fit_test(filt, estimate)
+    fit_p, fit_rms = fit_test(filt, estimate, r)
     fit_ok = fit_p >= filt.config.fit_alpha
     consistent = filt.is_consistent(consistency_alpha, counts)
     return Uncertainty(
@@ -182,13 +192,24 @@ def uncertainty(
         fit_rms,
         fit_ok,
         confidence,
+        noise,
     )
 
 
 FIT_INLIER_SIGMAS = 4.0  # residuals beyond this many model sigmas are the outlier test's, not the fit test's
 
 
-def fit_test(filt: RBPF, estimate: PoseEstimate) -> tuple[float, float]:
+def inlier_residuals(filt: RBPF, estimate: PoseEstimate) -> np.ndarray:
+    """The signed distances of the contacts to the surface under the estimate, those within
+    ``FIT_INLIER_SIGMAS`` model sigmas (the others are the outlier test's)."""
+    sigma = float(np.sqrt(filt.config.measurement.variance))
+    if filt.n_contacts == 0:
+        return np.zeros(0)
+    r = filt.model.query(estimate.to_object(np.asarray(filt.contacts))).distance
+    return r[np.abs(r) <= FIT_INLIER_SIGMAS * sigma]
+
+
+def fit_test(filt: RBPF, estimate: PoseEstimate, inliers: np.ndarray | None = None) -> tuple[float, float]:
     """(p-value, rms) of the residual fit test: the signed distances ``r_t`` of the contacts to the surface under the
     estimate, the inliers (``|r_t| <= 4 sigma``), ``X = sum_t r_t^2 / sigma^2`` against ``chi2(n - 6)`` (six pose
     parameters fitted; ``sigma`` the model's total noise). Under the model, at the least-squares fit,
@@ -202,8 +223,7 @@ def fit_test(filt: RBPF, estimate: PoseEstimate) -> tuple[float, float]:
     if filt.config.noise is not None or filt.n_contacts <= 6:
         return 1.0, 0.0
     sigma = float(np.sqrt(filt.config.measurement.variance))
-    r = filt.model.query(estimate.to_object(np.asarray(filt.contacts))).distance
-    r = r[np.abs(r) <= FIT_INLIER_SIGMAS * sigma]
+    r = inlier_residuals(filt, estimate) if inliers is None else inliers
     if len(r) <= 6:
         return 1.0, 0.0
     return float(chi2.sf(np.sum((r / sigma) ** 2), len(r) - 6)), float(np.sqrt(np.mean(r**2)))

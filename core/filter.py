@@ -158,6 +158,10 @@ class FilterConfig:
     # the estimate have a chi-square against the model's noise above its 1 - fit_alpha quantile: a pose that fits
     # every contact a little (no outlier) but all of them worse than the noise allows. 0: off.
     fit_alpha: float = 1e-3
+    # The stopping rule's noise from the residuals (core.noise.ResidualNoise): the weight, in residuals, of the
+    # model's noise as the prior on the contacts' noise; the rule marginalizes the noise its residuals show out of
+    # the posterior it tests (a Student-t). 0: off, the model's noise taken at its word.
+    residual_noise_dof: float = 0.0
     # The contact noise learned from the contacts (touchreg.core.noise): noise-scale hypotheses, or None for the
     # measurement model's fixed noise.
     noise: NoiseGrid | None = None

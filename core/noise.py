@@ -304,3 +304,64 @@ def pooled_noise(sum_squares, n_residuals, n_params: int = 6, confidence: float 
         n_contacts=int(n[used].sum()),
         n_registrations=int(used.sum()),
     )
+
+
+# The weight, in residuals, of the model's noise as the prior of ResidualNoise (FilterConfig.residual_noise_dof with
+# the "scaled" noise model): two, a weak prior that the residuals outweigh from the eighth contact on.
+RESIDUAL_NOISE_PRIOR_DOF = 2.0
+
+
+@dataclass(frozen=True)
+class ResidualNoise:
+    """One registration's contact noise from its own residuals, for the stopping rule (docs/design.md, "Stopping
+    rule: the noise from the residuals").
+
+    Model. A priori ``sigma^2 ~ Scaled-Inv-chi2(nu_0, sigma_m^2)``: the measurement model's noise ``sigma_m``, worth
+    ``nu_0`` residuals. Locally the fit of ``p`` pose parameters to ``n`` contacts is linear least squares, so its
+    residual sum of squares is ``SS ~ sigma^2 chi2(n - p)``. The prior is conjugate:
+
+        sigma^2 | SS ~ Scaled-Inv-chi2(nu, s^2),    nu = nu_0 + n - p,    s^2 = (nu_0 sigma_m^2 + SS) / nu.
+
+    Given ``sigma`` the pose posterior of the linearized model with a prior flat at its scale is the fixed model's
+    (at ``sigma_m``) with its spread about the mean scaled by ``sigma / sigma_m``; marginalized over ``sigma`` it is
+    the fixed model's scaled by a random factor ``sigma / sigma_m`` (a multivariate t with ``nu`` degrees of freedom
+    and scale ``s``). :meth:`draw_ratio` draws that factor.
+    """
+
+    dof: float  # nu
+    scale: float  # s (mesh units): the posterior's scale of sigma
+    model_sigma: float  # sigma_m
+    prior_dof: float  # nu_0
+    n_residuals: int
+
+    def draw_ratio(self, size: int, rng: np.random.Generator) -> np.ndarray:
+        """``size`` draws of ``sigma / sigma_m`` from the posterior: ``sigma^2 = nu s^2 / X``, ``X ~ chi2(nu)``."""
+        return np.sqrt(self.dof / rng.chisquare(self.dof, size)) * (self.scale / self.model_sigma)
+
+    def quantile(self, q: float) -> float:
+        """The ``q`` quantile of ``sigma`` under the posterior (mesh units)."""
+        from scipy.stats import chi2
+
+        return float(self.scale * np.sqrt(self.dof / chi2.ppf(1.0 - q, self.dof)))
+
+    def to_dict(self) -> dict:
+        return {"dof": self.dof, "scale": self.scale, "model_sigma": self.model_sigma, "prior_dof": self.prior_dof,
+                "n_residuals": self.n_residuals, "lower_95": self.quantile(0.05), "upper_95": self.quantile(0.95)}
+
+
+def residual_noise(residuals, model_sigma: float, prior_dof: float, n_params: int = 6) -> ResidualNoise:
+    """:class:`ResidualNoise` from one registration's residuals (1-D, the outliers already left out). With
+    ``n <= n_params`` residuals the fit is exact and the posterior is the prior. Raises ``ValueError`` on a
+    non-positive ``model_sigma`` or ``prior_dof`` or non-finite residuals."""
+    r = np.asarray(residuals, float).reshape(-1)
+    if not np.all(np.isfinite(r)):
+        raise ValueError("residuals must be finite")
+    if not (model_sigma > 0 and np.isfinite(model_sigma)):
+        raise ValueError(f"the model's noise must be positive and finite, got {model_sigma}")
+    if not (prior_dof > 0 and np.isfinite(prior_dof)):
+        raise ValueError(f"the prior's degrees of freedom must be positive and finite, got {prior_dof}")
+    m = max(len(r) - n_params, 0)
+    ss = float(np.sum(r**2)) if m > 0 else 0.0
+    nu = float(prior_dof) + m
+    s = float(np.sqrt((prior_dof * model_sigma**2 + ss) / nu))
+    return ResidualNoise(nu, s, float(model_sigma), float(prior_dof), len(r))

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
-from ...core.noise import NoiseGrid
+from ...core.noise import RESIDUAL_NOISE_PRIOR_DOF, NoiseGrid
 from ...core.simulation import APPROACHES, TrialSettings, run_trial, summarize
 from ..catalogue import APPROACH_STANDOFF, METHODS, add_units_argument, get_model, get_scenario, make_selector
 
@@ -333,14 +333,21 @@ def add_parser(sub) -> None:
 
 
 NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_f, "contact_bias": 0.0,
-                  "noise_model": "fixed"}
-NOISE_MODELS = ("fixed", "learned")
+                  "noise_model": "fixed", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF}
+NOISE_MODELS = ("fixed", "learned", "scaled")
 
 
 def _non_negative(text: str) -> float:
     value = float(text)
     if not (value >= 0.0 and np.isfinite(value)):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (value > 0.0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
     return value
 
 
@@ -361,8 +368,13 @@ def add_noise_arguments(p, default=None) -> None:
                    help=f"the filter's feature noise sigma_f (default {d['model_noise']}; the contact noise "
                         f"sigma_z {MeasurementModel().sigma_z} is added in quadrature)")
     p.add_argument("--noise-model", choices=NOISE_MODELS, default=dflt("noise_model"),
-                   help="fixed: the model noise as given; learned: noise-scale hypotheses weighted by the contacts "
-                        f"(docs/design.md, Estimator; default {d['noise_model']})")
+                   help="fixed: the model noise as given; learned: noise-scale hypotheses weighted by the contacts; "
+                        "scaled: the fixed model's filter, its stopping rule with the noise its residuals show "
+                        f"(docs/design.md, Estimator and Stopping rule; default {d['noise_model']})")
+    p.add_argument("--noise-prior-dof", type=_positive, default=dflt("noise_prior_dof"), metavar="NU",
+                   help="with --noise-model scaled: the weight, in residuals, of the model noise as the prior on the "
+                        f"contacts' noise (default {d['noise_prior_dof']:g}; a cell's pooled residuals: their "
+                        "degrees of freedom, `touchreg cell-noise`)")
 
 
 def add_approach_argument(p, default=None) -> None:
@@ -400,6 +412,8 @@ def settings_from_args(args) -> TrialSettings:
                           schedule=ParticleSchedule(initial=args.particles,
                                                     floor=min(args.particle_floor, args.particles)),
                           noise=NoiseGrid() if args.noise_model == "learned" else None,
+                          residual_noise_dof=(getattr(args, "noise_prior_dof", RESIDUAL_NOISE_PRIOR_DOF)
+                                              if args.noise_model == "scaled" else 0.0),
                           free_space=bool(getattr(args, "free_space", False)),
                           force_normal=bool(getattr(args, "force_normal", False)))
     return TrialSettings(

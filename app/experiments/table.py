@@ -216,7 +216,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
     if noise != NOISE_DEFAULTS:
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
-                     f"approach; model feature noise {noise['model_noise']:g}, noise model {noise['noise_model']}.")
+                     f"approach; model feature noise {noise['model_noise']:g}, noise model {noise['noise_model']}"
+                     + (f" (prior weight {noise['noise_prior_dof']:g} residuals)." if noise["noise_model"] == "scaled"
+                        else "."))
     lines.append("")
     lines.append(
         "*Contacts to truth* is the paper-comparable count (contacts, the first included, until the true "
@@ -491,7 +493,8 @@ def _settings(args: argparse.Namespace) -> tuple[Path, dict, str, bool]:
     if args.out is not None and args.out.resolve() != out.resolve():
         raise RunDirError(f"--out {args.out} and --resume {out} name different directories")
     run = read_run_file(out)
-    stored = run["settings"]
+    # (a run from before the noise prior's weight was a setting: the default it had)
+    stored = {"noise_prior_dof": NOISE_DEFAULTS["noise_prior_dof"], **run["settings"]}
     differ = [f"{SETTING_FLAGS[k]} {_show(v)} (the run has {_show(stored[k])})"
               for k, v in given.items() if v != stored[k]]
     if differ:

@@ -1,0 +1,108 @@
+"""The stopping rule's noise from the residuals (:class:`touchreg.core.noise.ResidualNoise`, docs/design.md,
+"Stopping rule: the noise from the residuals"), against independent computations: the joint posterior of a linear
+problem integrated on a grid, the scaled-inverse-chi-square quantiles, and the filter's own rule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+from test_lost import _with_outliers, converged, model  # noqa: F401 (fixtures)
+from touchreg.core.estimate import estimate_pose, inlier_residuals, uncertainty
+from touchreg.core.filter import FilterConfig
+from touchreg.core.noise import ResidualNoise, residual_noise
+
+
+def _grid_posterior_within(y, h, sigma_m, prior_dof, tols) -> list[float]:
+    """``P(|theta - theta_hat| <= tol | y)`` for ``y_t = h_t theta + e_t``, ``e_t ~ N(0, sigma^2)``, a flat prior on
+    ``theta`` and ``sigma^2 ~ Scaled-Inv-chi2(prior_dof, sigma_m^2)``: the joint density integrated by the
+    trapezoid rule on a grid over ``(theta, log sigma^2)`` (every tolerance a grid point), no conjugacy used."""
+    unit = sigma_m / np.sqrt(h @ h)
+    theta_hat = float(h @ y / (h @ h))
+    u = np.linspace(-40.0, 40.0, 8001)  # theta = theta_hat + u unit; step 0.01
+    theta = theta_hat + u * unit
+    log_v = np.linspace(np.log(sigma_m**2) - 12.0, np.log(sigma_m**2) + 8.0, 2001)
+    v = np.exp(log_v)
+    ss = np.sum((y[None, :] - theta[:, None] * h[None, :]) ** 2, axis=1)  # (theta,)
+    prior = stats.invgamma(prior_dof / 2.0, scale=prior_dof * sigma_m**2 / 2.0)  # the scaled inverse chi-square
+    log_prior = prior.logpdf(v) + log_v  # (its density in log sigma^2)
+    log_joint = -0.5 * len(y) * log_v[None, :] - 0.5 * ss[:, None] / v[None, :] + log_prior[None, :]
+    marginal = np.trapezoid(np.exp(log_joint - log_joint.max()), log_v, axis=1)  # (theta,)
+    total = np.trapezoid(marginal, u)
+    out = []
+    for tol in tols:
+        inside = np.abs(u) <= tol + 1e-9
+        out.append(float(np.trapezoid(marginal[inside], u[inside]) / total))
+    return out
+
+
+@pytest.mark.parametrize("true_sigma, n", [(0.1, 8), (0.1, 20), (0.6, 12), (0.32, 7)])
+def test_the_scaled_fixed_model_posterior_is_the_noise_marginal_posterior(true_sigma, n):
+    """A linear problem with one parameter: the fixed model's posterior at ``sigma_m`` (a normal), each draw scaled
+    by :meth:`ResidualNoise.draw_ratio`, gives the same probability of lying within a tolerance as the joint
+    posterior over the parameter and the noise integrated on a grid, with contacts cleaner than the model, noisier,
+    as noisy, and few."""
+    rng = np.random.default_rng(int(true_sigma * 1000) + n)
+    sigma_m, prior_dof = 0.32, 2.0
+    h = rng.uniform(0.5, 1.5, n)
+    y = h * 0.7 + rng.normal(0.0, true_sigma, n)
+    theta_hat = h @ y / (h @ h)
+    r = y - h * theta_hat
+    noise = residual_noise(r, sigma_m, prior_dof, n_params=1)
+    assert noise.dof == prior_dof + n - 1
+    draws = 400_000
+    fixed = rng.normal(0.0, sigma_m / np.sqrt(h @ h), draws)  # the posterior at the model's noise, about theta_hat
+    scaled = fixed * noise.draw_ratio(draws, rng)
+    tols = (0.5, 1.0, 2.0)  # in units of the fixed model's posterior std
+    for tol, p_grid in zip(tols, _grid_posterior_within(y, h, sigma_m, prior_dof, tols), strict=True):
+        p_mc = float(np.mean(np.abs(scaled) <= tol * sigma_m / np.sqrt(h @ h)))
+        assert p_mc == pytest.approx(p_grid, abs=4.0 * np.sqrt(p_grid * (1 - p_grid) / draws))
+
+
+def test_the_noise_posterior_quantiles_and_limits():
+    """``quantile`` against the draws and scipy's inverse gamma; the prior alone with no more residuals than
+    parameters; bad input refused."""
+    rng = np.random.default_rng(3)
+    noise = residual_noise(rng.normal(0, 0.1, 15), 0.32, 2.0)
+    s = noise.draw_ratio(200_000, rng) * noise.model_sigma
+    ref = stats.invgamma(noise.dof / 2.0, scale=noise.dof * noise.scale**2 / 2.0)
+    for q in (0.05, 0.5, 0.95):
+        assert noise.quantile(q) == pytest.approx(np.sqrt(ref.ppf(q)), rel=1e-9)
+        assert np.quantile(s, q) == pytest.approx(noise.quantile(q), rel=0.01)
+    prior_only = residual_noise([0.05, -0.02, 0.01], 0.32, 2.0)
+    assert prior_only == ResidualNoise(2.0, 0.32, 0.32, 2.0, 3)
+    for bad in (dict(residuals=[np.nan]), dict(model_sigma=0.0), dict(prior_dof=0.0), dict(prior_dof=np.inf)):
+        args = {"residuals": [0.1] * 8, "model_sigma": 0.32, "prior_dof": 2.0, **bad}
+        with pytest.raises(ValueError):
+            residual_noise(**args)
+
+
+def _scaled(filt, dof=2.0):
+    out = filt.snapshot()
+    out.config = FilterConfig(**{**filt.config.__dict__, "residual_noise_dof": dof})
+    return out
+
+
+def test_the_rule_narrows_with_clean_contacts_and_widens_with_noisy_ones(converged, model):  # noqa: F811
+    """The registration of ``test_lost`` (random touches, contacts of noise 0.1 against the model's 0.32): with the
+    noise from its residuals the rule's posterior probability within tolerance rises; sixteen more contacts 0.8
+    off the surface, up or down (none an outlier), make it fall below the fixed model's, and the noise it shows
+    is that of the residuals. Off (0) is the fixed rule."""
+    filt, _, _ = converged
+    est = estimate_pose(filt)
+    fixed = uncertainty(filt, est)
+    scaled = uncertainty(_scaled(filt), est)
+    assert fixed.residual_noise is None
+    r = inlier_residuals(filt, est)
+    assert scaled.residual_noise == residual_noise(r, np.sqrt(filt.config.measurement.variance), 2.0)
+    assert scaled.residual_noise.scale < 0.6 * np.sqrt(filt.config.measurement.variance)
+    assert scaled.p_within > fixed.p_within and scaled.converged
+    assert scaled.translation_95 < fixed.translation_95 and scaled.rotation_95_deg < fixed.rotation_95_deg
+
+    noisy, _ = _with_outliers(converged, [0.8, -0.8] * 8, recover=False)
+    est = estimate_pose(noisy)
+    fixed, scaled = uncertainty(noisy, est), uncertainty(_scaled(noisy), est)
+    assert scaled.residual_noise.scale > np.sqrt(noisy.config.measurement.variance)
+    assert scaled.p_within < fixed.p_within
+    assert scaled.translation_95 > fixed.translation_95
+    assert uncertainty(_scaled(noisy, 0.0), est) == fixed
