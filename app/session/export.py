@@ -108,7 +108,9 @@ def document(settings: SessionSettings, derived: Derived, contacts: list[Contact
                         "tol_translation": u.tol_translation, "tol_rotation_deg": u.tol_rotation_deg,
                         "angle_std_deg": u.angle_std_deg, "confidence": settings.confidence,
                         "n_outliers": u.n_outliers, "outlier_p_value": u.outlier_p_value,
-                        "consistent": u.consistent, "fit_p_value": u.fit_p_value, "fit_rms": u.fit_rms},
+                        "consistent": u.consistent, "fit_p_value": u.fit_p_value, "fit_rms": u.fit_rms,
+                        # the contacts' noise the rule marginalized out (noise model "scaled"), else None
+                        "residual_noise": None if u.residual_noise is None else u.residual_noise.to_dict()},
         # the learned contact noise: sigma per hypothesis, its posterior, mean and spread (None: a fixed model)
         "noise": derived.noise,
         "contacts": rows,

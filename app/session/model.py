@@ -16,7 +16,7 @@ import numpy as np
 
 from ...core.estimate import PoseEstimate, Residuals, Uncertainty
 from ...core.filter import FilterConfig, MeasurementModel, ParticleSchedule
-from ...core.noise import NoiseGrid
+from ...core.noise import RESIDUAL_NOISE_PRIOR_DOF, NoiseGrid
 from ...core.selection import DEFAULT_METHOD
 from ...core.simulation import APPROACHES, Touch
 
@@ -59,13 +59,14 @@ LIMITS: dict[str, Limit] = {
     "sigma_z": Limit(0.0, 10.0, "mm"),
     "max_contacts": Limit(2, 1000, "contacts", integer=True),
     "friction": Limit(0.0, 1.5),
+    "noise_prior_dof": Limit(0.1, 100_000, "residuals"),
 }
 MODES = ("human", "auto")
 # The smallest contact force (N) whose direction the force-normal term reads. A guarded move settles at ~1.1 N on the
 # simulated rig (its detector fires at ~0.5-0.7 N); at 0.05 N of noise per axis that direction is within ~4 degrees,
 # well inside the friction cone (25 degrees at the default friction 0.4).
 FORCE_DIRECTION_MIN_N = 0.75
-NOISE_MODELS = ("fixed", "learned")
+NOISE_MODELS = ("fixed", "learned", "scaled")
 
 
 def _checked(name: str, value: Any, limit: Limit) -> float | int:
@@ -105,7 +106,12 @@ class SessionSettings:
     sigma_z: float = 0.1
     max_contacts: int = 100
     units: str | None = None  # the mesh file's unit (--units mm|cm|m|in); the model is in mm. None: taken as mm
-    noise_model: str = "fixed"  # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise)
+    # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise) | "scaled" (the fixed model's
+    # filter; its stopping rule with the noise the residuals show, docs/design.md, Stopping rule)
+    noise_model: str = "fixed"
+    # with "scaled": the weight of the model's noise, in residuals, as the prior on the contacts' noise (a cell's
+    # pooled residuals: their degrees of freedom, `touchreg serve --noise-from`)
+    noise_prior_dof: float = RESIDUAL_NOISE_PRIOR_DOF
     # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
     # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
@@ -163,7 +169,8 @@ class SessionSettings:
                                                          force_normal_friction=self.friction),
                             schedule=ParticleSchedule(initial=self.particles, floor=floor),
                             noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space,
-                            force_normal=self.force_normal)
+                            force_normal=self.force_normal,
+                            residual_noise_dof=self.noise_prior_dof if self.noise_model == "scaled" else 0.0)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -19,6 +19,7 @@ from ..catalogue import METHODS, add_units_argument
 from ..meshes import MeshLoadError
 from ..rig import Workspace, hardware_rig, simulated_rig
 from ..session import Session, SessionError, SessionSettings
+from ..session.model import NOISE_MODELS
 from . import __doc__ as PACKAGE_DOC
 from . import security
 
@@ -107,9 +108,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sigma-f", type=float, default=None, metavar="S",
                    help=f"the model's feature noise (mesh units; default {SessionSettings.sigma_f}; `touchreg "
                         "cell-noise` measures a cell's)")
+    p.add_argument("--noise-model", choices=NOISE_MODELS, default=SessionSettings.noise_model,
+                   help="fixed: the model noise taken at its word; scaled: the stopping rule allows for the noise the "
+                        "contacts' residuals show (docs/design.md, Stopping rule); learned: noise-scale hypotheses in "
+                        "the filter (default %(default)s)")
     p.add_argument("--noise-from", type=Path, action="append", default=[], metavar="PATH",
                    help="take --sigma-f from this cell's past registrations of the part (exports, or directories "
-                        "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it")
+                        "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it; with "
+                        "--noise-model scaled their pooled noise itself, worth their degrees of freedom")
     p.add_argument("--sigma-z", type=float, default=SessionSettings.sigma_z, metavar="S",
                    help="the model's contact noise (mesh units; default %(default)s)")
     p.add_argument("--tol-translation", type=float, default=1.0)
@@ -153,18 +159,26 @@ def _session(args: argparse.Namespace, method: str) -> Session:
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
     sigma_f = SessionSettings.sigma_f if args.sigma_f is None else args.sigma_f
     friction = args.friction
+    noise_prior_dof = SessionSettings.noise_prior_dof
     if args.noise_from:
         if args.sigma_f is not None:
             raise SystemExit("touchreg serve: give --sigma-f or --noise-from, not both")
         from ..cell_noise import CellNoiseError, model_noise
 
         try:
-            sigma_f, est, regs = model_noise(args.noise_from, args.object, args.sigma_z)
+            sigma_f, est, regs = model_noise(args.noise_from, args.object, args.sigma_z,
+                                             scaled=args.noise_model == "scaled")
         except CellNoiseError as exc:
             raise SystemExit(f"touchreg serve: --noise-from: {exc}") from exc
-        print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees of "
-              f"freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f {sigma_f:.3f} "
-              f"--sigma-z {args.sigma_z:g}")
+        if args.noise_model == "scaled":  # the pooled posterior of the noise is the next registration's prior
+            noise_prior_dof = float(est.dof)
+            print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}': contact noise "
+                  f"{est.sigma:.3f} worth {est.dof} residuals -> --sigma-f {sigma_f:.3f} --sigma-z {args.sigma_z:g}, "
+                  f"the stopping rule's noise prior {est.dof} residuals")
+        else:
+            print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees "
+                  f"of freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f "
+                  f"{sigma_f:.3f} --sigma-z {args.sigma_z:g}")
         angles = np.concatenate([r.force_angles for r in regs])
         if args.force_normal and friction is None and angles.size:
             from ..cell_noise import friction_from_angles
@@ -179,7 +193,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
                                    sigma_f=sigma_f, sigma_z=args.sigma_z,
                                    units=args.units, approach=args.approach, free_space=args.free_space,
-                                   force_normal=args.force_normal, friction=friction)
+                                   force_normal=args.force_normal, friction=friction,
+                                   noise_model=args.noise_model, noise_prior_dof=noise_prior_dof)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:

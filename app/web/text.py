@@ -78,6 +78,11 @@ def status(v: View, holes: list[dict]) -> str:
         lines.append(f"**contact residuals** {own.sigma:.3f} rms over {own.n_contacts} contacts, 6 fitted (the "
                      f"model's noise {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}; `touchreg cell-noise` pools a cell's "
                      "exports)")
+    if u.residual_noise is not None:
+        rn = u.residual_noise
+        lines.append(f"**contact noise** {rn.scale:.3f} (90%: {rn.quantile(0.05):.3f}–{rn.quantile(0.95):.3f}) from "
+                     f"{rn.n_residuals} residuals and the model's {rn.model_sigma:.3f} worth {rn.prior_dof:g}: the "
+                     "stopping rule allows for it")
     if d.noise is not None:
         lines.append(f"**contact noise** {d.noise['sigma_mean']:.3f} ± {d.noise['sigma_std']:.3f} (learned; the "
                      f"model's {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f})")

@@ -360,6 +360,43 @@ def test_learned_noise_is_in_the_view_the_export_and_the_status_and_resumes_exac
         SessionSettings(noise_model="guess")
 
 
+def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_resumes_exactly(tmp_path):
+    """With noise_model="scaled" the filter is the fixed model's (the same particles, bit for bit) and the stopping
+    rule carries the noise posterior of the residuals: the export holds it, the web status names it, a resumed
+    session reaches the same; its prior weight is a validated setting, and a change re-derives the rule."""
+    from touchreg.app.web import text
+    from touchreg.core.estimate import inlier_residuals
+    from touchreg.core.noise import residual_noise
+
+    fixed = _session(tmp_path / "f")
+    sess = _session(tmp_path, noise_model="scaled")
+    for s in (fixed, sess):
+        world, ind, c0 = _world(s)
+        _run(s, world, ind, c0, 8)
+    np.testing.assert_array_equal(sess.filt.particles.log_weight, fixed.filt.particles.log_weight)
+    np.testing.assert_array_equal(sess.filt.particles.rotation, fixed.filt.particles.rotation)
+    u, est = sess.view.derived.uncertainty, sess.view.derived.estimate
+    assert fixed.view.derived.uncertainty.residual_noise is None
+    sigma_m = np.sqrt(sess.settings.sigma_f**2 + sess.settings.sigma_z**2)
+    assert u.residual_noise == residual_noise(inlier_residuals(sess.filt, est), sigma_m, 2.0)
+    assert u.residual_noise.n_residuals == 9 and u.residual_noise.scale < sigma_m  # (contacts of 0.1 against 0.32)
+    doc = json.loads(sess.export(tmp_path / "reg.json").read_text())
+    assert doc["uncertainty"]["residual_noise"] == u.residual_noise.to_dict()
+    assert doc["settings"]["noise_model"] == "scaled" and doc["settings"]["filter"]["residual_noise_dof"] == 2.0
+    assert f"**contact noise** {u.residual_noise.scale:.3f} (90%: " in text.status(sess.view, [])
+    assert "**contact noise**" not in text.status(fixed.view, [])
+    sess.close()
+    again = Session.resume(tmp_path / "s.jsonl")
+    assert again.view.derived.uncertainty == u
+    again.update_settings(noise_prior_dof=50.0)
+    heavy = again.view.derived.uncertainty.residual_noise
+    assert heavy.prior_dof == 50.0 and abs(heavy.scale - sigma_m) < abs(u.residual_noise.scale - sigma_m)
+    with pytest.raises(SessionError, match="noise_prior_dof"):
+        again.update_settings(noise_prior_dof=0.0)
+    again.close()
+    fixed.close()
+
+
 def test_approach_directions_reach_the_filter_the_log_and_a_resume(tmp_path):
     """A contact's approach (a guarded move's direction) goes to the filter's facing term, into the log, and
     back on resume; a log without approaches (older, or jogged contacts) resumes with none."""
