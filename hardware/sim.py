@@ -319,9 +319,15 @@ class SimulatedArm:
         self.move_relative(np.asarray(target, float) - self.true_tip_position(), speed)
 
     def move_relative(self, delta: np.ndarray, speed: float) -> None:
+        """:meth:`start_move`, then wait until the motion is done; raises :class:`HardwareError` when the controller
+        ended it with a protective stop (as the UR driver does), the arm left where it stopped."""
         self.start_move(delta, speed)
         while self.is_moving():
             self.world.sleep(min(0.01, max(1e-4, self._t1 - self.world.time)))
+        if self.protective_stop:
+            raise HardwareError(f"the simulated arm stopped itself (protective stop: the contact force passed "
+                                f"{self.config.protective_stop_force:g} N) — the probe ran into something",
+                                ErrorKind.ARM)
 
     def stop(self, deceleration: float | None = None) -> None:
         """Stop the move: at once, or (``deceleration``, mm/s²) as a controller's ramp does — the arm goes on for

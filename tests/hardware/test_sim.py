@@ -17,6 +17,7 @@ from touchreg.core.geometry import MeshModel
 from touchreg.core.objects import make_demo_part
 from touchreg.hardware.arm import GuardedMoveConfig, MotionArm, guarded_move
 from touchreg.hardware.contact import ContactConfig
+from touchreg.hardware.errors import ErrorKind, HardwareError
 from touchreg.hardware.sim import SimArmConfig, SimSensorConfig, SimulatedWorld, expected_overtravel
 from touchreg.hardware.wrench import ForceSensor, SensorState
 from waiting import wait_for
@@ -261,7 +262,9 @@ def test_protective_stop_without_a_guard(model, pose) -> None:
     world.sensor.start()
     top = surface_spots(model, pose, np.random.default_rng(3), 1, (0.0, 3.0))[0][0]
     world.arm.teleport(top + 1 * UP)
-    world.arm.move_relative(-20 * UP, 20.0)  # an unguarded jog into the part
+    with pytest.raises(HardwareError, match="protective stop") as err:
+        world.arm.move_relative(-20 * UP, 20.0)  # an unguarded jog into the part
+    assert err.value.kind is ErrorKind.ARM
     assert world.arm.protective_stop and not world.arm.is_moving()
     depth = -world.true_distance(world.arm.true_tip_position())[0]
     # the controller sees 100 N (spring + the 2 N tool bias) and stops within one sample (0.2 mm)
