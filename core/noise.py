@@ -338,6 +338,18 @@ class ResidualNoise:
         """``size`` draws of ``sigma / sigma_m`` from the posterior: ``sigma^2 = nu s^2 / X``, ``X ~ chi2(nu)``."""
         return np.sqrt(self.dof / rng.chisquare(self.dof, size)) * (self.scale / self.model_sigma)
 
+    def wider_model(self, confidence: float = 0.95) -> float | None:
+        """The noise to re-run the filter with when the residuals show, at ``confidence``, contacts noisier than the
+        model (``sigma_m`` below the posterior's ``1 - confidence`` quantile): the posterior's median. None when the
+        model is not shown too narrow. (A filter run narrower than its contacts under-covers the posterior, and
+        scaling its draws up does not restore what it never sampled. Re-run at the upper 95% quantile instead, A
+        and C human-guided at contact noise 0.5 gave 25 and 27 of 30 declarations within tolerance against 29 and
+        29: with few residuals that quantile is 2-4 times the noise, and a model that wide blurs the part's edges,
+        where the scaling's linear picture fails.)"""
+        if self.quantile(1.0 - confidence) <= self.model_sigma:
+            return None
+        return self.quantile(0.5)
+
     def quantile(self, q: float) -> float:
         """The ``q`` quantile of ``sigma`` under the posterior (mesh units)."""
         from scipy.stats import chi2

@@ -15,7 +15,7 @@ measurement of the surface).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -151,3 +151,26 @@ def initialize(
     if first_force is not None:
         filt.set_first_force(first_force)
     return filt
+
+
+def rerun(filt: RBPF, prior: Prior, config: FilterConfig, rng: np.random.Generator) -> RBPF:
+    """``filt``'s registration re-run from ``prior`` under another ``config`` (a wider noise): a fresh
+    :func:`initialize` at the first contact, then every later contact and every miss with the approach, start and
+    force direction it had (the order of the evidence does not change the posterior)."""
+    known = [None if np.isnan(x).any() else x for x in (filt.approaches[0], filt.starts[0], filt.forces[0])]
+    new = initialize(filt.model, prior, filt.c0, config, rng, first_approach=known[0], first_start=known[1],
+                     first_force=known[2])
+    for t in range(1, filt.n_contacts):
+        a, s, f = (None if np.isnan(x).any() else x for x in (filt.approaches[t], filt.starts[t], filt.forces[t]))
+        new.update(filt.contacts[t], a, s, f)
+    for m in filt.missed:
+        new.miss(*m)
+    return new
+
+
+def rerun_wider(filt: RBPF, prior: Prior, sigma: float, rng: np.random.Generator) -> RBPF:
+    """:func:`rerun` with the measurement noise ``sigma`` (the model's ``sigma_f`` and ``sigma_z`` scaled alike:
+    ``MeasurementModel.noise_scale``), e.g. ``ResidualNoise.wider_model()``."""
+    m = filt.config.measurement
+    config = replace(filt.config, measurement=replace(m, noise_scale=float(sigma) / np.sqrt(m.prior_variance)))
+    return rerun(filt, prior, config, rng)
