@@ -164,10 +164,9 @@ def uncertainty(
     et = np.linalg.norm(refs - estimate.reference_robot, axis=1)
     er = np.degrees(relative_angle(R, estimate.rotation[None]))
     r = inlier_residuals(filt, estimate)
-    noise = None
-    if filt.config.residual_noise_dof > 0 and filt.config.noise is None:
+    noise = residual_noise_of(filt, r)
+    if noise is not None:
         # the posterior at the model's noise, each sample's deviation scaled by a draw of sigma / sigma_m
-        noise = residual_noise(r, np.sqrt(filt.config.measurement.variance), filt.config.residual_noise_dof)
         ratio = noise.draw_ratio(n_samples, rng)
         et, er = et * ratio, er * ratio
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
@@ -207,6 +206,14 @@ def inlier_residuals(filt: RBPF, estimate: PoseEstimate) -> np.ndarray:
         return np.zeros(0)
     r = filt.model.query(estimate.to_object(np.asarray(filt.contacts))).distance
     return r[np.abs(r) <= FIT_INLIER_SIGMAS * sigma]
+
+
+def residual_noise_of(filt: RBPF, inliers: np.ndarray) -> ResidualNoise | None:
+    """The contacts' noise from their inlier residuals (:func:`inlier_residuals`) with the scaled noise model
+    (``FilterConfig.residual_noise_dof`` > 0), the filter's working noise its prior; else None."""
+    if filt.config.residual_noise_dof <= 0 or filt.config.noise is not None:
+        return None
+    return residual_noise(inliers, np.sqrt(filt.config.measurement.variance), filt.config.residual_noise_dof)
 
 
 def fit_test(filt: RBPF, estimate: PoseEstimate, inliers: np.ndarray | None = None) -> tuple[float, float]:

@@ -23,7 +23,7 @@ import numpy as np
 from .estimate import contact_residuals, estimate_pose, true_errors, uncertainty
 from .filter import RBPF, FilterConfig
 from .pose import Pose
-from .prior import Prior, auto_prior, human_prior, initialize, rerun_wider
+from .prior import Prior, auto_prior, human_prior, initialize, rerun_if_noisier
 from .rotations import euler_zyx_matrix
 
 
@@ -401,16 +401,14 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     fit_blocked_at = []  # ... at which only the residual fit test kept the rule from declaring (its warning)
     noise_reruns_at = []  # contact counts at which the registration was re-run at a wider noise
     while True:
+        wider = rerun_if_noisier(filt, prior, np.random.default_rng([seed, 0x5CA1ED, filt.noise_reruns]), tol_t, tol_r)
+        if wider is not None:
+            filt = wider
+            noise_reruns_at.append(filt.n_contacts)
         if filt.config.noise is not None:
             noise = filt.noise_posterior()
         est = estimate_pose(filt, tol_t, tol_r)
         unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
-        wider = None if unc.residual_noise is None else unc.residual_noise.wider_model()
-        if wider is not None and len(noise_reruns_at) < filt.config.max_noise_reruns:
-            filt = rerun_wider(filt, prior, wider, np.random.default_rng([seed, 0x5CA1ED, len(noise_reruns_at)]))
-            noise_reruns_at.append(filt.n_contacts)
-            est = estimate_pose(filt, tol_t, tol_r)
-            unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
         et, er = true_errors(est, world.truth.R, world.truth.b, model.reference_point)
         errors_t.append(et)
         errors_r.append(er)

@@ -397,6 +397,36 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     fixed.close()
 
 
+def test_contacts_noisier_than_the_model_re_run_the_session_and_a_resume_re_runs_it_alike(tmp_path):
+    """Scaled noise, contacts of noise 0.6 against the model's 0.32: the session re-runs its filter at the noise the
+    residuals show (the status says so), and a resumed session, which rebuilds from the log, reaches the same
+    filter and the same uncertainty."""
+    from dataclasses import replace
+
+    from touchreg.app.web import text
+
+    sess = _session(tmp_path, noise_model="scaled")
+    rng = np.random.default_rng(4)
+    world, prior, c0 = draw_world(sess.model, replace(sess.scenario, noise=0.6), rng)
+    sess.start(c0, prior.center)
+    while sess.filt.noise_reruns == 0 and len(sess.contacts) < 30 and sess.view.suggestion is not None:
+        c = None
+        while c is None:
+            c = world.touch(sess.view.suggestion.touch)
+        sess.add_contact(c)
+    assert sess.filt.noise_reruns == 1
+    sigma = np.sqrt(sess.filt.config.measurement.variance)
+    assert sigma > 1.2 * np.hypot(sess.settings.sigma_f, sess.settings.sigma_z)
+    assert f"so the filter re-ran at {sigma:.3f}" in text.status(sess.view, [])
+    u = sess.view.derived.uncertainty
+    sess.close()
+    again = Session.resume(tmp_path / "s.jsonl")
+    assert again.filt.noise_reruns == 1 and np.sqrt(again.filt.config.measurement.variance) == sigma
+    np.testing.assert_array_equal(again.filt.particles.log_weight, sess.filt.particles.log_weight)
+    assert again.view.derived.uncertainty == u
+    again.close()
+
+
 def test_approach_directions_reach_the_filter_the_log_and_a_resume(tmp_path):
     """A contact's approach (a guarded move's direction) goes to the filter's facing term, into the log, and
     back on resume; a log without approaches (older, or jogged contacts) resumes with none."""

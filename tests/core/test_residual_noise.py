@@ -106,3 +106,49 @@ def test_the_rule_narrows_with_clean_contacts_and_widens_with_noisy_ones(converg
     assert scaled.p_within < fixed.p_within
     assert scaled.translation_95 > fixed.translation_95
     assert uncertainty(_scaled(noisy, 0.0), est) == fixed
+
+
+def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise():
+    """Object A, human-guided, contacts of noise 0.6 against the model's 0.32, trial seed 12: the fixed model declares
+    falsely (at 10 contacts; 5 of seeds 11-16 do); with the scaled noise the registration is re-run at the noise its
+    residuals show (at most twice: here once, at the 7th contact), well above the model's and below twice the
+    truth, and declares within tolerance (at 18). The re-run is the same registration from the prior: every
+    contact, approach and miss, under the wider model."""
+    from dataclasses import replace
+
+    from test_lost import object_a
+    from touchreg.core.prior import initialize, rerun
+    from touchreg.core.selection import make_selector
+    from touchreg.core.simulation import TrialSettings, draw_world, run_trial
+
+    part, sc = object_a("human")
+    sc = replace(sc, noise=0.6)
+    sel = make_selector("weight-targeted")
+    fixed = run_trial(part, sc, sel, TrialSettings(max_contacts=40), 12)
+    scaled = run_trial(part, sc, sel, TrialSettings(max_contacts=40, config=FilterConfig(residual_noise_dof=2.0)), 12)
+    assert fixed["declared"] and fixed["false_convergence"]
+    assert 1 <= len(scaled["noise_reruns_at"]) <= 2
+    assert 1.5 * np.sqrt(FilterConfig().measurement.variance) <= scaled["noise_sigma"] <= 2.0 * 0.6
+    assert scaled["declared"] and not scaled["false_convergence"]
+
+    # rerun: the same evidence, the new config, from the prior
+    rng = np.random.default_rng(2)
+    world, prior, c0 = draw_world(part, sc, rng)
+    filt = initialize(part, prior, c0, FilterConfig(), rng, first_approach=world.first_approach)
+    for _ in range(5):
+        touch = sel.select(filt, sc, rng)
+        c = world.touch(touch)
+        if c is not None:
+            filt.update(c, world.approach(touch))
+    filt.miss(np.array([0.0, 0.0, 50.0]), np.array([0.0, 0.0, -1.0]), 1.0)
+    wide = FilterConfig(measurement=replace(filt.config.measurement, noise_scale=2.0))
+    again = rerun(filt, prior, wide, np.random.default_rng(3))
+    assert again.config is wide and again.n_contacts == filt.n_contacts and len(again.missed) == 1
+    for a, b in zip(again.missed[0], filt.missed[0], strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.asarray(again.contacts), np.asarray(filt.contacts))
+    np.testing.assert_allclose(np.asarray(again.approaches), np.asarray(filt.approaches), rtol=1e-12)  # (normalized)
+    V = filt.config.measurement.variance  # (each contact's effective variance: R / its inlier responsibility >= R)
+    assert np.all(again.particles.noise >= 4.0 * V * (1 - 1e-9))
+    assert np.median(again.particles.noise) == pytest.approx(4.0 * V, rel=0.05)
+    assert np.median(filt.particles.noise) == pytest.approx(V, rel=0.05)
