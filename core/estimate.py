@@ -213,7 +213,9 @@ def residual_noise_of(filt: RBPF, inliers: np.ndarray) -> ResidualNoise | None:
     (``FilterConfig.residual_noise_dof`` > 0), the filter's working noise its prior; else None."""
     if filt.config.residual_noise_dof <= 0 or filt.config.noise is not None:
         return None
-    return residual_noise(inliers, np.sqrt(filt.config.measurement.variance), filt.config.residual_noise_dof)
+    m = filt.config.measurement
+    return residual_noise(inliers, np.sqrt(m.prior_variance), filt.config.residual_noise_dof,
+                          working_sigma=np.sqrt(m.variance))
 
 
 def fit_test(filt: RBPF, estimate: PoseEstimate, inliers: np.ndarray | None = None) -> tuple[float, float]:

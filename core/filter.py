@@ -162,9 +162,9 @@ class FilterConfig:
     # model's noise as the prior on the contacts' noise; the rule marginalizes the noise its residuals show out of
     # the posterior it tests (a Student-t). 0: off, the model's noise taken at its word.
     residual_noise_dof: float = 0.0
-    # ... and at most this many re-runs of the registration at a wider noise when the residuals show contacts noisier
-    # than the model (core.noise.ResidualNoise.wider_model; the caller, who holds the prior, re-runs)
-    max_noise_reruns: int = 2
+    # ... and at most this many re-runs of the registration at the noise the residuals show when it lies outside a
+    # band about the working noise (core.noise.ResidualNoise.rerun_sigma; the caller, who holds the prior, re-runs)
+    max_noise_reruns: int = 4
     # The contact noise learned from the contacts (touchreg.core.noise): noise-scale hypotheses, or None for the
     # measurement model's fixed noise.
     noise: NoiseGrid | None = None

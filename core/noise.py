@@ -322,33 +322,34 @@ class ResidualNoise:
 
         sigma^2 | SS ~ Scaled-Inv-chi2(nu, s^2),    nu = nu_0 + n - p,    s^2 = (nu_0 sigma_m^2 + SS) / nu.
 
-    Given ``sigma`` the pose posterior of the linearized model with a prior flat at its scale is the fixed model's
-    (at ``sigma_m``) with its spread about the mean scaled by ``sigma / sigma_m``; marginalized over ``sigma`` it is
-    the fixed model's scaled by a random factor ``sigma / sigma_m`` (a multivariate t with ``nu`` degrees of freedom
-    and scale ``s``). :meth:`draw_ratio` draws that factor.
+    Given ``sigma`` the pose posterior of the linearized model with a prior flat at its scale is the filter's (run
+    at its working noise ``sigma_w``: the model's, or wider after a re-run) with its spread about the mean scaled by
+    ``sigma / sigma_w``; marginalized over ``sigma`` it is the filter's scaled by a random factor ``sigma / sigma_w``
+    (a multivariate t with ``nu`` degrees of freedom and scale ``s``). :meth:`draw_ratio` draws that factor.
     """
 
     dof: float  # nu
     scale: float  # s (mesh units): the posterior's scale of sigma
-    model_sigma: float  # sigma_m
+    model_sigma: float  # sigma_m, the prior's
     prior_dof: float  # nu_0
     n_residuals: int
+    working_sigma: float  # sigma_w, the noise the filter ran with
 
     def draw_ratio(self, size: int, rng: np.random.Generator) -> np.ndarray:
-        """``size`` draws of ``sigma / sigma_m`` from the posterior: ``sigma^2 = nu s^2 / X``, ``X ~ chi2(nu)``."""
-        return np.sqrt(self.dof / rng.chisquare(self.dof, size)) * (self.scale / self.model_sigma)
+        """``size`` draws of ``sigma / sigma_w`` from the posterior: ``sigma^2 = nu s^2 / X``, ``X ~ chi2(nu)``."""
+        return np.sqrt(self.dof / rng.chisquare(self.dof, size)) * (self.scale / self.working_sigma)
 
-    def wider_model(self, confidence: float = 0.95) -> float | None:
-        """The noise to re-run the filter with when the residuals show, at ``confidence``, contacts noisier than the
-        model (``sigma_m`` below the posterior's ``1 - confidence`` quantile): the posterior's median. None when the
-        model is not shown too narrow. (A filter run narrower than its contacts under-covers the posterior, and
-        scaling its draws up does not restore what it never sampled. Re-run at the upper 95% quantile instead, A
-        and C human-guided at contact noise 0.5 gave 25 and 27 of 30 declarations within tolerance against 29 and
-        29: with few residuals that quantile is 2-4 times the noise, and a model that wide blurs the part's edges,
-        where the scaling's linear picture fails.)"""
-        if self.quantile(1.0 - confidence) <= self.model_sigma:
+    def rerun_sigma(self, band: float = 1.2) -> float | None:
+        """The noise to re-run the filter with, or None: the posterior's scale ``s`` (never below the model's
+        ``sigma_m``) when it lies more than a factor ``band`` from the working noise. The rule's scaling narrows a
+        filter run wider than its contacts well (so a filter at the model's noise is not re-run narrower), but one
+        run narrower under-covers the posterior, and scaling its draws up does not restore what it never sampled;
+        one run much wider blurs the part's edges, where the scaling's linear picture fails. Measured at contact
+        noise 0.5 (docs/results/noise.md, "The noise from the residuals")."""
+        target = max(self.scale, self.model_sigma)
+        if abs(np.log(target / self.working_sigma)) <= np.log(band):
             return None
-        return self.quantile(0.5)
+        return target
 
     def quantile(self, q: float) -> float:
         """The ``q`` quantile of ``sigma`` under the posterior (mesh units)."""
@@ -358,22 +359,27 @@ class ResidualNoise:
 
     def to_dict(self) -> dict:
         return {"dof": self.dof, "scale": self.scale, "model_sigma": self.model_sigma, "prior_dof": self.prior_dof,
-                "n_residuals": self.n_residuals, "lower_95": self.quantile(0.05), "upper_95": self.quantile(0.95)}
+                "n_residuals": self.n_residuals, "working_sigma": self.working_sigma,
+                "lower_95": self.quantile(0.05), "upper_95": self.quantile(0.95)}
 
 
-def residual_noise(residuals, model_sigma: float, prior_dof: float, n_params: int = 6) -> ResidualNoise:
-    """:class:`ResidualNoise` from one registration's residuals (1-D, the outliers already left out). With
-    ``n <= n_params`` residuals the fit is exact and the posterior is the prior. Raises ``ValueError`` on a
-    non-positive ``model_sigma`` or ``prior_dof`` or non-finite residuals."""
+def residual_noise(residuals, model_sigma: float, prior_dof: float, n_params: int = 6,
+                   working_sigma: float | None = None) -> ResidualNoise:
+    """:class:`ResidualNoise` from one registration's residuals (1-D, the outliers already left out) for a filter
+    run at ``working_sigma`` (default: the model's). With ``n <= n_params`` residuals the fit is exact and the
+    posterior is the prior. Raises ``ValueError`` on a non-positive ``model_sigma``, ``working_sigma`` or
+    ``prior_dof`` or non-finite residuals."""
     r = np.asarray(residuals, float).reshape(-1)
+    working_sigma = model_sigma if working_sigma is None else working_sigma
     if not np.all(np.isfinite(r)):
         raise ValueError("residuals must be finite")
-    if not (model_sigma > 0 and np.isfinite(model_sigma)):
-        raise ValueError(f"the model's noise must be positive and finite, got {model_sigma}")
+    for name, v in (("the model's noise", model_sigma), ("the working noise", working_sigma)):
+        if not (v > 0 and np.isfinite(v)):
+            raise ValueError(f"{name} must be positive and finite, got {v}")
     if not (prior_dof > 0 and np.isfinite(prior_dof)):
         raise ValueError(f"the prior's degrees of freedom must be positive and finite, got {prior_dof}")
     m = max(len(r) - n_params, 0)
     ss = float(np.sum(r**2)) if m > 0 else 0.0
     nu = float(prior_dof) + m
     s = float(np.sqrt((prior_dof * model_sigma**2 + ss) / nu))
-    return ResidualNoise(nu, s, float(model_sigma), float(prior_dof), len(r))
+    return ResidualNoise(nu, s, float(model_sigma), float(prior_dof), len(r), float(working_sigma))

@@ -168,9 +168,9 @@ def rerun(filt: RBPF, prior: Prior, config: FilterConfig, rng: np.random.Generat
     return new
 
 
-def rerun_wider(filt: RBPF, prior: Prior, sigma: float, rng: np.random.Generator) -> RBPF:
+def rerun_at_noise(filt: RBPF, prior: Prior, sigma: float, rng: np.random.Generator) -> RBPF:
     """:func:`rerun` with the measurement noise ``sigma`` (the model's ``sigma_f`` and ``sigma_z`` scaled alike:
-    ``MeasurementModel.noise_scale``), e.g. ``ResidualNoise.wider_model()``; its ``noise_reruns`` one more."""
+    ``MeasurementModel.noise_scale``), e.g. ``ResidualNoise.rerun_sigma()``; its ``noise_reruns`` one more."""
     m = filt.config.measurement
     config = replace(filt.config, measurement=replace(m, noise_scale=float(sigma) / np.sqrt(m.prior_variance)))
     new = rerun(filt, prior, config, rng)
@@ -181,13 +181,13 @@ def rerun_wider(filt: RBPF, prior: Prior, sigma: float, rng: np.random.Generator
 def rerun_if_noisier(filt: RBPF, prior: Prior, rng: np.random.Generator, tol_translation: float = 1.0,
                      tol_rotation_deg: float = 1.0) -> RBPF | None:
     """With the scaled noise model and re-runs left (``FilterConfig.max_noise_reruns``): the registration re-run
-    at the noise its residuals show (:func:`rerun_wider`) when, under its estimate, they show the contacts noisier
-    than its working model at 95% (``ResidualNoise.wider_model``); else None (docs/design.md, Stopping rule: the
-    noise from the residuals)."""
+    at the noise its residuals show (:func:`rerun_at_noise`) when, under its estimate, they show the contacts noisier
+    than its working noise, or a re-run wider than they are (``ResidualNoise.rerun_sigma``); else None
+    (docs/design.md, Stopping rule: the noise from the residuals)."""
     from .estimate import estimate_pose, inlier_residuals, residual_noise_of
 
     if filt.config.residual_noise_dof <= 0 or filt.noise_reruns >= filt.config.max_noise_reruns:
         return None
     noise = residual_noise_of(filt, inlier_residuals(filt, estimate_pose(filt, tol_translation, tol_rotation_deg)))
-    wider = None if noise is None else noise.wider_model()
-    return None if wider is None else rerun_wider(filt, prior, wider, rng)
+    wider = None if noise is None else noise.rerun_sigma()
+    return None if wider is None else rerun_at_noise(filt, prior, wider, rng)

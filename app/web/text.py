@@ -79,13 +79,13 @@ def status(v: View, holes: list[dict]) -> str:
                      f"model's noise {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}; `touchreg cell-noise` pools a cell's "
                      "exports)")
     if u.residual_noise is not None:
-        rn, model_sigma = u.residual_noise, float(np.sqrt(s.sigma_f**2 + s.sigma_z**2))
-        wider = not np.isclose(rn.model_sigma, model_sigma)
+        rn = u.residual_noise
+        wider = not np.isclose(rn.working_sigma, rn.model_sigma)
         lines.append(f"**contact noise** {rn.scale:.3f} (90%: {rn.quantile(0.05):.3f}–{rn.quantile(0.95):.3f}) from "
-                     f"{rn.n_residuals} residuals and the {'working' if wider else 'model'} noise {rn.model_sigma:.3f} "
-                     f"worth {rn.prior_dof:g}: the stopping rule allows for it"
-                     + (f"; the contacts were noisier than the model's {model_sigma:.3f}, so the filter re-ran at "
-                        f"{rn.model_sigma:.3f}" if wider else ""))
+                     f"{rn.n_residuals} residuals and the model's {rn.model_sigma:.3f} worth {rn.prior_dof:g}: the "
+                     "stopping rule allows for it"
+                     + (f"; the contacts were noisier than the model, so the filter re-ran at {rn.working_sigma:.3f}"
+                        if wider else ""))
     if d.noise is not None:
         lines.append(f"**contact noise** {d.noise['sigma_mean']:.3f} ± {d.noise['sigma_std']:.3f} (learned; the "
                      f"model's {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f})")

@@ -70,8 +70,9 @@ def test_the_noise_posterior_quantiles_and_limits():
         assert noise.quantile(q) == pytest.approx(np.sqrt(ref.ppf(q)), rel=1e-9)
         assert np.quantile(s, q) == pytest.approx(noise.quantile(q), rel=0.01)
     prior_only = residual_noise([0.05, -0.02, 0.01], 0.32, 2.0)
-    assert prior_only == ResidualNoise(2.0, 0.32, 0.32, 2.0, 3)
-    for bad in (dict(residuals=[np.nan]), dict(model_sigma=0.0), dict(prior_dof=0.0), dict(prior_dof=np.inf)):
+    assert prior_only == ResidualNoise(2.0, 0.32, 0.32, 2.0, 3, 0.32)
+    for bad in (dict(residuals=[np.nan]), dict(model_sigma=0.0), dict(prior_dof=0.0), dict(prior_dof=np.inf),
+                dict(working_sigma=-1.0)):
         args = {"residuals": [0.1] * 8, "model_sigma": 0.32, "prior_dof": 2.0, **bad}
         with pytest.raises(ValueError):
             residual_noise(**args)
@@ -109,11 +110,11 @@ def test_the_rule_narrows_with_clean_contacts_and_widens_with_noisy_ones(converg
 
 
 def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise():
-    """Object A, human-guided, contacts of noise 0.6 against the model's 0.32, trial seed 12: the fixed model declares
-    falsely (at 10 contacts; 5 of seeds 11-16 do); with the scaled noise the registration is re-run at the noise its
-    residuals show (at most twice: here once, at the 7th contact), well above the model's and below twice the
-    truth, and declares within tolerance (at 18). The re-run is the same registration from the prior: every
-    contact, approach and miss, under the wider model."""
+    """Object A, human-guided, contacts of noise 0.6 against the model's 0.32, trial seeds 11-13: the fixed model
+    declares falsely in all three (at 10-15 contacts); with the scaled noise each registration is re-run at the noise
+    its residuals show (at most ``max_noise_reruns`` times), ends above the model's noise and below twice the truth,
+    and declares within tolerance (at 13-28). The re-run is the same registration from the prior: every contact,
+    approach and miss, under the new model."""
     from dataclasses import replace
 
     from test_lost import object_a
@@ -124,12 +125,14 @@ def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise(
     part, sc = object_a("human")
     sc = replace(sc, noise=0.6)
     sel = make_selector("weight-targeted")
-    fixed = run_trial(part, sc, sel, TrialSettings(max_contacts=40), 12)
-    scaled = run_trial(part, sc, sel, TrialSettings(max_contacts=40, config=FilterConfig(residual_noise_dof=2.0)), 12)
-    assert fixed["declared"] and fixed["false_convergence"]
-    assert 1 <= len(scaled["noise_reruns_at"]) <= 2
-    assert 1.5 * np.sqrt(FilterConfig().measurement.variance) <= scaled["noise_sigma"] <= 2.0 * 0.6
-    assert scaled["declared"] and not scaled["false_convergence"]
+    scaled_config = FilterConfig(residual_noise_dof=2.0)
+    for seed in (11, 12, 13):
+        fixed = run_trial(part, sc, sel, TrialSettings(max_contacts=40), seed)
+        scaled = run_trial(part, sc, sel, TrialSettings(max_contacts=40, config=scaled_config), seed)
+        assert fixed["declared"] and fixed["false_convergence"], seed
+        assert 1 <= len(scaled["noise_reruns_at"]) <= scaled_config.max_noise_reruns
+        assert 1.2 * np.sqrt(scaled_config.measurement.variance) <= scaled["noise_sigma"] <= 2.0 * 0.6
+        assert scaled["declared"] and not scaled["false_convergence"], seed
 
     # rerun: the same evidence, the new config, from the prior
     rng = np.random.default_rng(2)
