@@ -1,37 +1,52 @@
 """Calibration under a wrong noise model: contacts at declaration and the share of declarations within tolerance,
 per cell of ``touchreg table`` runs made with ``--contact-noise``, ``--contact-bias`` and ``--noise-model``.
 
-Run: .venv/bin/python bench/noise_grid.py DIR [DIR ...]   (each DIR a ``touchreg table --out``; finished or not:
-the journal ``table1_trials.jsonl`` is read)
+Run: .venv/bin/python bench/noise_grid.py RUN [RUN ...]   (each RUN a ``touchreg table --out`` directory, finished or
+not: its journal ``table1_trials.jsonl`` is read; or a trial-records file, ``table1_trials.json[.gz]``)
 
-Prints one markdown row per (object, mode, method, contact noise, bias, noise model): trials, declared, contacts at
-declaration (mean ± s.e.), declarations within tolerance (and the one-sided 95% Clopper-Pearson lower bound on
-that share), declared / truth (mean contacts at declaration over mean contacts to truth, on the trials that met the
-truth criterion by their declaration), and the learned noise's posterior mean of sigma at
-declaration (mean over trials).
+Prints one markdown row per (object, mode, method, contact noise, bias, model noise, noise model): trials, declared,
+contacts at declaration (mean ± s.e.), declarations within tolerance (and the one-sided 95% Clopper-Pearson lower
+bound on that share), declared / truth (mean contacts at declaration over mean contacts to truth, on the trials
+that met the truth criterion by their declaration), and the noise at declaration (mean over trials): the learned
+noise's posterior mean, or the scaled model's working noise.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 from pathlib import Path
 
 import numpy as np
 
 
+def _records(path: Path) -> tuple[dict, list[dict]]:
+    """(settings, trials) of a table run directory (its journal: finished or not) or a trial-records file."""
+    if path.is_dir():
+        settings = json.loads((path / "table1_run.json").read_text())["settings"]
+        trials = []
+        for line in (path / "table1_trials.jsonl").read_text().splitlines():
+            try:
+                trials.append(json.loads(line)["trial"])
+            except ValueError:  # a torn last line of a running table
+                continue
+        return settings, trials
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rt") as f:
+        doc = json.load(f)
+    return doc["meta"], doc["trials"]
+
+
 def cells(dirs: list[Path]) -> dict[tuple, list[dict]]:
     out: dict[tuple, list[dict]] = {}
     for d in dirs:
-        settings = json.loads((d / "table1_run.json").read_text())["settings"]
+        settings, trials = _records(d)
+        model = settings.get("noise_model", "fixed")
         knobs = (settings.get("contact_noise", 0.1), settings.get("contact_bias", 0.0),
-                 settings.get("noise_model", "fixed"))
-        for line in (d / "table1_trials.jsonl").read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except ValueError:  # a torn last line of a running table
-                continue
-            t = entry["trial"]
+                 model if model != "scaled" or settings.get("noise_prior_dof", 2.0) == 2.0
+                 else f"scaled ({settings['noise_prior_dof']:g})", settings.get("model_noise", 0.3))
+        for t in trials:
             out.setdefault((t["object"], t["mode"], t["method"], *knobs), []).append(t)
     return out
 
@@ -47,20 +62,24 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dirs", nargs="+", type=Path)
     args = ap.parse_args(argv)
-    print("| object | mode | method | contact noise | bias | noise model | trials | declared | contacts at "
-          "declaration | within tolerance | 95% lower bound | declared / truth | learned sigma |")
-    print("|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| object | mode | method | contact noise | bias | model noise | noise model | trials | declared | contacts "
+          "at declaration | within tolerance | 95% lower bound | declared / truth | noise at declaration |")
+    print("|---|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     for key, trials in sorted(cells(args.dirs).items()):
         dec = [t for t in trials if t["declared"]]
         md = np.array([t["measurements_declared"] for t in dec], float)
         ok = sum(not t["false_convergence"] for t in dec)
         se = f" ± {md.std(ddof=1) / np.sqrt(len(md)):.1f}" if len(md) > 1 else ""
-        sig = [t["noise_sigma_mean"] for t in dec if "noise_sigma_mean" in t]
+        # the learned noise's posterior mean, or the scaled model's working noise (the model's unless re-run)
+        model_total = float(np.hypot(key[6], 0.1))
+        sig = [t["noise_sigma_mean"] for t in dec if "noise_sigma_mean" in t] or (
+            [t.get("noise_sigma", model_total) for t in dec] if key[5].startswith("scaled") else [])
         # (the truth count of a declared run is known where the truth criterion was met by the declaration)
         both = [t for t in dec if t["measurements_to_truth"] is not None]
         ratio = (np.mean([t["measurements_declared"] for t in both]) / np.mean([t["measurements_to_truth"]
                  for t in both])) if both else None
-        print(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]:g} | {key[4]:g} | {key[5]} | {len(trials)} | {len(dec)} | "
+        print(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]:g} | {key[4]:g} | {key[6]:g} | {key[5]} | {len(trials)} | "
+              f"{len(dec)} | "
               + (f"{md.mean():.1f}{se}" if len(md) else "—") + f" | {ok}/{len(dec)} | "
               + (f"{100 * lower_bound(ok, len(dec)):.0f}%" if dec else "—") + " | "
               + (f"{ratio:.2f}" if ratio is not None else "—") + " | "

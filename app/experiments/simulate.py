@@ -333,7 +333,7 @@ def add_parser(sub) -> None:
 
 
 NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_f, "contact_bias": 0.0,
-                  "noise_model": "fixed", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF}
+                  "noise_model": "scaled", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF}
 NOISE_MODELS = ("fixed", "learned", "scaled")
 
 

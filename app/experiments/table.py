@@ -212,7 +212,8 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         f"{meta['max_contacts']} contacts (a trial that never meets the truth criterion counts as the cap); "
         f"stop = {meta['stop']}."
     )
-    noise = {k: meta.get(k, v) for k, v in NOISE_DEFAULTS.items()}
+    # (a run from before the scaled noise model was the default ran with the fixed one)
+    noise = {k: meta.get(k, "fixed" if k == "noise_model" else v) for k, v in NOISE_DEFAULTS.items()}
     if noise != NOISE_DEFAULTS:
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
@@ -493,8 +494,8 @@ def _settings(args: argparse.Namespace) -> tuple[Path, dict, str, bool]:
     if args.out is not None and args.out.resolve() != out.resolve():
         raise RunDirError(f"--out {args.out} and --resume {out} name different directories")
     run = read_run_file(out)
-    # (a run from before the noise prior's weight was a setting: the default it had)
-    stored = {"noise_prior_dof": NOISE_DEFAULTS["noise_prior_dof"], **run["settings"]}
+    # (a run from before the noise model or its prior weight were settings: the defaults it had)
+    stored = {"noise_model": "fixed", "noise_prior_dof": NOISE_DEFAULTS["noise_prior_dof"], **run["settings"]}
     differ = [f"{SETTING_FLAGS[k]} {_show(v)} (the run has {_show(stored[k])})"
               for k, v in given.items() if v != stored[k]]
     if differ:

@@ -108,7 +108,7 @@ class SessionSettings:
     units: str | None = None  # the mesh file's unit (--units mm|cm|m|in); the model is in mm. None: taken as mm
     # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise) | "scaled" (the fixed model's
     # filter; its stopping rule with the noise the residuals show, docs/design.md, Stopping rule)
-    noise_model: str = "fixed"
+    noise_model: str = "scaled"
     # with "scaled": the weight of the model's noise, in residuals, as the prior on the contacts' noise (a cell's
     # pooled residuals: their degrees of freedom, `touchreg serve --noise-from`)
     noise_prior_dof: float = RESIDUAL_NOISE_PRIOR_DOF

@@ -112,6 +112,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="fixed: the model noise taken at its word; scaled: the stopping rule allows for the noise the "
                         "contacts' residuals show (docs/design.md, Stopping rule); learned: noise-scale hypotheses in "
                         "the filter (default %(default)s)")
+    p.add_argument("--noise-prior-dof", type=float, default=None, metavar="NU",
+                   help="with --noise-model scaled: the weight, in residuals, of the model noise as the prior on the "
+                        f"contacts' noise (default {SessionSettings.noise_prior_dof:g}; --noise-from: their pooled "
+                        "degrees of freedom)")
     p.add_argument("--noise-from", type=Path, action="append", default=[], metavar="PATH",
                    help="take --sigma-f from this cell's past registrations of the part (exports, or directories "
                         "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it; with "
@@ -187,6 +191,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
             print(f"touchreg serve: friction cone from their {angles.size} force directions (largest angle "
                   f"{angles.max():.1f}°) -> --friction {friction:.2f}")
     friction = SessionSettings.friction if friction is None else friction
+    if args.noise_prior_dof is not None:  # (given: it wins over --noise-from's)
+        noise_prior_dof = args.noise_prior_dof
     try:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,

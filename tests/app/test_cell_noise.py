@@ -52,7 +52,8 @@ def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
     assert "ran with a model noise of 0.316" in text.out and "noisier than the model" in text.out
     assert est["sigma_f"] == pytest.approx(np.sqrt(est["upper"] ** 2 - 0.1**2))
     assert f"--sigma-f {est['sigma_f']:.3f} --sigma-z 0.1" in text.out
-    # serve --noise-from: the same pooling (its 95% bound) sets the session's model, said on the console
+    # serve --noise-model fixed --noise-from: the same pooling (its 95% bound) sets the session's model, said on the
+    # console
     import argparse
 
     from touchreg.app.web import server
@@ -62,12 +63,14 @@ def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
     p = argparse.ArgumentParser(prog="touchreg")
     server.add_parser(p.add_subparsers(dest="command"))
     capsys.readouterr()
-    args = p.parse_args(["serve", "--noise-from", str(tmp_path / "exports"), "--log", str(tmp_path / "n.jsonl")])
+    args = p.parse_args(["serve", "--noise-model", "fixed", "--noise-from", str(tmp_path / "exports"), "--log",
+                         str(tmp_path / "n.jsonl")])
     sess = server._session(args, "weight-targeted")
     assert sess.settings.sigma_f == pytest.approx(expected, abs=1e-12) and sess.settings.sigma_z == 0.1
     assert f"-> --sigma-f {expected:.3f} --sigma-z 0.1" in capsys.readouterr().out
     sess.close()
-    # with the scaled noise model the pooled noise itself, worth its degrees of freedom, is the rule's prior
+    # with the scaled noise model (the default) the pooled noise itself, worth its degrees of freedom, is the rule's
+    # prior
     args = p.parse_args(["serve", "--noise-model", "scaled", "--noise-from", str(tmp_path / "exports"), "--log",
                          str(tmp_path / "m.jsonl")])
     sess = server._session(args, "weight-targeted")

@@ -94,7 +94,9 @@ def test_the_operator_leaves_a_touch_the_way_it_came_and_a_protective_stop_is_a_
         # straight through the part: the arm's own stop (45 N) ends the move, and the rig says so
         T = rig.world.T_robot_object
         centre = T[:3, :3] @ sess.model.reference_point + T[:3, 3]
-        rig.move_to([*centre[:2], rig.arm.true_tip_position()[2]])
+        above = rig.workspace.hi[2] - 1.0  # (up first, then across: clear of the part wherever the probe ended)
+        rig.move_to([*rig.arm.true_tip_position()[:2], above])
+        rig.move_to([*centre[:2], above])
         with pytest.raises(HardwareError, match="protective stop"):
             rig.move_to(centre - [0.0, 0.0, 0.0], 20.0)
     finally:

@@ -175,8 +175,10 @@ def test_reject_an_outlier_reruns_without_it(tmp_path):
 
 def test_contacts_off_the_part_block_convergence_and_are_reported(tmp_path):
     """Three false triggers far off the surface: the posterior can only explain them as outliers, more
-    than Binomial(T, 0.02) allows, so the session must not declare, and says why in its log and export."""
-    sess = _session(tmp_path)
+    than Binomial(T, 0.02) allows, so the session must not declare, and says why in its log and export. (The fixed
+    noise model: the scaled one re-runs the registration at the noise the three residuals suggest, 0.63, where they
+    are 2 of 11 outliers, and does not declare either: p_within 0.2.)"""
+    sess = _session(tmp_path, noise_model="fixed")
     world, ind, c0 = _world(sess)
     _run(sess, world, ind, c0, 8)
     for k in range(3):
@@ -368,7 +370,7 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     from touchreg.core.estimate import inlier_residuals
     from touchreg.core.noise import residual_noise
 
-    fixed = _session(tmp_path / "f")
+    fixed = _session(tmp_path / "f", noise_model="fixed")
     sess = _session(tmp_path, noise_model="scaled")
     for s in (fixed, sess):
         world, ind, c0 = _world(s)
