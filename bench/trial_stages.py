@@ -1,5 +1,6 @@
 """CPU cost of the per-contact stages a trial adds to the update: the stopping rule's outlier probabilities, the
-pose estimate and its uncertainty, and the batch re-linearization with and without its evidence pass.
+pose estimate and its uncertainty (with the fixed and the scaled noise model), the scaled model's re-run of the
+registration from its prior, and the batch re-linearization with and without its evidence pass.
 
     python bench/trial_stages.py [--cases A:6,B:40,B:80] [--repeats 7]
 
@@ -7,8 +8,10 @@ Per case ``OBJECT:T``: a registration with random touches (automatic mode, the d
 to 1000) run to T contacts, then each stage timed on that state with ``time.process_time`` (CPU time of this
 process, one numba and one BLAS thread), best of ``--repeats``: ``RBPF.outlier_probabilities`` compiled and its
 numpy form (``tests/core/reference_filter.py``), ``estimate_pose``, ``uncertainty`` (4000 posterior samples, the
-outlier probabilities included), and ``refine_rotations`` on the last contact's update with the evidence (an update
-that resamples) and without (one that does not). Prints milliseconds per call.
+outlier probabilities included; the scaled noise's adds the residuals' noise posterior and scales each draw),
+``rerun_at_noise`` (the whole registration re-run from its prior at 1.5 times the noise), and ``refine_rotations`` on
+the last contact's update with the evidence (an update that resamples) and without (one that does not). Prints
+milliseconds per call.
 """
 
 from __future__ import annotations
@@ -70,12 +73,19 @@ def state_after(obj: str, contacts: int, seed: int = 3):
     snap.contacts.append(c)
     snap.approaches.append(approach)
     snap.starts.append(np.full(3, np.nan))
-    return filt, snap
+    return filt, snap, prior
 
 
 def time_case(obj: str, contacts: int, repeats: int) -> None:
-    filt, snap = state_after(obj, contacts)
+    from dataclasses import replace
+
+    from touchreg.core.prior import rerun_at_noise
+
+    filt, snap, prior = state_after(obj, contacts)
     est = E.estimate_pose(filt)
+    scaled = filt.snapshot()
+    scaled.config = replace(filt.config, residual_noise_dof=2.0)
+    sigma = float(np.sqrt(filt.config.measurement.variance))
     ps, cfg = snap.particles, snap.config
     refine_args = (snap.displacements, snap.prior_info_rotation, snap.prior_info_anchor, cfg.measurement, snap.model,
                    cfg.refine_iterations, snap.reassociate_distance, snap.approach_array, cfg.refine_tol)
@@ -88,6 +98,9 @@ def time_case(obj: str, contacts: int, repeats: int) -> None:
         "outlier probabilities, numpy form": (lambda: outlier_probabilities_reference(filt), tuple),
         "estimate_pose": (lambda: E.estimate_pose(filt), tuple),
         "uncertainty (4000 samples)": (lambda: E.uncertainty(filt, est), tuple),
+        "uncertainty, scaled noise": (lambda: E.uncertainty(scaled, est), tuple),
+        "re-run from the prior at 1.5x noise": (lambda: rerun_at_noise(filt, prior, 1.5 * sigma,
+                                                                       np.random.default_rng(0)), tuple),
         "refine_rotations with evidence": (lambda q: F.refine_rotations(q, *refine_args), copy),
         "refine_rotations without evidence": (lambda q: F.refine_rotations(q, *refine_args, evidence=False), copy),
     }
