@@ -166,7 +166,7 @@ def uncertainty(
     r = inlier_residuals(filt, estimate)
     noise = residual_noise_of(filt, r)
     if noise is not None:
-        # the posterior at the model's noise, each sample's deviation scaled by a draw of sigma / sigma_m
+        # the posterior at the working noise, each sample's deviation scaled by a draw of sigma / sigma_w
         ratio = noise.draw_ratio(n_samples, rng)
         et, er = et * ratio, er * ratio
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
@@ -200,7 +200,7 @@ FIT_INLIER_SIGMAS = 4.0  # residuals beyond this many model sigmas are the outli
 
 def inlier_residuals(filt: RBPF, estimate: PoseEstimate) -> np.ndarray:
     """The signed distances of the contacts to the surface under the estimate, those within
-    ``FIT_INLIER_SIGMAS`` model sigmas (the others are the outlier test's)."""
+    ``FIT_INLIER_SIGMAS`` sigmas of the filter's noise (the others are the outlier test's)."""
     sigma = float(np.sqrt(filt.config.measurement.variance))
     if filt.n_contacts == 0:
         return np.zeros(0)
@@ -210,7 +210,8 @@ def inlier_residuals(filt: RBPF, estimate: PoseEstimate) -> np.ndarray:
 
 def residual_noise_of(filt: RBPF, inliers: np.ndarray) -> ResidualNoise | None:
     """The contacts' noise from their inlier residuals (:func:`inlier_residuals`) with the scaled noise model
-    (``FilterConfig.residual_noise_dof`` > 0), the filter's working noise its prior; else None."""
+    (``FilterConfig.residual_noise_dof`` > 0): the model's noise its prior, the filter's noise (the model's, or
+    another after a re-run) what its draws are scaled from; else None."""
     if filt.config.residual_noise_dof <= 0 or filt.config.noise is not None:
         return None
     m = filt.config.measurement

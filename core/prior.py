@@ -178,7 +178,7 @@ def rerun_at_noise(filt: RBPF, prior: Prior, sigma: float, rng: np.random.Genera
     return new
 
 
-def rerun_if_noisier(filt: RBPF, prior: Prior, rng: np.random.Generator, tol_translation: float = 1.0,
+def rerun_if_noise_differs(filt: RBPF, prior: Prior, rng: np.random.Generator, tol_translation: float = 1.0,
                      tol_rotation_deg: float = 1.0) -> RBPF | None:
     """With the scaled noise model and re-runs left (``FilterConfig.max_noise_reruns``): the registration re-run
     at the noise its residuals show (:func:`rerun_at_noise`) when, under its estimate, they show the contacts noisier

@@ -23,7 +23,7 @@ import numpy as np
 from .estimate import contact_residuals, estimate_pose, true_errors, uncertainty
 from .filter import RBPF, FilterConfig
 from .pose import Pose
-from .prior import Prior, auto_prior, human_prior, initialize, rerun_if_noisier
+from .prior import Prior, auto_prior, human_prior, initialize, rerun_if_noise_differs
 from .rotations import euler_zyx_matrix
 
 
@@ -399,11 +399,12 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     noise = None
     warned_at = []  # contact counts at which the posterior failed the outlier-consistency test (the app's warning)
     fit_blocked_at = []  # ... at which only the residual fit test kept the rule from declaring (its warning)
-    noise_reruns_at = []  # contact counts at which the registration was re-run at a wider noise
+    noise_reruns_at = []  # contact counts at which the registration was re-run at another noise (scaled noise)
     while True:
-        wider = rerun_if_noisier(filt, prior, np.random.default_rng([seed, 0x5CA1ED, filt.noise_reruns]), tol_t, tol_r)
-        if wider is not None:
-            filt = wider
+        rng_rerun = np.random.default_rng([seed, 0x5CA1ED, filt.noise_reruns])
+        rerun = rerun_if_noise_differs(filt, prior, rng_rerun, tol_t, tol_r)
+        if rerun is not None:
+            filt = rerun
             noise_reruns_at.append(filt.n_contacts)
         if filt.config.noise is not None:
             noise = filt.noise_posterior()

@@ -18,7 +18,7 @@ import numpy as np
 
 from ...core.estimate import PoseEstimate, contact_residuals, estimate_pose, uncertainty
 from ...core.filter import RBPF
-from ...core.prior import Prior, PriorRegionError, auto_prior, human_prior, initialize, rerun_if_noisier
+from ...core.prior import Prior, PriorRegionError, auto_prior, human_prior, initialize, rerun_if_noise_differs
 from ..meshes import MeshLoadError, load_features
 from .export import document, software_version, write_json
 from .log import LOG_FORMAT, EventLog, parse_log
@@ -324,10 +324,10 @@ class Session:
 
     def _noise_checked(self, filt: RBPF, last_id: int) -> RBPF:
         """``filt``, or with the scaled noise model the registration re-run at a wider noise when its residuals show
-        the contacts noisier than the model (``core.prior.rerun_if_noisier``; a function of the contacts, so a
+        the contacts noisier than the model (``core.prior.rerun_if_noise_differs``; a function of the contacts, so a
         rebuild, a resume and a replay re-run it alike)."""
         s = self.settings
-        wider = rerun_if_noisier(filt, self.prior, self._rng(5, last_id, filt.noise_reruns), s.tol_translation,
+        wider = rerun_if_noise_differs(filt, self.prior, self._rng(5, last_id, filt.noise_reruns), s.tol_translation,
                                  s.tol_rotation_deg)
         return filt if wider is None else wider
 
