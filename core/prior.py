@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .estimate import Uncertainty
 from .filter import RBPF, FilterConfig, ParticleSet, refine_rotations
 from .rotations import euler_zyx_matrix
 
@@ -178,16 +179,17 @@ def rerun_at_noise(filt: RBPF, prior: Prior, sigma: float, rng: np.random.Genera
     return new
 
 
-def rerun_if_noise_differs(filt: RBPF, prior: Prior, rng: np.random.Generator, tol_translation: float = 1.0,
-                     tol_rotation_deg: float = 1.0) -> RBPF | None:
-    """With the scaled noise model and re-runs left (``FilterConfig.max_noise_reruns``): the registration re-run
-    at the noise its residuals show (:func:`rerun_at_noise`) when, under its estimate, they show the contacts noisier
-    than its working noise, or a re-run wider than they are (``ResidualNoise.rerun_sigma``); else None
-    (docs/design.md, Stopping rule: the noise from the residuals)."""
-    from .estimate import estimate_pose, inlier_residuals, residual_noise_of
-
-    if filt.config.residual_noise_dof <= 0 or filt.noise_reruns >= filt.config.max_noise_reruns:
+def rerun_if_noise_differs(filt: RBPF, prior: Prior, unc: Uncertainty, rng: np.random.Generator) -> RBPF | None:
+    """With the scaled noise model, re-runs left (``FilterConfig.max_noise_reruns``) and the stopping rule's
+    posterior within its confidence (``unc``, the rule evaluated on ``filt``): the registration re-run at the noise
+    its residuals show (:func:`rerun_at_noise`) when they show the contacts noisier than its working noise, or a
+    re-run wider than they are (``ResidualNoise.rerun_sigma``); else None (docs/design.md, Stopping rule: the noise
+    from the residuals). Only where it would declare: earlier, the residuals at an estimate still far from the fit
+    overstate the noise (re-run after every contact instead, 7-69% of the Table I registrations, whose contacts
+    have 0.1, were moved to a wider noise, most at the 7th contact, and back), and a re-run then changes the
+    registration's course for nothing."""
+    noise = unc.residual_noise
+    if noise is None or unc.p_within < unc.confidence or filt.noise_reruns >= filt.config.max_noise_reruns:
         return None
-    noise = residual_noise_of(filt, inlier_residuals(filt, estimate_pose(filt, tol_translation, tol_rotation_deg)))
-    wider = None if noise is None else noise.rerun_sigma()
-    return None if wider is None else rerun_at_noise(filt, prior, wider, rng)
+    sigma = noise.rerun_sigma()
+    return None if sigma is None else rerun_at_noise(filt, prior, sigma, rng)

@@ -401,15 +401,16 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     fit_blocked_at = []  # ... at which only the residual fit test kept the rule from declaring (its warning)
     noise_reruns_at = []  # contact counts at which the registration was re-run at another noise (scaled noise)
     while True:
-        rng_rerun = np.random.default_rng([seed, 0x5CA1ED, filt.noise_reruns])
-        rerun = rerun_if_noise_differs(filt, prior, rng_rerun, tol_t, tol_r)
-        if rerun is not None:
-            filt = rerun
-            noise_reruns_at.append(filt.n_contacts)
         if filt.config.noise is not None:
             noise = filt.noise_posterior()
         est = estimate_pose(filt, tol_t, tol_r)
         unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
+        rerun = rerun_if_noise_differs(filt, prior, unc, np.random.default_rng([seed, 0x5CA1ED, filt.noise_reruns]))
+        if rerun is not None:
+            filt = rerun
+            noise_reruns_at.append(filt.n_contacts)
+            est = estimate_pose(filt, tol_t, tol_r)
+            unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
         et, er = true_errors(est, world.truth.R, world.truth.b, model.reference_point)
         errors_t.append(et)
         errors_r.append(er)

@@ -326,10 +326,13 @@ class Session:
         """``filt``, or with the scaled noise model the registration re-run at a wider noise when its residuals show
         the contacts noisier than the model (``core.prior.rerun_if_noise_differs``; a function of the contacts, so a
         rebuild, a resume and a replay re-run it alike)."""
+        if filt.config.residual_noise_dof <= 0:
+            return filt
         s = self.settings
-        wider = rerun_if_noise_differs(filt, self.prior, self._rng(5, last_id, filt.noise_reruns), s.tol_translation,
-                                 s.tol_rotation_deg)
-        return filt if wider is None else wider
+        unc = uncertainty(filt, estimate_pose(filt, s.tol_translation, s.tol_rotation_deg), s.tol_translation,
+                          s.tol_rotation_deg, s.confidence)
+        rerun = rerun_if_noise_differs(filt, self.prior, unc, self._rng(5, last_id, filt.noise_reruns))
+        return filt if rerun is None else rerun
 
     @property
     def _last_id(self) -> int:
