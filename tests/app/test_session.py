@@ -400,9 +400,9 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
 
 
 def test_contacts_noisier_than_the_model_re_run_the_session_and_a_resume_re_runs_it_alike(tmp_path):
-    """Scaled noise, contacts of noise 0.6 against the model's 0.32: the session re-runs its filter at the noise the
-    residuals show (the status says so), and a resumed session, which rebuilds from the log, reaches the same
-    filter and the same uncertainty."""
+    """Scaled noise, contacts of noise 0.6 against the model's 0.32: where it would declare, the session re-runs its
+    filter at the noise the residuals show (the status says so), and a resumed session, which rebuilds from the log,
+    reaches the same filter and the same uncertainty."""
     from dataclasses import replace
 
     from touchreg.app.web import text

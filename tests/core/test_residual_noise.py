@@ -111,10 +111,10 @@ def test_the_rule_narrows_with_clean_contacts_and_widens_with_noisy_ones(converg
 
 def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise():
     """Object A, human-guided, contacts of noise 0.6 against the model's 0.32, trial seeds 11-13: the fixed model
-    declares falsely in all three (at 10-15 contacts); with the scaled noise each registration is re-run at the noise
-    its residuals show (at most ``max_noise_reruns`` times), ends above the model's noise and below twice the truth,
-    and declares within tolerance (at 13-28). The re-run is the same registration from the prior: every contact,
-    approach and miss, under the new model."""
+    declares falsely in all three (at 10-15 contacts); with the scaled noise each registration, where it would have
+    declared, is re-run at the noise its residuals show (at most ``max_noise_reruns`` times; here once or twice, to
+    0.43-0.54), ends above the model's noise and below twice the truth, and declares within tolerance (at 17-26).
+    The re-run is the same registration from the prior: every contact, approach and miss, under the new model."""
     from dataclasses import replace
 
     from test_lost import object_a
