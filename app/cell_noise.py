@@ -167,15 +167,19 @@ def model_noise(paths: list[Path], obj: str | None, sigma_z: float, confidence: 
                 scaled: bool = False) -> tuple[float, PooledNoise, list[Registration]]:
     """The ``sigma_f`` to run with beside ``sigma_z``, from the registrations of part ``obj`` (None: all) in ``paths``:
     the one-sided upper bound of their pooled noise, as ``touchreg cell-noise`` prints it (at least 0.01, the app's
-    smallest); ``scaled``: the pooled estimate itself (the noise model "scaled" takes it as its prior, worth the
-    pooled degrees of freedom, ``PooledNoise.dof``). Raises :class:`CellNoiseError` when there is none to pool."""
+    smallest); ``scaled``: the model's default (the noise model "scaled" takes the pooled estimate as its stopping
+    rule's prior, worth the pooled degrees of freedom, ``PooledNoise.dof``, while the filter keeps the model's noise:
+    narrower, it lost the true mode in the automatic mode's wide prior). Raises :class:`CellNoiseError` when there
+    is none to pool."""
     regs, _ = collect(paths)
     if obj is not None:
         regs = [r for r in regs if r.object == obj]
         if not regs:
             raise CellNoiseError(f"no registration of {obj!r} in {', '.join(str(p) for p in paths)}")
     est = estimate(regs, confidence)
-    return feature_sigma(est, sigma_z, est.sigma if scaled else est.upper), est, regs
+    if scaled:  # (the filter keeps the model's noise; the pooled noise is the stopping rule's prior)
+        return MeasurementModel().sigma_f, est, regs
+    return feature_sigma(est, sigma_z, est.upper), est, regs
 
 
 def friction_from_angles(angles: np.ndarray, step: float = 0.05) -> float:

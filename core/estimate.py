@@ -210,13 +210,13 @@ def inlier_residuals(filt: RBPF, estimate: PoseEstimate) -> np.ndarray:
 
 def residual_noise_of(filt: RBPF, inliers: np.ndarray) -> ResidualNoise | None:
     """The contacts' noise from their inlier residuals (:func:`inlier_residuals`) with the scaled noise model
-    (``FilterConfig.residual_noise_dof`` > 0): the model's noise its prior, the filter's noise (the model's, or
-    another after a re-run) what its draws are scaled from; else None."""
+    (``FilterConfig.residual_noise_dof`` > 0): the model's noise its prior (or ``FilterConfig.residual_noise_sigma``),
+    the filter's noise (the model's, or another after a re-run) what its draws are scaled from; else None."""
     if filt.config.residual_noise_dof <= 0 or filt.config.noise is not None:
         return None
-    m = filt.config.measurement
-    return residual_noise(inliers, np.sqrt(m.prior_variance), filt.config.residual_noise_dof,
-                          working_sigma=np.sqrt(m.variance))
+    m, cfg = filt.config.measurement, filt.config
+    prior_sigma = cfg.residual_noise_sigma if cfg.residual_noise_sigma > 0 else np.sqrt(m.prior_variance)
+    return residual_noise(inliers, prior_sigma, cfg.residual_noise_dof, working_sigma=np.sqrt(m.variance))
 
 
 def fit_test(filt: RBPF, estimate: PoseEstimate, inliers: np.ndarray | None = None) -> tuple[float, float]:

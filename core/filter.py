@@ -162,6 +162,9 @@ class FilterConfig:
     # model's noise as the prior on the contacts' noise; the rule marginalizes the noise its residuals show out of
     # the posterior it tests (a Student-t). 0: off, the model's noise taken at its word.
     residual_noise_dof: float = 0.0
+    # ... and that prior's noise (total, mesh units): 0 for the measurement model's; a cell's pooled noise
+    # (`touchreg serve --noise-from`) enters the rule here while the filter keeps the model's noise
+    residual_noise_sigma: float = 0.0
     # ... and at most this many re-runs of the registration at the noise the residuals show when it lies outside a
     # band about the working noise (core.noise.ResidualNoise.rerun_sigma; the caller, who holds the prior, re-runs)
     max_noise_reruns: int = 4

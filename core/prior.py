@@ -191,5 +191,7 @@ def rerun_if_noise_differs(filt: RBPF, prior: Prior, unc: Uncertainty, rng: np.r
     noise = unc.residual_noise
     if noise is None or unc.p_within < unc.confidence or filt.noise_reruns >= filt.config.max_noise_reruns:
         return None
-    sigma = noise.rerun_sigma()
+    # (never below the filter's own model noise: a filter much narrower than the paper's 0.32 loses the true mode in
+    # the automatic mode's wide prior; a cell's pooled noise, when narrower, enters the rule as its prior only)
+    sigma = noise.rerun_sigma(floor=float(np.sqrt(filt.config.measurement.prior_variance)))
     return None if sigma is None else rerun_at_noise(filt, prior, sigma, rng)

@@ -333,7 +333,7 @@ def add_parser(sub) -> None:
 
 
 NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_f, "contact_bias": 0.0,
-                  "noise_model": "scaled", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF}
+                  "noise_model": "scaled", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF, "noise_prior_sigma": 0.0}
 NOISE_MODELS = ("fixed", "learned", "scaled")
 
 
@@ -375,6 +375,9 @@ def add_noise_arguments(p, default=None) -> None:
                    help="with --noise-model scaled: the weight, in residuals, of the model noise as the prior on the "
                         f"contacts' noise (default {d['noise_prior_dof']:g}; a cell's pooled residuals: their "
                         "degrees of freedom, `touchreg cell-noise`)")
+    p.add_argument("--noise-prior-sigma", type=_non_negative, default=dflt("noise_prior_sigma"), metavar="S",
+                   help="with --noise-model scaled: that prior's noise (total, mesh units; default 0: the model's; a "
+                        "cell's pooled noise, `touchreg cell-noise`); the filter keeps the model's noise")
 
 
 def add_approach_argument(p, default=None) -> None:
@@ -414,6 +417,7 @@ def settings_from_args(args) -> TrialSettings:
                           noise=NoiseGrid() if args.noise_model == "learned" else None,
                           residual_noise_dof=(getattr(args, "noise_prior_dof", RESIDUAL_NOISE_PRIOR_DOF)
                                               if args.noise_model == "scaled" else 0.0),
+                          residual_noise_sigma=getattr(args, "noise_prior_sigma", 0.0),
                           free_space=bool(getattr(args, "free_space", False)),
                           force_normal=bool(getattr(args, "force_normal", False)))
     return TrialSettings(

@@ -218,8 +218,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
                      f"approach; model feature noise {noise['model_noise']:g}, noise model {noise['noise_model']}"
-                     + (f" (prior weight {noise['noise_prior_dof']:g} residuals)." if noise["noise_model"] == "scaled"
-                        else "."))
+                     + (f" (prior weight {noise['noise_prior_dof']:g} residuals"
+                        + (f" at {noise['noise_prior_sigma']:g}" if noise["noise_prior_sigma"] else "") + ")."
+                        if noise["noise_model"] == "scaled" else "."))
     lines.append("")
     lines.append(
         "*Contacts to truth* is the paper-comparable count (contacts, the first included, until the true "
@@ -495,7 +496,8 @@ def _settings(args: argparse.Namespace) -> tuple[Path, dict, str, bool]:
         raise RunDirError(f"--out {args.out} and --resume {out} name different directories")
     run = read_run_file(out)
     # (a run from before the noise model or its prior weight were settings: the defaults it had)
-    stored = {"noise_model": "fixed", "noise_prior_dof": NOISE_DEFAULTS["noise_prior_dof"], **run["settings"]}
+    stored = {"noise_model": "fixed", "noise_prior_dof": NOISE_DEFAULTS["noise_prior_dof"], "noise_prior_sigma": 0.0,
+              **run["settings"]}
     differ = [f"{SETTING_FLAGS[k]} {_show(v)} (the run has {_show(stored[k])})"
               for k, v in given.items() if v != stored[k]]
     if differ:

@@ -60,6 +60,7 @@ LIMITS: dict[str, Limit] = {
     "max_contacts": Limit(2, 1000, "contacts", integer=True),
     "friction": Limit(0.0, 1.5),
     "noise_prior_dof": Limit(0.1, 100_000, "residuals"),
+    "noise_prior_sigma": Limit(0.01, 10.0, "mm"),  # or None: the model's
 }
 MODES = ("human", "auto")
 # The smallest contact force (N) whose direction the force-normal term reads. A guarded move settles at ~1.1 N on the
@@ -112,6 +113,8 @@ class SessionSettings:
     # with "scaled": the weight of the model's noise, in residuals, as the prior on the contacts' noise (a cell's
     # pooled residuals: their degrees of freedom, `touchreg serve --noise-from`)
     noise_prior_dof: float = RESIDUAL_NOISE_PRIOR_DOF
+    # ... and that prior's noise (total, mm); None: the model's (sigma_f, sigma_z). The filter keeps the model's.
+    noise_prior_sigma: float | None = None
     # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
     # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
@@ -143,7 +146,7 @@ class SessionSettings:
             raise SettingsError(f"units must be one of {', '.join(MESH_UNITS)} (or unset: mm), got {self.units!r}")
         for name, limit in LIMITS.items():
             value = getattr(self, name)
-            if name == "particle_floor" and value is None:
+            if name in ("particle_floor", "noise_prior_sigma") and value is None:
                 continue
             object.__setattr__(self, name, _checked(name, value, limit))
         if self.approach not in APPROACHES:
@@ -170,7 +173,8 @@ class SessionSettings:
                             schedule=ParticleSchedule(initial=self.particles, floor=floor),
                             noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space,
                             force_normal=self.force_normal,
-                            residual_noise_dof=self.noise_prior_dof if self.noise_model == "scaled" else 0.0)
+                            residual_noise_dof=self.noise_prior_dof if self.noise_model == "scaled" else 0.0,
+                            residual_noise_sigma=self.noise_prior_sigma or 0.0)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -116,6 +116,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --noise-model scaled: the weight, in residuals, of the model noise as the prior on the "
                         f"contacts' noise (default {SessionSettings.noise_prior_dof:g}; --noise-from: their pooled "
                         "degrees of freedom)")
+    p.add_argument("--noise-prior-sigma", type=float, default=None, metavar="S",
+                   help="with --noise-model scaled: that prior's noise (total, mesh units; default the model's; "
+                        "--noise-from: their pooled noise); the filter keeps the model's")
     p.add_argument("--noise-from", type=Path, action="append", default=[], metavar="PATH",
                    help="take --sigma-f from this cell's past registrations of the part (exports, or directories "
                         "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it; with "
@@ -163,7 +166,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
     sigma_f = SessionSettings.sigma_f if args.sigma_f is None else args.sigma_f
     friction = args.friction
-    noise_prior_dof = SessionSettings.noise_prior_dof
+    noise_prior_dof, noise_prior_sigma = SessionSettings.noise_prior_dof, args.noise_prior_sigma
     if args.noise_from:
         if args.sigma_f is not None:
             raise SystemExit("touchreg serve: give --sigma-f or --noise-from, not both")
@@ -175,10 +178,10 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         except CellNoiseError as exc:
             raise SystemExit(f"touchreg serve: --noise-from: {exc}") from exc
         if args.noise_model == "scaled":  # the pooled posterior of the noise is the next registration's prior
-            noise_prior_dof = float(est.dof)
-            print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}': contact noise "
-                  f"{est.sigma:.3f} worth {est.dof} residuals -> --sigma-f {sigma_f:.3f} --sigma-z {args.sigma_z:g}, "
-                  f"the stopping rule's noise prior {est.dof} residuals")
+            noise_prior_dof, noise_prior_sigma = float(est.dof), float(est.sigma)
+            print(f"touchreg serve: contact noise from {len(regs)} registrations of '{args.object}': {est.sigma:.3f} "
+                  f"worth {est.dof} residuals -> the stopping rule's noise prior (--noise-prior-sigma "
+                  f"{est.sigma:.3f} --noise-prior-dof {est.dof}); the filter keeps the model's noise")
         else:
             print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees "
                   f"of freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f "
@@ -193,6 +196,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
     friction = SessionSettings.friction if friction is None else friction
     if args.noise_prior_dof is not None:  # (given: it wins over --noise-from's)
         noise_prior_dof = args.noise_prior_dof
+    if args.noise_prior_sigma is not None:
+        noise_prior_sigma = args.noise_prior_sigma
     try:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
@@ -200,7 +205,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
                                    sigma_f=sigma_f, sigma_z=args.sigma_z,
                                    units=args.units, approach=args.approach, free_space=args.free_space,
                                    force_normal=args.force_normal, friction=friction,
-                                   noise_model=args.noise_model, noise_prior_dof=noise_prior_dof)
+                                   noise_model=args.noise_model, noise_prior_dof=noise_prior_dof,
+                                   noise_prior_sigma=noise_prior_sigma)
     except ValueError as exc:  # a flag out of its range: the message names the field, the range and the unit
         raise SystemExit(f"touchreg serve: {exc}") from exc
     try:

@@ -80,10 +80,11 @@ def status(v: View, holes: list[dict]) -> str:
                      "exports)")
     if u.residual_noise is not None:
         rn = u.residual_noise
-        wider = not np.isclose(rn.working_sigma, rn.model_sigma)
+        model_sigma = float(np.sqrt(s.sigma_f**2 + s.sigma_z**2))
+        wider = not np.isclose(rn.working_sigma, model_sigma)
         lines.append(f"**contact noise** {rn.scale:.3f} (90%: {rn.quantile(0.05):.3f}–{rn.quantile(0.95):.3f}) from "
-                     f"{rn.n_residuals} residuals and the model's {rn.model_sigma:.3f} worth {rn.prior_dof:g}: the "
-                     "stopping rule allows for it"
+                     f"{rn.n_residuals} residuals and the {'cell' if s.noise_prior_sigma else 'model'}'s "
+                     f"{rn.model_sigma:.3f} worth {rn.prior_dof:g}: the stopping rule allows for it"
                      + (f"; the contacts were noisier than the model, so the filter re-ran at {rn.working_sigma:.3f}"
                         if wider else ""))
     if d.noise is not None:

@@ -395,6 +395,12 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert heavy.prior_dof == 50.0 and abs(heavy.scale - sigma_m) < abs(u.residual_noise.scale - sigma_m)
     with pytest.raises(SessionError, match="noise_prior_dof"):
         again.update_settings(noise_prior_dof=0.0)
+    again.update_settings(noise_prior_sigma=0.12)  # a cell's pooled noise as the prior; the filter keeps the model's
+    cell = again.view.derived.uncertainty.residual_noise
+    assert (cell.model_sigma, cell.working_sigma) == (0.12, pytest.approx(sigma_m))
+    assert cell.scale < heavy.scale and "the cell's 0.120 worth 50" in text.status(again.view, [])
+    with pytest.raises(SessionError, match="noise_prior_sigma"):
+        again.update_settings(noise_prior_sigma=-1.0)
     again.close()
     fixed.close()
 
