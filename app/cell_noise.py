@@ -163,22 +163,17 @@ def estimate(regs: list[Registration], confidence: float = 0.95) -> PooledNoise:
         raise CellNoiseError(f"{len(regs)} registrations, but {exc}") from exc
 
 
-def model_noise(paths: list[Path], obj: str | None, sigma_z: float, confidence: float = 0.95,
-                scaled: bool = False) -> tuple[float, PooledNoise, list[Registration]]:
+def model_noise(paths: list[Path], obj: str | None, sigma_z: float,
+                confidence: float = 0.95) -> tuple[float, PooledNoise, list[Registration]]:
     """The ``sigma_f`` to run with beside ``sigma_z``, from the registrations of part ``obj`` (None: all) in ``paths``:
     the one-sided upper bound of their pooled noise, as ``touchreg cell-noise`` prints it (at least 0.01, the app's
-    smallest); ``scaled``: the model's default (the noise model "scaled" takes the pooled estimate as its stopping
-    rule's prior, worth the pooled degrees of freedom, ``PooledNoise.dof``, while the filter keeps the model's noise:
-    narrower, it lost the true mode in the automatic mode's wide prior). Raises :class:`CellNoiseError` when there
-    is none to pool."""
+    smallest). Raises :class:`CellNoiseError` when there is none to pool."""
     regs, _ = collect(paths)
     if obj is not None:
         regs = [r for r in regs if r.object == obj]
         if not regs:
             raise CellNoiseError(f"no registration of {obj!r} in {', '.join(str(p) for p in paths)}")
     est = estimate(regs, confidence)
-    if scaled:  # (the filter keeps the model's noise; the pooled noise is the stopping rule's prior)
-        return MeasurementModel().sigma_f, est, regs
     return feature_sigma(est, sigma_z, est.upper), est, regs
 
 

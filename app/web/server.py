@@ -114,15 +114,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "the filter (default %(default)s)")
     p.add_argument("--noise-prior-dof", type=float, default=None, metavar="NU",
                    help="with --noise-model scaled: the weight, in residuals, of the model noise as the prior on the "
-                        f"contacts' noise (default {SessionSettings.noise_prior_dof:g}; --noise-from: their pooled "
-                        "degrees of freedom)")
+                        f"contacts' noise (default {SessionSettings.noise_prior_dof:g})")
     p.add_argument("--noise-prior-sigma", type=float, default=None, metavar="S",
-                   help="with --noise-model scaled: that prior's noise (total, mesh units; default the model's; "
-                        "--noise-from: their pooled noise); the filter keeps the model's")
+                   help="with --noise-model scaled: that prior's noise (total, mesh units; default the model's); "
+                        "the filter keeps the model's (docs/results/noise.md, \"A cell's prior\")")
     p.add_argument("--noise-from", type=Path, action="append", default=[], metavar="PATH",
                    help="take --sigma-f from this cell's past registrations of the part (exports, or directories "
-                        "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it; with "
-                        "--noise-model scaled their pooled noise itself, worth their degrees of freedom")
+                        "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it")
     p.add_argument("--sigma-z", type=float, default=SessionSettings.sigma_z, metavar="S",
                    help="the model's contact noise (mesh units; default %(default)s)")
     p.add_argument("--tol-translation", type=float, default=1.0)
@@ -173,19 +171,12 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         from ..cell_noise import CellNoiseError, model_noise
 
         try:
-            sigma_f, est, regs = model_noise(args.noise_from, args.object, args.sigma_z,
-                                             scaled=args.noise_model == "scaled")
+            sigma_f, est, regs = model_noise(args.noise_from, args.object, args.sigma_z)
         except CellNoiseError as exc:
             raise SystemExit(f"touchreg serve: --noise-from: {exc}") from exc
-        if args.noise_model == "scaled":  # the pooled posterior of the noise is the next registration's prior
-            noise_prior_dof, noise_prior_sigma = float(est.dof), float(est.sigma)
-            print(f"touchreg serve: contact noise from {len(regs)} registrations of '{args.object}': {est.sigma:.3f} "
-                  f"worth {est.dof} residuals -> the stopping rule's noise prior (--noise-prior-sigma "
-                  f"{est.sigma:.3f} --noise-prior-dof {est.dof}); the filter keeps the model's noise")
-        else:
-            print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees "
-                  f"of freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f "
-                  f"{sigma_f:.3f} --sigma-z {args.sigma_z:g}")
+        print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees of "
+              f"freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f {sigma_f:.3f} "
+              f"--sigma-z {args.sigma_z:g}")
         angles = np.concatenate([r.force_angles for r in regs])
         if args.force_normal and friction is None and angles.size:
             from ..cell_noise import friction_from_angles
@@ -194,10 +185,8 @@ def _session(args: argparse.Namespace, method: str) -> Session:
             print(f"touchreg serve: friction cone from their {angles.size} force directions (largest angle "
                   f"{angles.max():.1f}°) -> --friction {friction:.2f}")
     friction = SessionSettings.friction if friction is None else friction
-    if args.noise_prior_dof is not None:  # (given: it wins over --noise-from's)
+    if args.noise_prior_dof is not None:
         noise_prior_dof = args.noise_prior_dof
-    if args.noise_prior_sigma is not None:
-        noise_prior_sigma = args.noise_prior_sigma
     try:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,

@@ -69,17 +69,11 @@ def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
     assert sess.settings.sigma_f == pytest.approx(expected, abs=1e-12) and sess.settings.sigma_z == 0.1
     assert f"-> --sigma-f {expected:.3f} --sigma-z 0.1" in capsys.readouterr().out
     sess.close()
-    # with the scaled noise model (the default) the pooled noise itself, worth its degrees of freedom, is the rule's
-    # prior, and the filter keeps the model's noise
-    args = p.parse_args(["serve", "--noise-model", "scaled", "--noise-from", str(tmp_path / "exports"), "--log",
-                         str(tmp_path / "m.jsonl")])
+    # the scaled noise model (the default) runs on that model too: the rule's prior is the model's, weak
+    args = p.parse_args(["serve", "--noise-from", str(tmp_path / "exports"), "--log", str(tmp_path / "m.jsonl")])
     sess = server._session(args, "weight-targeted")
-    assert (sess.settings.sigma_f, sess.settings.sigma_z) == (SessionSettings.sigma_f, SessionSettings.sigma_z)
-    assert sess.settings.noise_prior_sigma == pytest.approx(est["sigma"], abs=1e-12)
-    cfg = sess.settings.filter_config()
-    assert cfg.residual_noise_dof == est["dof"] == sess.settings.noise_prior_dof
-    assert cfg.residual_noise_sigma == sess.settings.noise_prior_sigma
-    assert f"--noise-prior-sigma {est['sigma']:.3f} --noise-prior-dof {est['dof']}" in capsys.readouterr().out
+    assert sess.settings.noise_model == "scaled" and sess.settings.sigma_f == pytest.approx(expected, abs=1e-12)
+    assert sess.settings.noise_prior_sigma is None and sess.settings.noise_prior_dof == 2.0
     sess.close()
     with pytest.raises(SystemExit, match="not both"):
         server._session(p.parse_args(["serve", "--noise-from", str(tmp_path), "--sigma-f", "0.2"]), "random")
