@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...core.estimate import PoseEstimate, contact_residuals, estimate_pose, uncertainty
+from ...core.estimate import PoseEstimate, Uncertainty, contact_residuals, estimate_pose, uncertainty
 from ...core.filter import RBPF
 from ...core.prior import Prior, PriorRegionError, auto_prior, human_prior, initialize, rerun_if_noise_differs
 from ..meshes import MeshLoadError, load_features
@@ -315,25 +315,33 @@ class Session:
         new = filt.snapshot()
         new.rng = self._rng(2, rec.id)
         new.update(rec.position, rec.approach, rec.start, force_direction=self._force(rec))
-        return self._noise_checked(new, rec.id)
+        return new
 
     def _missed(self, filt: RBPF, rec: MissRecord) -> RBPF:
         new = filt.snapshot()
         new.rng = self._rng(4, rec.id)
         new.miss(rec.start, rec.direction, rec.length)
-        return self._noise_checked(new, rec.id)
+        return new
 
-    def _noise_checked(self, filt: RBPF, last_id: int) -> RBPF:
-        """``filt``, or with the scaled noise model the registration re-run at a wider noise when its residuals show
-        the contacts noisier than the model (``core.prior.rerun_if_noise_differs``; a function of the contacts, so a
-        rebuild, a resume and a replay re-run it alike)."""
-        if filt.config.residual_noise_dof <= 0:
-            return filt
+    def _rule(self, filt: RBPF, last_id: int) -> tuple[RBPF, tuple[PoseEstimate, Uncertainty]]:
+        """The stopping rule on ``filt`` after the contact or miss ``last_id``: ``(filt, (estimate, uncertainty))``;
+        with the scaled noise model the registration is first re-run at the noise its residuals show where the rule
+        would declare (``core.prior.rerun_if_noise_differs``). A function of the contacts, so a rebuild, a resume
+        and a replay re-run it alike."""
         s = self.settings
-        unc = uncertainty(filt, estimate_pose(filt, s.tol_translation, s.tol_rotation_deg), s.tol_translation,
-                          s.tol_rotation_deg, s.confidence)
+        est = estimate_pose(filt, s.tol_translation, s.tol_rotation_deg)
+        unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
         rerun = rerun_if_noise_differs(filt, self.prior, unc, self._rng(5, last_id, filt.noise_reruns))
-        return filt if rerun is None else rerun
+        if rerun is not None:
+            filt = rerun
+            est = estimate_pose(filt, s.tol_translation, s.tol_rotation_deg)
+            unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
+        return filt, (est, unc)
+
+    def _advanced(self, filt: RBPF, last_id: int, t0: float) -> tuple[RBPF, Derived]:
+        """``filt`` after the stopping rule's re-run (:meth:`_rule`) and what it implies (:meth:`_derive`)."""
+        filt, rule = self._rule(filt, last_id)
+        return filt, self._derive(filt, last_id, t0=t0, rule=rule)
 
     @property
     def _last_id(self) -> int:
@@ -354,8 +362,7 @@ class Session:
                 return True
             filt = self.filt.snapshot()  # computed outside the lock: the UI keeps reading the session
         t0 = time.perf_counter()
-        new = self._updated(filt, rec)
-        derived = self._derive(new, rec.id, t0=t0)
+        new, derived = self._advanced(self._updated(filt, rec), rec.id, t0)
         with self.lock:
             if self.version != key[0]:
                 return False
@@ -387,8 +394,7 @@ class Session:
                 if self._prepared is not None and self._prepared[0] == key:
                     _, new, derived = self._prepared
                 else:
-                    new = self._updated(self.filt, rec)
-                    derived = self._derive(new, rec.id, t0=t0)
+                    new, derived = self._advanced(self._updated(self.filt, rec), rec.id, t0)
                 self._history.append(self.filt)
                 self.filt = new
                 self.contacts.append(rec)
@@ -427,8 +433,7 @@ class Session:
             self._next_id += 1
             t0 = time.perf_counter()
             with self._logged("miss", **rec.to_json()):
-                new = self._missed(self.filt, rec)
-                derived = self._derive(new, rec.id, t0=t0)
+                new, derived = self._advanced(self._missed(self.filt, rec), rec.id, t0)
                 self.filt = new
                 self.misses.append(rec)
                 self.derived = derived
@@ -508,24 +513,31 @@ class Session:
         self.prior = self._prior(self.indicated_point)
         filt = self._initialize(self.prior, first)
         history = []
+        rule = None
         for rec in sorted([*contacts[1:], *misses], key=lambda r: r.id):
             if isinstance(rec, MissRecord):
                 filt = self._missed(filt, rec)
             else:
                 history.append(filt)
                 filt = self._updated(filt, rec)
+            if filt.config.residual_noise_dof > 0:  # (where the live session evaluated the rule: its re-runs)
+                filt, rule = self._rule(filt, rec.id)
         self.filt, self._history, self.contacts, self.misses = filt, history, list(contacts), misses
         self._skips = 0
-        self.derived = self._derive(filt, self._last_id)
+        self.derived = self._derive(filt, self._last_id, rule=rule)
 
     # -- derived results -----------------------------------------------------------------------------------
-    def _derive(self, filt: RBPF, last_id: int, t0: float | None = None) -> Derived:
+    def _derive(self, filt: RBPF, last_id: int, t0: float | None = None,
+                rule: tuple[PoseEstimate, Uncertainty] | None = None) -> Derived:
         """Estimate, uncertainty, residuals and (until converged) the next suggestion for ``filt``, whose
-        newest contact has id ``last_id``."""
+        newest contact has id ``last_id`` (``rule``: the estimate and uncertainty already evaluated on ``filt``)."""
         t0 = time.perf_counter() if t0 is None else t0
         s = self.settings
-        est = estimate_pose(filt, s.tol_translation, s.tol_rotation_deg)
-        unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
+        if rule is None:
+            est = estimate_pose(filt, s.tol_translation, s.tol_rotation_deg)
+            unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
+        else:
+            est, unc = rule
         res = contact_residuals(filt, est)
         sug = None if unc.converged else self._suggest(filt, est, last_id, 0)
         noise = filt.noise_posterior()
