@@ -342,11 +342,10 @@ class ResidualNoise:
     def rerun_sigma(self, floor: float | None = None, band: float = 1.2) -> float | None:
         """The noise to re-run the filter with, or None: the posterior's scale ``s`` (never below ``floor``, default
         the prior's ``sigma_m``: the filter's model noise) when it lies more than a factor ``band`` from the working
-        noise. The rule's scaling narrows a
-        filter run wider than its contacts well (so a filter at the model's noise is not re-run narrower), but one
-        run narrower under-covers the posterior, and scaling its draws up does not restore what it never sampled;
-        one run much wider blurs the part's edges, where the scaling's linear picture fails. Measured at contact
-        noise 0.5 (docs/results/noise.md, "The noise from the residuals")."""
+        noise. The rule's scaling narrows a filter run wider than its contacts well (so a filter at the model's noise
+        is not re-run narrower), but one run narrower under-covers the posterior, and scaling its draws up does not
+        restore what it never sampled; one run much wider blurs the part's edges, where the scaling's linear picture
+        fails. Measured at contact noise 0.5 (docs/results/noise.md, "The noise from the residuals")."""
         target = max(self.scale, self.model_sigma if floor is None else float(floor))
         if abs(np.log(target / self.working_sigma)) <= np.log(band):
             return None

@@ -215,12 +215,13 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
     # (a run from before the scaled noise model was the default ran with the fixed one)
     noise = {k: meta.get(k, "fixed" if k == "noise_model" else v) for k, v in NOISE_DEFAULTS.items()}
     if noise != NOISE_DEFAULTS:
+        model = noise["noise_model"]
+        if model == "scaled":
+            at = f" at {noise['noise_prior_sigma']:g}" if noise["noise_prior_sigma"] else ""
+            model += f" (prior weight {noise['noise_prior_dof']:g} residuals{at})"
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
-                     f"approach; model feature noise {noise['model_noise']:g}, noise model {noise['noise_model']}"
-                     + (f" (prior weight {noise['noise_prior_dof']:g} residuals"
-                        + (f" at {noise['noise_prior_sigma']:g}" if noise["noise_prior_sigma"] else "") + ")."
-                        if noise["noise_model"] == "scaled" else "."))
+                     f"approach; model feature noise {noise['model_noise']:g}, noise model {model}.")
     lines.append("")
     lines.append(
         "*Contacts to truth* is the paper-comparable count (contacts, the first included, until the true "
