@@ -43,9 +43,11 @@ def cells(dirs: list[Path]) -> dict[tuple, list[dict]]:
     for d in dirs:
         settings, trials = _records(d)
         model = settings.get("noise_model", "fixed")
-        knobs = (settings.get("contact_noise", 0.1), settings.get("contact_bias", 0.0),
-                 model if model != "scaled" or settings.get("noise_prior_dof", 2.0) == 2.0
-                 else f"scaled ({settings['noise_prior_dof']:g})", settings.get("model_noise", 0.3))
+        dof, prior_sigma = settings.get("noise_prior_dof", 2.0), settings.get("noise_prior_sigma", 0.0)
+        if model == "scaled" and (dof != 2.0 or prior_sigma):  # (a prior other than the default's: say which)
+            model += f" ({dof:g}" + (f" at {prior_sigma:g}" if prior_sigma else "") + ")"
+        knobs = (settings.get("contact_noise", 0.1), settings.get("contact_bias", 0.0), model,
+                 settings.get("model_noise", 0.3))
         for t in trials:
             out.setdefault((t["object"], t["mode"], t["method"], *knobs), []).append(t)
     return out
