@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .estimate import Uncertainty
+from .estimate import PoseEstimate, Uncertainty, estimate_pose, uncertainty
 from .filter import RBPF, FilterConfig, ParticleSet, refine_rotations
 from .rotations import euler_zyx_matrix
 
@@ -195,3 +195,16 @@ def rerun_if_noise_differs(filt: RBPF, prior: Prior, unc: Uncertainty, rng: np.r
     # the automatic mode's wide prior; a cell's pooled noise, when narrower, enters the rule as its prior only)
     sigma = noise.rerun_sigma(floor=float(np.sqrt(filt.config.measurement.prior_variance)))
     return None if sigma is None else rerun_at_noise(filt, prior, sigma, rng)
+
+
+def stopping_rule(filt: RBPF, prior: Prior, rng: np.random.Generator, tol_translation: float = 1.0,
+                  tol_rotation_deg: float = 1.0, confidence: float = 0.95) -> tuple[RBPF, PoseEstimate, Uncertainty]:
+    """The stopping rule on ``filt`` (:func:`estimate_pose`, :func:`uncertainty`) after the re-run
+    :func:`rerun_if_noise_differs` asks for, if any (``rng`` its stream): ``(filter, estimate, uncertainty)``."""
+    est = estimate_pose(filt, tol_translation, tol_rotation_deg)
+    unc = uncertainty(filt, est, tol_translation, tol_rotation_deg, confidence)
+    rerun = rerun_if_noise_differs(filt, prior, unc, rng)
+    if rerun is None:
+        return filt, est, unc
+    est = estimate_pose(rerun, tol_translation, tol_rotation_deg)
+    return rerun, est, uncertainty(rerun, est, tol_translation, tol_rotation_deg, confidence)

@@ -20,10 +20,10 @@ from typing import Protocol
 
 import numpy as np
 
-from .estimate import contact_residuals, estimate_pose, true_errors, uncertainty
+from .estimate import contact_residuals, true_errors
 from .filter import RBPF, FilterConfig
 from .pose import Pose
-from .prior import Prior, auto_prior, human_prior, initialize, rerun_if_noise_differs
+from .prior import Prior, auto_prior, human_prior, initialize, stopping_rule
 from .rotations import euler_zyx_matrix
 
 
@@ -403,14 +403,11 @@ def run_trial(model, scenario: Scenario, selector: Selector, settings: TrialSett
     while True:
         if filt.config.noise is not None:
             noise = filt.noise_posterior()
-        est = estimate_pose(filt, tol_t, tol_r)
-        unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
-        rerun = rerun_if_noise_differs(filt, prior, unc, np.random.default_rng([seed, 0x5CA1ED, filt.noise_reruns]))
-        if rerun is not None:
-            filt = rerun
+        reruns = filt.noise_reruns
+        filt, est, unc = stopping_rule(filt, prior, np.random.default_rng([seed, 0x5CA1ED, reruns]), tol_t, tol_r,
+                                       settings.confidence)
+        if filt.noise_reruns != reruns:
             noise_reruns_at.append(filt.n_contacts)
-            est = estimate_pose(filt, tol_t, tol_r)
-            unc = uncertainty(filt, est, tol_t, tol_r, settings.confidence)
         et, er = true_errors(est, world.truth.R, world.truth.b, model.reference_point)
         errors_t.append(et)
         errors_r.append(er)

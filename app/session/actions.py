@@ -18,7 +18,7 @@ import numpy as np
 
 from ...core.estimate import PoseEstimate, Uncertainty, contact_residuals, estimate_pose, uncertainty
 from ...core.filter import RBPF
-from ...core.prior import Prior, PriorRegionError, auto_prior, human_prior, initialize, rerun_if_noise_differs
+from ...core.prior import Prior, PriorRegionError, auto_prior, human_prior, initialize, stopping_rule
 from ..meshes import MeshLoadError, load_features
 from .export import document, software_version, write_json
 from .log import LOG_FORMAT, EventLog, parse_log
@@ -326,16 +326,11 @@ class Session:
     def _rule(self, filt: RBPF, last_id: int) -> tuple[RBPF, tuple[PoseEstimate, Uncertainty]]:
         """The stopping rule on ``filt`` after the contact or miss ``last_id``: ``(filt, (estimate, uncertainty))``;
         with the scaled noise model the registration is first re-run at the noise its residuals show where the rule
-        would declare (``core.prior.rerun_if_noise_differs``). A function of the contacts, so a rebuild, a resume
+        would declare (``core.prior.stopping_rule``). A function of the contacts, so a rebuild, a resume
         and a replay re-run it alike."""
         s = self.settings
-        est = estimate_pose(filt, s.tol_translation, s.tol_rotation_deg)
-        unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
-        rerun = rerun_if_noise_differs(filt, self.prior, unc, self._rng(5, last_id, filt.noise_reruns))
-        if rerun is not None:
-            filt = rerun
-            est = estimate_pose(filt, s.tol_translation, s.tol_rotation_deg)
-            unc = uncertainty(filt, est, s.tol_translation, s.tol_rotation_deg, s.confidence)
+        filt, est, unc = stopping_rule(filt, self.prior, self._rng(5, last_id, filt.noise_reruns), s.tol_translation,
+                                       s.tol_rotation_deg, s.confidence)
         return filt, (est, unc)
 
     def _advanced(self, filt: RBPF, last_id: int, t0: float) -> tuple[RBPF, Derived]:
