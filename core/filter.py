@@ -583,7 +583,7 @@ class RBPF:
         self.log_likelihood = 0.0
         self.recover = True  # restart when lost (off inside a restart's own run)
         self.restarts = 0
-        self.noise_reruns = 0  # re-runs at a wider noise behind this filter (core.prior.rerun_if_noise_differs)
+        self.noise_reruns = 0  # re-runs at another noise behind this filter (core.prior.rerun_if_noise_differs)
         self._outliers_at_restart = self.config.min_outliers_lost - 1  # restart only when the count exceeds this
         # learned noise: the index of the working hypothesis k* (its scale is config.measurement.noise_scale)
         self.noise_index = None if self.config.noise is None else self.config.noise.index_one
