@@ -290,6 +290,16 @@ def test_confirm_adds_a_contact_and_the_suggestion_moves(env):
     assert changed_after(page, app.layers.particles.segments) > 0.0005, "the particles were not rendered"  # drawn
 
 
+def clear_view_of(model, point, normal, unit: float) -> np.ndarray:
+    """A camera position facing the surface ``point`` with nothing of the part between: along the normal, a
+    part's size away or half-way to whatever the normal's ray meets first (the suggestion may lie in a groove or
+    under an overhang: from 2% of the demo part's surface a part's size along the normal sees another face)."""
+    start = np.asarray(point, float) + 1e-4 * unit * normal
+    hit = model.raycast(start[None], np.asarray(normal, float)[None])
+    free = float(np.linalg.norm(hit.points[0] - start)) if hit.hit[0] else np.inf
+    return np.asarray(point, float) + min(unit, 0.5 * free) * normal
+
+
 def test_a_suggestion_on_the_far_side_gets_a_pointer(env):
     page, app, server = env["page"], env["app"], env["server"]
     client = next(iter(server.get_clients().values()))
@@ -317,8 +327,11 @@ def test_a_suggestion_on_the_far_side_gets_a_pointer(env):
     wait_for(rendered, 60, "the pointer to be rendered",
              detail=lambda: f"(changed, still) pixels per try {seen}; arrow ends in the page's view (NDC x, y, "
              f"depth) {arrow_on_screen(page, layer.segment)}; canvas {shot(page).shape[:2]}")
-    set_camera(page, client, sug.point + stage.unit * n, sug.point)  # facing the suggestion
-    wait_for(lambda: not page.evaluate(has), 15, "the pointer to go once the suggestion is in view", app)
+    eye = clear_view_of(stage.ray_model, sug.point, n, stage.unit)
+    set_camera(page, client, eye, sug.point)  # facing the suggestion
+    wait_for(lambda: not page.evaluate(has), 15, "the pointer to go once the suggestion is in view", app,
+             detail=lambda: f"suggestion unchanged: {app.session.view.suggestion is sug}; eye {eye.round(2)}, "
+             f"camera {np.round(client.camera.position, 2)}")
     assert layer.arrow is None and layer.label is None
     cam = server.initial_camera
     set_camera(page, client, cam.position, cam.look_at)

@@ -173,12 +173,12 @@ def test_reject_an_outlier_reruns_without_it(tmp_path):
     np.testing.assert_array_equal(again.view.estimate.T_robot_object, T)
 
 
-def test_contacts_off_the_part_block_convergence_and_are_reported(tmp_path):
+@pytest.mark.parametrize("noise_model", ["fixed", "scaled"])
+def test_contacts_off_the_part_block_convergence_and_are_reported(tmp_path, noise_model):
     """Three false triggers far off the surface: the posterior can only explain them as outliers, more
-    than Binomial(T, 0.02) allows, so the session must not declare, and says why in its log and export. (The fixed
-    noise model: the scaled one re-runs the registration at the noise the three residuals suggest, 0.63, where they
-    are 2 of 11 outliers, and does not declare either: p_within 0.2.)"""
-    sess = _session(tmp_path, noise_model="fixed")
+    than Binomial(T, 0.02) allows, so the session must not declare, and says why in its log and export; with the
+    scaled noise model (the default) too, whose residuals' noise the three inflate."""
+    sess = _session(tmp_path, noise_model=noise_model)
     world, ind, c0 = _world(sess)
     _run(sess, world, ind, c0, 8)
     for k in range(3):
