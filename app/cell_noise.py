@@ -93,7 +93,10 @@ def from_export(path: Path, doc: dict) -> Registration:
     a = a[np.isfinite(a)]
     s = doc.get("settings") or {}
     obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
-    setup = Setup(s.get("object", obj), s.get("mode"), s.get("method"), s.get("sigma_f"), s.get("sigma_z"),
+    # (the feature noise it ran with: a human-guided registration's own when the cell's was given, serve --noise-from)
+    sigma_f = s.get("sigma_f_human") if s.get("mode") == "human" and s.get("sigma_f_human") is not None else \
+        s.get("sigma_f")
+    setup = Setup(s.get("object", obj), s.get("mode"), s.get("method"), sigma_f, s.get("sigma_z"),
                   s.get("approach", "vertical"), s.get("probe_radius", 0.0), s.get("units"))
     return Registration(str(path), str(obj), r, setup, force_angles=a)
 
@@ -295,6 +298,9 @@ def main(args: argparse.Namespace) -> int:
     sf = feature_sigma(est, sigma_z, upper)
     print(f"run with: touchreg serve --sigma-f {sf:.3f} --sigma-z {sigma_z:g}  (total {upper:.3f}, the "
           f"{'corrected ' if args.simulate else ''}upper bound)")
+    paths = " ".join(str(x) for x in args.paths)
+    print(f"or: touchreg serve --noise-from {paths}  (that for human-guided registrations, the model's noise for "
+          f"automatic ones; the stopping rule's prior {est.sigma:.3f} worth {est.dof} residuals)")
     if est.dof < 20:
         print(f"few degrees of freedom ({est.dof}): the bounds are wide; more registrations narrow them")
     angles = np.concatenate([r.force_angles for r in regs])

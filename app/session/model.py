@@ -56,6 +56,7 @@ LIMITS: dict[str, Limit] = {
     "confidence": Limit(0.5, 0.999),
     "probe_radius": Limit(0.0, 50.0, "mm"),
     "sigma_f": Limit(0.01, 10.0, "mm"),
+    "sigma_f_human": Limit(0.01, 10.0, "mm"),  # or None: sigma_f
     "sigma_z": Limit(0.0, 10.0, "mm"),
     "max_contacts": Limit(2, 1000, "contacts", integer=True),
     "friction": Limit(0.0, 1.5),
@@ -105,6 +106,10 @@ class SessionSettings:
     probe_radius: float = 0.0  # probe ball radius (mm); contacts are ball centres
     sigma_f: float = 0.3
     sigma_z: float = 0.1
+    # the feature noise of human-guided registrations where it differs from sigma_f (`serve --noise-from`: the cell's
+    # pooled upper bound). The automatic mode keeps sigma_f: a filter that narrow lost the true pose now and then in
+    # that mode's wide prior, declaring up to 24 degrees off (docs/results/noise.md, "A cell's prior")
+    sigma_f_human: float | None = None
     max_contacts: int = 100
     units: str | None = None  # the mesh file's unit (--units mm|cm|m|in); the model is in mm. None: taken as mm
     # "fixed" (sigma_f, sigma_z as given) | "learned" (docs/design.md, Learned noise) | "scaled" (the fixed model's
@@ -146,7 +151,7 @@ class SessionSettings:
             raise SettingsError(f"units must be one of {', '.join(MESH_UNITS)} (or unset: mm), got {self.units!r}")
         for name, limit in LIMITS.items():
             value = getattr(self, name)
-            if name in ("particle_floor", "noise_prior_sigma") and value is None:
+            if name in ("particle_floor", "noise_prior_sigma", "sigma_f_human") and value is None:
                 continue
             object.__setattr__(self, name, _checked(name, value, limit))
         if self.approach not in APPROACHES:
@@ -166,9 +171,20 @@ class SessionSettings:
             except (TypeError, ValueError) as exc:
                 raise SettingsError(f"selector_options for {self.method}: {exc}") from exc
 
+    @property
+    def feature_sigma(self) -> float:
+        """The filter's feature noise in this mode: ``sigma_f_human`` in the human-guided mode when set, else
+        ``sigma_f``."""
+        return self.sigma_f_human if self.mode == "human" and self.sigma_f_human is not None else self.sigma_f
+
+    @property
+    def model_sigma(self) -> float:
+        """The filter's total contact noise in this mode, ``sqrt(feature_sigma^2 + sigma_z^2)`` (mm)."""
+        return float(np.hypot(self.feature_sigma, self.sigma_z))
+
     def filter_config(self) -> FilterConfig:
         floor = self.particles if self.particle_floor is None else min(self.particle_floor, self.particles)
-        return FilterConfig(measurement=MeasurementModel(sigma_f=self.sigma_f, sigma_z=self.sigma_z,
+        return FilterConfig(measurement=MeasurementModel(sigma_f=self.feature_sigma, sigma_z=self.sigma_z,
                                                          force_normal_friction=self.friction),
                             schedule=ParticleSchedule(initial=self.particles, floor=floor),
                             noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space,

@@ -119,8 +119,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --noise-model scaled: that prior's noise (total, mesh units; default the model's); "
                         "the filter keeps the model's (docs/results/noise.md, \"A cell's prior\")")
     p.add_argument("--noise-from", type=Path, action="append", default=[], metavar="PATH",
-                   help="take --sigma-f from this cell's past registrations of the part (exports, or directories "
-                        "of them): the upper bound of their pooled noise, as `touchreg cell-noise` gives it")
+                   help="use this cell's past registrations of the part (exports, or directories of them): "
+                        "human-guided registrations run the filter at the upper bound of their pooled noise (the "
+                        "--sigma-f `touchreg cell-noise` gives), automatic ones at the model's; with --noise-model "
+                        "scaled the pooled noise and its degrees of freedom become the stopping rule's prior "
+                        "(docs/results/noise.md, \"A cell's prior\")")
     p.add_argument("--sigma-z", type=float, default=SessionSettings.sigma_z, metavar="S",
                    help="the model's contact noise (mesh units; default %(default)s)")
     p.add_argument("--tol-translation", type=float, default=1.0)
@@ -163,6 +166,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
             raise SystemExit(f"touchreg serve: cannot resume {args.resume}: {exc}") from exc
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
     sigma_f = SessionSettings.sigma_f if args.sigma_f is None else args.sigma_f
+    sigma_f_human = None
     friction = args.friction
     noise_prior_dof, noise_prior_sigma = SessionSettings.noise_prior_dof, args.noise_prior_sigma
     if args.noise_from:
@@ -171,12 +175,19 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         from ..cell_noise import CellNoiseError, model_noise
 
         try:
-            sigma_f, est, regs = model_noise(args.noise_from, args.object, args.sigma_z)
+            sigma_f_human, est, regs = model_noise(args.noise_from, args.object, args.sigma_z)
         except CellNoiseError as exc:
             raise SystemExit(f"touchreg serve: --noise-from: {exc}") from exc
         print(f"touchreg serve: model noise from {len(regs)} registrations of '{args.object}' ({est.dof} degrees of "
-              f"freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> --sigma-f {sigma_f:.3f} "
-              f"--sigma-z {args.sigma_z:g}")
+              f"freedom): contact noise {est.sigma:.3f}, upper bound {est.upper:.3f} -> human-guided --sigma-f "
+              f"{sigma_f_human:.3f} --sigma-z {args.sigma_z:g}; automatic the model's --sigma-f {sigma_f:g}")
+        if args.noise_model == "scaled":
+            # (measured: contacts at declaration 1.16-1.38x those to truth human-guided, 1.26-1.49x with the model's
+            # prior; automatic 1.18-1.74x, 1.53-2.19x; docs/results/noise.md, "A cell's prior")
+            noise_prior_sigma = est.sigma if args.noise_prior_sigma is None else args.noise_prior_sigma
+            noise_prior_dof = float(est.dof)
+            print(f"touchreg serve: the stopping rule's prior on the contacts' noise: {noise_prior_sigma:.3f} worth "
+                  f"{est.dof} residuals")
         angles = np.concatenate([r.force_angles for r in regs])
         if args.force_normal and friction is None and angles.size:
             from ..cell_noise import friction_from_angles
@@ -191,7 +202,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
         settings = SessionSettings(object=args.object, mode=args.mode, method=method, particles=args.particles,
                                    seed=seed, tol_translation=args.tol_translation,
                                    tol_rotation_deg=args.tol_rotation, probe_radius=args.probe_radius,
-                                   sigma_f=sigma_f, sigma_z=args.sigma_z,
+                                   sigma_f=sigma_f, sigma_f_human=sigma_f_human, sigma_z=args.sigma_z,
                                    units=args.units, approach=args.approach, free_space=args.free_space,
                                    force_normal=args.force_normal, friction=friction,
                                    noise_model=args.noise_model, noise_prior_dof=noise_prior_dof,

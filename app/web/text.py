@@ -76,11 +76,11 @@ def status(v: View, holes: list[dict]) -> str:
     if len(d.residuals.distance) > 6:  # (6 pose parameters: fewer residuals than that say nothing about the noise)
         own = pooled_noise_of([d.residuals.distance])
         lines.append(f"**contact residuals** {own.sigma:.3f} rms over {own.n_contacts} contacts, 6 fitted (the "
-                     f"model's noise {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}; `touchreg cell-noise` pools a cell's "
+                     f"model's noise {s.model_sigma:.3f}; `touchreg cell-noise` pools a cell's "
                      "exports)")
     if u.residual_noise is not None:
         rn = u.residual_noise
-        model_sigma = float(np.sqrt(s.sigma_f**2 + s.sigma_z**2))
+        model_sigma = s.model_sigma
         wider = not np.isclose(rn.working_sigma, model_sigma)
         lines.append(f"**contact noise** {rn.scale:.3f} (90%: {rn.quantile(0.05):.3f}–{rn.quantile(0.95):.3f}) from "
                      f"{rn.n_residuals} residuals and the {'cell' if s.noise_prior_sigma else 'model'}'s "
@@ -89,10 +89,10 @@ def status(v: View, holes: list[dict]) -> str:
                         if wider else ""))
     if d.noise is not None:
         lines.append(f"**contact noise** {d.noise['sigma_mean']:.3f} ± {d.noise['sigma_std']:.3f} (learned; the "
-                     f"model's {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f})")
+                     f"model's {s.model_sigma:.3f})")
     if u.fit_blocks:
         lines.append(f"⚠ **the contacts fit the estimate worse than the model's noise allows** (residuals "
-                     f"{u.fit_rms:.3f} rms against {np.sqrt(s.sigma_f**2 + s.sigma_z**2):.3f}, p = "
+                     f"{u.fit_rms:.3f} rms against {s.model_sigma:.3f}, p = "
                      f"{u.fit_p_value:.2g}): a wrong pose, or contacts noisier than the model. It will not declare "
                      "convergence: keep touching, check the part's fixture and the probe, or measure the cell's "
                      "noise (`touchreg cell-noise`).")

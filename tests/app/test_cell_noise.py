@@ -20,10 +20,10 @@ from touchreg.core.simulation import draw_world
 SIGMA = 0.5
 
 
-def _exported_registrations(directory, n_sessions=6, max_contacts=20):
+def _exported_registrations(directory, n_sessions=6, max_contacts=20, **settings):
     """Registrations to the app's declaration (as an operator stops), each exported."""
     for k in range(n_sessions):
-        sess = Session(SessionSettings(object="demo", particles=400, seed=10 + k, method="random"),
+        sess = Session(SessionSettings(object="demo", particles=400, seed=10 + k, method="random", **settings),
                        log=directory / f"s{k}.jsonl")
         world, prior, c0 = draw_world(sess.model, replace(sess.scenario, noise=SIGMA), np.random.default_rng(k))
         sess.start(c0, prior.center)
@@ -52,6 +52,7 @@ def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
     assert "ran with a model noise of 0.316" in text.out and "noisier than the model" in text.out
     assert est["sigma_f"] == pytest.approx(np.sqrt(est["upper"] ** 2 - 0.1**2))
     assert f"--sigma-f {est['sigma_f']:.3f} --sigma-z 0.1" in text.out
+    assert f"the stopping rule's prior {est['sigma']:.3f} worth {est['dof']} residuals" in text.out
     # serve --noise-model fixed --noise-from: the same pooling (its 95% bound) sets the session's model, said on the
     # console
     import argparse
@@ -59,26 +60,54 @@ def test_cell_noise_from_exports_finds_the_contacts_noise(tmp_path, capsys):
     from touchreg.app.web import server
 
     assert cli(["cell-noise", str(tmp_path / "exports"), "--json", str(out)]) == 0
-    expected = json.loads(out.read_text())["sigma_f"]
+    est = json.loads(out.read_text())  # (at the default confidence)
+    expected = est["sigma_f"]
     p = argparse.ArgumentParser(prog="touchreg")
     server.add_parser(p.add_subparsers(dest="command"))
     capsys.readouterr()
     args = p.parse_args(["serve", "--noise-model", "fixed", "--noise-from", str(tmp_path / "exports"), "--log",
                          str(tmp_path / "n.jsonl")])
     sess = server._session(args, "weight-targeted")
-    assert sess.settings.sigma_f == pytest.approx(expected, abs=1e-12) and sess.settings.sigma_z == 0.1
-    assert f"-> --sigma-f {expected:.3f} --sigma-z 0.1" in capsys.readouterr().out
+    s = sess.settings
+    assert s.sigma_f_human == pytest.approx(expected, abs=1e-12) and s.sigma_f == 0.3 and s.sigma_z == 0.1
+    assert s.mode == "human" and s.filter_config().measurement.sigma_f == pytest.approx(expected, abs=1e-12)
+    assert f"-> human-guided --sigma-f {expected:.3f} --sigma-z 0.1" in capsys.readouterr().out
+    assert s.noise_prior_sigma is None  # (the fixed model has no rule prior)
     sess.close()
-    # the scaled noise model (the default) runs on that model too: the rule's prior is the model's, weak
+    # the automatic mode keeps the model's noise in the filter (switched before the first touch, as the app does)
+    sess = server._session(p.parse_args(["serve", "--noise-model", "fixed", "--noise-from", str(tmp_path / "exports"),
+                                         "--mode", "auto", "--log", str(tmp_path / "a.jsonl")]), "weight-targeted")
+    assert sess.settings.filter_config().measurement.sigma_f == 0.3 and sess.settings.model_sigma == pytest.approx(
+        np.hypot(0.3, 0.1))
+    sess.update_settings(mode="human")
+    assert sess.settings.filter_config().measurement.sigma_f == pytest.approx(expected, abs=1e-12)
+    sess.close()
+    # the scaled noise model (the default): the pooled noise and its degrees of freedom are the rule's prior
     args = p.parse_args(["serve", "--noise-from", str(tmp_path / "exports"), "--log", str(tmp_path / "m.jsonl")])
     sess = server._session(args, "weight-targeted")
-    assert sess.settings.noise_model == "scaled" and sess.settings.sigma_f == pytest.approx(expected, abs=1e-12)
-    assert sess.settings.noise_prior_sigma is None and sess.settings.noise_prior_dof == 2.0
+    s = sess.settings
+    assert s.noise_model == "scaled" and s.sigma_f_human == pytest.approx(expected, abs=1e-12)
+    assert s.noise_prior_sigma == pytest.approx(est["sigma"], abs=1e-12) and s.noise_prior_dof == est["dof"]
+    assert s.filter_config().residual_noise_sigma == pytest.approx(est["sigma"], abs=1e-12)
+    assert f"prior on the contacts' noise: {est['sigma']:.3f} worth {est['dof']} residuals" in capsys.readouterr().out
     sess.close()
     with pytest.raises(SystemExit, match="not both"):
         server._session(p.parse_args(["serve", "--noise-from", str(tmp_path), "--sigma-f", "0.2"]), "random")
     with pytest.raises(SystemExit, match="no registration of 'A'"):
         server._session(p.parse_args(["serve", "--object", "A", "--noise-from", str(tmp_path / "exports")]), "random")
+
+
+def test_a_human_guided_registration_at_the_cells_noise_is_read_at_that_noise(tmp_path, capsys):
+    """An export of a session run with ``sigma_f_human`` (serve --noise-from) says the noise its filter ran with, which
+    the status line shows too; an automatic one ran at ``sigma_f``."""
+    _exported_registrations(tmp_path, n_sessions=2, max_contacts=12, sigma_f_human=0.5)
+    assert cli(["cell-noise", str(tmp_path / "exports")]) == 0
+    assert f"ran with a model noise of {np.hypot(0.5, 0.1):.3f}" in capsys.readouterr().out
+    s = SessionSettings(object="demo", sigma_f_human=0.2)
+    assert s.model_sigma == pytest.approx(np.hypot(0.2, 0.1)) and s.changed(mode="auto").model_sigma == pytest.approx(
+        np.hypot(0.3, 0.1))
+    with pytest.raises(ValueError, match="sigma_f_human"):
+        SessionSettings(sigma_f_human=0.0)
 
 
 def test_cell_noise_from_a_table_run(tmp_path, capsys):
