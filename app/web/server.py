@@ -185,9 +185,9 @@ def _session(args: argparse.Namespace, method: str) -> Session:
             # (measured: contacts at declaration 1.16-1.38x those to truth human-guided, 1.26-1.49x with the model's
             # prior; automatic 1.18-1.74x, 1.53-2.19x; docs/results/noise.md, "A cell's prior")
             noise_prior_sigma = est.sigma if args.noise_prior_sigma is None else args.noise_prior_sigma
-            noise_prior_dof = float(est.dof)
+            noise_prior_dof = float(est.dof if args.noise_prior_dof is None else args.noise_prior_dof)
             print(f"touchreg serve: the stopping rule's prior on the contacts' noise: {noise_prior_sigma:.3f} worth "
-                  f"{est.dof} residuals")
+                  f"{noise_prior_dof:g} residuals")
         angles = np.concatenate([r.force_angles for r in regs])
         if args.force_normal and friction is None and angles.size:
             from ..cell_noise import friction_from_angles
