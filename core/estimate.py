@@ -166,8 +166,9 @@ def uncertainty(
     r = inlier_residuals(filt, estimate)
     noise = residual_noise_of(filt, r)
     if noise is not None:
-        # the posterior at the working noise, each sample's deviation scaled by a draw of sigma / sigma_w
-        ratio = noise.draw_ratio(n_samples, rng)
+        # the posterior at the working noise, each sample's deviation scaled by a draw of sigma / sigma_w (at least
+        # FilterConfig.residual_noise_min_ratio: the particle set's own spread is not trusted below that fraction)
+        ratio = np.maximum(noise.draw_ratio(n_samples, rng), filt.config.residual_noise_min_ratio)
         et, er = et * ratio, er * ratio
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
     ps = filt.particles

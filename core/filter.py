@@ -163,8 +163,13 @@ class FilterConfig:
     # the posterior it tests (a Student-t). 0: off, the model's noise taken at its word.
     residual_noise_dof: float = 0.0
     # ... and that prior's noise (total, mesh units): 0 for the measurement model's; a cell's pooled noise
-    # (`touchreg serve --noise-from`) enters the rule here while the filter keeps the model's noise
+    # (`touchreg serve --noise-from`) enters the rule here
     residual_noise_sigma: float = 0.0
+    # ... and the least the rule narrows the filter's posterior by: its draws' factor sigma / sigma_w is at least
+    # this. The particle set approximates the posterior at its working noise; scaled down further it under-covered
+    # (contacts of 0.1 against the model's 0.316, declarations at 30-90 contacts: 88-94% within tolerance where 95%
+    # was asked; docs/results/noise.md, "The noise from the residuals"). 0: no floor.
+    residual_noise_min_ratio: float = 0.5
     # ... and at most this many re-runs of the registration at the noise the residuals show when it lies outside a
     # band about the working noise (core.noise.ResidualNoise.rerun_sigma; the caller, who holds the prior, re-runs)
     max_noise_reruns: int = 4

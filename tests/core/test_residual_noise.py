@@ -78,10 +78,29 @@ def test_the_noise_posterior_quantiles_and_limits():
             residual_noise(**args)
 
 
-def _scaled(filt, dof=2.0):
+def _scaled(filt, dof=2.0, min_ratio=None):
     out = filt.snapshot()
-    out.config = FilterConfig(**{**filt.config.__dict__, "residual_noise_dof": dof})
+    floor = {} if min_ratio is None else {"residual_noise_min_ratio": min_ratio}
+    out.config = FilterConfig(**{**filt.config.__dict__, "residual_noise_dof": dof, **floor})
     return out
+
+
+def test_the_rule_narrows_the_filters_posterior_at_most_to_its_floor(converged, model):  # noqa: F811
+    """``FilterConfig.residual_noise_min_ratio``: each draw's factor ``sigma / sigma_w`` is at least the floor. With
+    the floor at 1 the clean contacts of ``test_lost``'s registration give the fixed rule, exactly; at 0.5 the rule
+    lies between the fixed rule at the tolerances and at twice them (the same posterior samples), and below the
+    rule without a floor."""
+    filt, _, _ = converged
+    est = estimate_pose(filt)
+    fixed, fixed2 = uncertainty(filt, est), uncertainty(filt, est, 2.0, 2.0)
+    assert uncertainty(_scaled(filt), est).residual_noise.scale < 0.5 * np.sqrt(filt.config.measurement.variance)
+    one = uncertainty(_scaled(filt, min_ratio=1.0), est)
+    assert (one.p_within, one.translation_95, one.rotation_95_deg) == (
+        fixed.p_within, fixed.translation_95, fixed.rotation_95_deg)
+    half, free = uncertainty(_scaled(filt, min_ratio=0.5), est), uncertainty(_scaled(filt, min_ratio=0.0), est)
+    assert fixed.p_within < half.p_within <= fixed2.p_within
+    assert half.p_within < free.p_within or free.p_within == 1.0
+    assert half.translation_95 >= 0.5 * fixed.translation_95 - 1e-12 > free.translation_95
 
 
 def test_the_rule_narrows_with_clean_contacts_and_widens_with_noisy_ones(converged, model):  # noqa: F811
