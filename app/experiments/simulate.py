@@ -333,7 +333,10 @@ def add_parser(sub) -> None:
 
 
 NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_f, "contact_bias": 0.0,
-                  "noise_model": "scaled", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF, "noise_prior_sigma": 0.0}
+                  "noise_model": "scaled", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF, "noise_prior_sigma": 0.0,
+                  "noise_min_ratio": FilterConfig().residual_noise_min_ratio}
+# ... and what a run made before a setting existed ran with (a table run's file, a session's log)
+NOISE_BEFORE = {**NOISE_DEFAULTS, "noise_model": "fixed", "noise_min_ratio": 0.0}
 NOISE_MODELS = ("fixed", "learned", "scaled")
 
 
@@ -341,6 +344,13 @@ def _non_negative(text: str) -> float:
     value = float(text)
     if not (value >= 0.0 and np.isfinite(value)):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
     return value
 
 
@@ -375,6 +385,9 @@ def add_noise_arguments(p, default=None) -> None:
                    help="with --noise-model scaled: the weight, in residuals, of the model noise as the prior on the "
                         f"contacts' noise (default {d['noise_prior_dof']:g}; a cell's pooled residuals: their "
                         "degrees of freedom, `touchreg cell-noise`)")
+    p.add_argument("--noise-min-ratio", type=_fraction, default=dflt("noise_min_ratio"), metavar="R",
+                   help="with --noise-model scaled: the least factor by which the stopping rule narrows the filter's "
+                        f"posterior (default {d['noise_min_ratio']:g}; 0: none; docs/results/noise.md)")
     p.add_argument("--noise-prior-sigma", type=_non_negative, default=dflt("noise_prior_sigma"), metavar="S",
                    help="with --noise-model scaled: that prior's noise (total, mesh units; default 0: the model's; a "
                         "cell's pooled noise, `touchreg cell-noise`); the filter keeps the model's noise")
@@ -418,6 +431,7 @@ def settings_from_args(args) -> TrialSettings:
                           residual_noise_dof=(getattr(args, "noise_prior_dof", RESIDUAL_NOISE_PRIOR_DOF)
                                               if args.noise_model == "scaled" else 0.0),
                           residual_noise_sigma=getattr(args, "noise_prior_sigma", 0.0),
+                          residual_noise_min_ratio=getattr(args, "noise_min_ratio", NOISE_DEFAULTS["noise_min_ratio"]),
                           free_space=bool(getattr(args, "free_space", False)),
                           force_normal=bool(getattr(args, "force_normal", False)))
     return TrialSettings(

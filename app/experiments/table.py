@@ -47,6 +47,7 @@ from ..catalogue import METHODS, get_model
 from ..meshes import MESH_UNITS
 from .cell import HARDWARE
 from .simulate import (
+    NOISE_BEFORE,
     NOISE_DEFAULTS,
     ClusterError,
     Experiment,
@@ -213,12 +214,13 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         f"stop = {meta['stop']}."
     )
     # (a run from before the scaled noise model was the default ran with the fixed one)
-    noise = {k: meta.get(k, "fixed" if k == "noise_model" else v) for k, v in NOISE_DEFAULTS.items()}
+    noise = {k: meta.get(k, v) for k, v in NOISE_BEFORE.items()}
     if noise != NOISE_DEFAULTS:
         model = noise["noise_model"]
         if model == "scaled":
             at = f" at {noise['noise_prior_sigma']:g}" if noise["noise_prior_sigma"] else ""
-            model += f" (prior weight {noise['noise_prior_dof']:g} residuals{at})"
+            model += (f" (prior weight {noise['noise_prior_dof']:g} residuals{at}, narrowing the posterior at most "
+                      f"to {noise['noise_min_ratio']:g})")
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
                      f"approach; model feature noise {noise['model_noise']:g}, noise model {model}.")
@@ -411,7 +413,7 @@ def read_run_file(out: Path) -> dict:
     try:
         run = json.loads(path.read_text())
         # a run started before a setting existed ran with its default (hardware, units and the noise came later)
-        later = {"hardware": "none", "units": None, **NOISE_DEFAULTS, "approach": "vertical", "free_space": False,
+        later = {"hardware": "none", "units": None, **NOISE_BEFORE, "approach": "vertical", "free_space": False,
                  "force_normal": False}
         missing = set(SETTING_DEFAULTS) - set(run["settings"])
         if run.get("format") != 1 or set(run["settings"]) - set(SETTING_DEFAULTS) or missing - set(later):
@@ -496,9 +498,7 @@ def _settings(args: argparse.Namespace) -> tuple[Path, dict, str, bool]:
     if args.out is not None and args.out.resolve() != out.resolve():
         raise RunDirError(f"--out {args.out} and --resume {out} name different directories")
     run = read_run_file(out)
-    # (a run from before the noise model or its prior weight were settings: the defaults it had)
-    stored = {"noise_model": "fixed", "noise_prior_dof": NOISE_DEFAULTS["noise_prior_dof"], "noise_prior_sigma": 0.0,
-              **run["settings"]}
+    stored = run["settings"]  # (a run from before a setting existed: what it ran with, read_run_file)
     differ = [f"{SETTING_FLAGS[k]} {_show(v)} (the run has {_show(stored[k])})"
               for k, v in given.items() if v != stored[k]]
     if differ:

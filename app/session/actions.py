@@ -184,8 +184,8 @@ class Session:
                 raise SessionError("the mesh units can only change before the first touch: reset first")
             refilter = any(getattr(new, k) != getattr(self.settings, k)
                            for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_f_human", "sigma_z",
-                                     "noise_model", "noise_prior_dof", "noise_prior_sigma", "probe_radius",
-                                     "free_space", "force_normal", "friction"))
+                                     "noise_model", "noise_prior_dof", "noise_prior_sigma", "noise_min_ratio",
+                                     "probe_radius", "free_space", "force_normal", "friction"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
                 if (new.mode, new.probe_radius, new.units, new.approach) != (
                         self.settings.mode, self.settings.probe_radius, self.settings.units, self.settings.approach):

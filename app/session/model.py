@@ -62,6 +62,7 @@ LIMITS: dict[str, Limit] = {
     "friction": Limit(0.0, 1.5),
     "noise_prior_dof": Limit(0.1, 100_000, "residuals"),
     "noise_prior_sigma": Limit(0.01, 10.0, "mm"),  # or None: the model's
+    "noise_min_ratio": Limit(0.0, 1.0),
 }
 MODES = ("human", "auto")
 # The smallest contact force (N) whose direction the force-normal term reads. A guarded move settles at ~1.1 N on the
@@ -120,6 +121,8 @@ class SessionSettings:
     noise_prior_dof: float = RESIDUAL_NOISE_PRIOR_DOF
     # ... and that prior's noise (total, mm); None: the model's (sigma_f, sigma_z). The filter keeps the model's.
     noise_prior_sigma: float | None = None
+    # ... and the least factor by which its stopping rule narrows the filter's posterior (FilterConfig)
+    noise_min_ratio: float = FilterConfig().residual_noise_min_ratio
     # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
     # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
@@ -190,7 +193,8 @@ class SessionSettings:
                             noise=NoiseGrid() if self.noise_model == "learned" else None, free_space=self.free_space,
                             force_normal=self.force_normal,
                             residual_noise_dof=self.noise_prior_dof if self.noise_model == "scaled" else 0.0,
-                            residual_noise_sigma=self.noise_prior_sigma or 0.0)
+                            residual_noise_sigma=self.noise_prior_sigma or 0.0,
+                            residual_noise_min_ratio=self.noise_min_ratio)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -202,10 +206,11 @@ class SessionSettings:
     @classmethod
     def from_dict(cls, d: dict) -> SessionSettings:
         """Settings from a dict (a log's): unknown keys are ignored (older or newer logs); a log from before the
-        noise model was a setting ran with the fixed one, from before the approach with vertical descents, from before
-        free space without it (and without the force normal, which is off by default)."""
+        noise model was a setting ran with the fixed one (and a scaled one from before its floor without it), from
+        before the approach with vertical descents, from before free space without it (and without the force normal,
+        which is off by default)."""
         names = set(cls.names())
-        return cls(**{"noise_model": "fixed", "approach": "vertical", "free_space": False,
+        return cls(**{"noise_model": "fixed", "noise_min_ratio": 0.0, "approach": "vertical", "free_space": False,
                       **{k: v for k, v in d.items() if k in names}})
 
     def changed(self, **changes) -> SessionSettings:

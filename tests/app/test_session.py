@@ -401,6 +401,13 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert cell.scale < heavy.scale and "the cell's 0.120 worth 50" in text.status(again.view, [])
     with pytest.raises(SessionError, match="noise_prior_sigma"):
         again.update_settings(noise_prior_sigma=-1.0)
+    # the rule's floor is a setting the filter config carries; a log from before it had none
+    assert again.settings.noise_min_ratio == 0.5 and again.filt.config.residual_noise_min_ratio == 0.5
+    again.update_settings(noise_min_ratio=0.8)
+    assert again.filt.config.residual_noise_min_ratio == 0.8
+    with pytest.raises(SessionError, match="noise_min_ratio"):
+        again.update_settings(noise_min_ratio=1.5)
+    assert SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"}).noise_min_ratio == 0.0
     again.close()
     fixed.close()
 

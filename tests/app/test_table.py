@@ -168,11 +168,14 @@ def test_noise_settings_reach_the_trials_are_stored_and_resume_refuses_others(tm
 
 
 def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(tmp_path, capsys):
+    """A run from before the noise settings existed ran with the fixed noise model (its defaults then): resumed, it
+    runs its missing trials so, and the table is the same."""
     out = tmp_path / "t"
-    assert _run([*RESUMABLE, "--out", str(out)]) == 0
+    assert _run([*RESUMABLE, "--noise-model", "fixed", "--noise-min-ratio", "0", "--out", str(out)]) == 0
     want = _outputs(out)
     run = json.loads((out / table.RUN_FILE).read_text())
-    for k in ("contact_noise", "contact_bias", "model_noise", "noise_model"):
+    for k in ("contact_noise", "contact_bias", "model_noise", "noise_model", "noise_prior_dof", "noise_prior_sigma",
+              "noise_min_ratio"):
         del run["settings"][k]
     (out / table.RUN_FILE).write_text(json.dumps(run))
     journal = out / "table1_trials.jsonl"
@@ -181,6 +184,12 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     assert _run(["table", "--resume", str(out), "--quiet", "--workers", "1"]) == 0
     assert "2 of 3 trials done" in capsys.readouterr().err
     assert _outputs(out) == want
+    # what such runs ran with: the fixed noise model; a scaled one from before the rule's floor, no floor
+    assert table.read_run_file(out)["settings"]["noise_model"] == "fixed"
+    run["settings"]["noise_model"] = "scaled"  # (noise_min_ratio still missing)
+    (out / table.RUN_FILE).write_text(json.dumps(run))
+    assert (table.read_run_file(out)["settings"]["noise_model"], table.read_run_file(out)["settings"][
+        "noise_min_ratio"]) == ("scaled", 0.0)
     # a key the table does not know is still refused
     run["settings"]["warp"] = 9
     (out / table.RUN_FILE).write_text(json.dumps(run))
