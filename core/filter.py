@@ -168,7 +168,7 @@ class FilterConfig:
     # ... and the least the rule narrows the filter's posterior by: its draws' factor sigma / sigma_w is at least
     # this. The particle set approximates the posterior at its working noise; scaled down further it under-covered
     # (contacts of 0.1 against the model's 0.316, declarations at 30-90 contacts: 88-94% within tolerance where 95%
-    # was asked; docs/results/noise.md, "The noise from the residuals"). 0: no floor.
+    # was asked; docs/results/noise.md, "The floor"). 0: no floor.
     residual_noise_min_ratio: float = 0.5
     # ... and at most this many re-runs of the registration at the noise the residuals show when it lies outside a
     # band about the working noise (core.noise.ResidualNoise.rerun_sigma; the caller, who holds the prior, re-runs)
