@@ -82,9 +82,12 @@ def status(v: View, holes: list[dict]) -> str:
         rn = u.residual_noise
         model_sigma = s.model_sigma
         wider = not np.isclose(rn.working_sigma, model_sigma)
+        # (the rule narrows the filter's posterior at most to this noise: FilterConfig.residual_noise_min_ratio)
+        narrowest = s.noise_min_ratio * rn.working_sigma
         lines.append(f"**contact noise** {rn.scale:.3f} (90%: {rn.quantile(0.05):.3f}–{rn.quantile(0.95):.3f}) from "
                      f"{rn.n_residuals} residuals and the {'cell' if s.noise_prior_sigma else 'model'}'s "
                      f"{rn.model_sigma:.3f} worth {rn.prior_dof:g}: the stopping rule allows for it"
+                     + (f" down to {narrowest:.3f} (its floor)" if rn.scale < narrowest else "")
                      + (f"; the contacts were noisier than the model, so the filter re-ran at {rn.working_sigma:.3f}"
                         if wider else ""))
     if d.noise is not None:

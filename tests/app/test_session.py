@@ -386,7 +386,13 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert doc["uncertainty"]["residual_noise"] == u.residual_noise.to_dict()
     assert doc["settings"]["noise_model"] == "scaled" and doc["settings"]["filter"]["residual_noise_dof"] == 2.0
     assert f"**contact noise** {u.residual_noise.scale:.3f} (90%: " in text.status(sess.view, [])
+    assert "(its floor)" not in text.status(sess.view, [])  # (0.5 x 0.316 lies below what these residuals show)
     assert "**contact noise**" not in text.status(fixed.view, [])
+    floored = _session(tmp_path / "floor", noise_model="scaled", noise_min_ratio=0.9)
+    world, ind, c0 = _world(floored)
+    _run(floored, world, ind, c0, 8)
+    assert f"down to {0.9 * sigma_m:.3f} (its floor)" in text.status(floored.view, [])
+    floored.close()
     sess.close()
     again = Session.resume(tmp_path / "s.jsonl")
     assert again.view.derived.uncertainty == u
