@@ -183,7 +183,7 @@ def _session(args: argparse.Namespace, method: str) -> Session:
               f"{sigma_f_human:.3f} --sigma-z {args.sigma_z:g}; automatic the model's --sigma-f {sigma_f:g}")
         if args.noise_model == "scaled":
             # (measured: contacts at declaration 1.23-1.36x those to truth human-guided, 1.39-1.49x with the model's
-            # prior; automatic 1.22-2.65x, 1.54-2.47x; docs/results/noise.md, "A cell's prior")
+            # prior; automatic 1.22-2.65x, 1.53-2.68x; docs/results/noise.md, "A cell's prior")
             noise_prior_sigma = est.sigma if args.noise_prior_sigma is None else args.noise_prior_sigma
             noise_prior_dof = float(est.dof if args.noise_prior_dof is None else args.noise_prior_dof)
             print(f"touchreg serve: the stopping rule's prior on the contacts' noise: {noise_prior_sigma:.3f} worth "
