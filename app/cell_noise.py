@@ -26,6 +26,7 @@ import numpy as np
 from ..core.filter import MeasurementModel
 from ..core.noise import PooledNoise, pooled_noise_of
 from .experiments.table import JOURNAL, RUN_FILE
+from .session.model import mode_feature_sigma
 
 N_PARAMS = 6  # the pose: anchor (3) and rotation (3)
 
@@ -93,9 +94,7 @@ def from_export(path: Path, doc: dict) -> Registration:
     a = a[np.isfinite(a)]
     s = doc.get("settings") or {}
     obj = (doc.get("object") or {}).get("spec") or s.get("object") or "?"
-    # (the feature noise it ran with: a human-guided registration's own when the cell's was given, serve --noise-from)
-    sigma_f = s.get("sigma_f_human") if s.get("mode") == "human" and s.get("sigma_f_human") is not None else \
-        s.get("sigma_f")
+    sigma_f = mode_feature_sigma(s.get("mode"), s.get("sigma_f"), s.get("sigma_f_human"))  # (the noise it ran with)
     setup = Setup(s.get("object", obj), s.get("mode"), s.get("method"), sigma_f, s.get("sigma_z"),
                   s.get("approach", "vertical"), s.get("probe_radius", 0.0), s.get("units"))
     return Registration(str(path), str(obj), r, setup, force_angles=a)

@@ -72,6 +72,12 @@ FORCE_DIRECTION_MIN_N = 0.75
 NOISE_MODELS = ("fixed", "learned", "scaled")
 
 
+def mode_feature_sigma(mode: str | None, sigma_f, sigma_f_human):
+    """The feature noise a registration in ``mode`` runs its filter with: ``sigma_f_human`` in the human-guided mode
+    when set (``serve --noise-from``), else ``sigma_f``."""
+    return sigma_f_human if mode == "human" and sigma_f_human is not None else sigma_f
+
+
 def _checked(name: str, value: Any, limit: Limit) -> float | int:
     """``value`` as a number within ``limit``, or a :class:`SettingsError` naming the field and the range."""
     ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(float(value))
@@ -176,9 +182,8 @@ class SessionSettings:
 
     @property
     def feature_sigma(self) -> float:
-        """The filter's feature noise in this mode: ``sigma_f_human`` in the human-guided mode when set, else
-        ``sigma_f``."""
-        return self.sigma_f_human if self.mode == "human" and self.sigma_f_human is not None else self.sigma_f
+        """The filter's feature noise in this mode (:func:`mode_feature_sigma`)."""
+        return mode_feature_sigma(self.mode, self.sigma_f, self.sigma_f_human)
 
     @property
     def model_sigma(self) -> float:
