@@ -60,7 +60,11 @@ def cells(paths: list[Path], pool_priors: bool = False) -> dict[tuple, list[dict
         if model.startswith("scaled") and not settings.get("noise_min_ratio", 0.0):  # (absent: run before it)
             model += ", floor 0"
         knobs = (settings.get("contact_noise", 0.1), settings.get("contact_bias", 0.0), model, model_noise)
+        # the scaled model's working noise at declaration: the model's (total), unless the record says it re-ran
+        working = float(np.hypot(settings.get("model_noise", 0.3), 0.1))
         for t in trials:
+            if model.startswith("scaled") and "noise_sigma" not in t:
+                t = {**t, "noise_sigma": working}
             out.setdefault((t["object"], t["mode"], t["method"], *knobs), []).append(t)
     return out
 
@@ -87,10 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         ok = sum(not t["false_convergence"] for t in dec)
         se = f" ± {md.std(ddof=1) / np.sqrt(len(md)):.1f}" if len(md) > 1 else ""
         # the learned noise's posterior mean, or the scaled model's working noise (the model's unless re-run)
-        sig = [t["noise_sigma_mean"] for t in dec if "noise_sigma_mean" in t]
-        if not sig and key[5].startswith("scaled"):  # (pooled runs: only the noise their records hold)
-            sig = [t["noise_sigma"] for t in dec if "noise_sigma" in t] if key[6] is None else [
-                t.get("noise_sigma", float(np.hypot(key[6], 0.1))) for t in dec]
+        sig = [t["noise_sigma_mean"] for t in dec if "noise_sigma_mean" in t] or [
+            t["noise_sigma"] for t in dec if "noise_sigma" in t]
         # (the truth count of a declared run is known where the truth criterion was met by the declaration)
         both = [t for t in dec if t["measurements_to_truth"] is not None]
         ratio = (np.mean([t["measurements_declared"] for t in both]) / np.mean([t["measurements_to_truth"]
