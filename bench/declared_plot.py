@@ -55,18 +55,18 @@ def main(argv: list[str] | None = None) -> int:
     if not keys:
         raise SystemExit("declared_plot: the two runs hold no trial in common (same objects, modes, methods, seeds?)")
     cells = sorted({k[:3] for k in keys}, key=lambda c: (c[0], METHODS.index(c[2]) if c[2] in METHODS else 99, c[2]))
+    keys_of = {c: [k for k in keys if k[:3] == c] for c in cells}
     modes = [m for m in ("auto", "human") if any(c[1] == m for c in cells)]
     fig, axes = plt.subplots(len(modes), 1, figsize=(13, 4.2 * len(modes)), squeeze=False)
     for ax, mode in zip(axes[:, 0], modes, strict=True):
         here = [c for c in cells if c[1] == mode]
         x = np.arange(len(here))
         for runs, label, color, dx in ((old, args.labels[0], "#9aa5b1", -0.2), (new, args.labels[1], "#2f6db5", 0.2)):
-            stats = [cell_stats([runs[k] for k in keys if k[:3] == c]) for c in here]
+            stats = [cell_stats([runs[k] for k in keys_of[c]]) for c in here]
             means, ses = np.array([s[0] for s in stats]), np.array([s[1] for s in stats])
             ax.bar(x + dx, means, 0.4, yerr=ses, color=color, label=label, capsize=2)
             for xi, (mean, _, declared, false), c in zip(x + dx, stats, here, strict=True):
-                n = sum(1 for k in keys if k[:3] == c)
-                ax.text(xi, mean + 3, f"{100 * declared / n:.0f}%", ha="center", va="bottom", fontsize=7)
+                ax.text(xi, mean + 3, f"{100 * declared / len(keys_of[c]):.0f}%", ha="center", va="bottom", fontsize=7)
                 if false:
                     ax.plot([xi], [mean + 12], marker="v", color="#c0392b", markersize=5)
         ax.set_xticks(x, [f"{c[0]}\n{c[2]}" for c in here], fontsize=8)

@@ -188,8 +188,8 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     assert table.read_run_file(out)["settings"]["noise_model"] == "fixed"
     run["settings"]["noise_model"] = "scaled"  # (noise_min_ratio still missing)
     (out / table.RUN_FILE).write_text(json.dumps(run))
-    assert (table.read_run_file(out)["settings"]["noise_model"], table.read_run_file(out)["settings"][
-        "noise_min_ratio"]) == ("scaled", 0.0)
+    stored = table.read_run_file(out)["settings"]
+    assert (stored["noise_model"], stored["noise_min_ratio"]) == ("scaled", 0.0)
     # a key the table does not know is still refused
     run["settings"]["warp"] = 9
     (out / table.RUN_FILE).write_text(json.dumps(run))
