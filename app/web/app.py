@@ -89,6 +89,9 @@ class WebApp:
         self.last_error: str | None = None
         self._pointers: dict[int, tuple[viser.ClientHandle, PointerLayer]] = {}
         self._pointer_lock = threading.Lock()
+        # the layers are updated from the worker (refresh) and from the GUI's callbacks (_show): one at a time, so the
+        # last update reads the latest options (an unchecked 'particles' could be redrawn by a refresh in flight)
+        self._layers_lock = threading.RLock()
         server.scene.set_up_direction("+z")
         server.gui.configure_theme(show_share_button=False, dark_mode=False, control_width="large",
                                    brand_color=(30, 90, 230))
@@ -177,9 +180,10 @@ class WebApp:
         if self.layers is None:
             return
         target = getattr(self.layers, layer)
-        for k, v in options.items():
-            setattr(target, k, v)
-        target.update(self.session.view)
+        with self._layers_lock:
+            for k, v in options.items():
+                setattr(target, k, v)
+            target.update(self.session.view)
 
     def _on_drag(self, client_id, ev) -> None:
         probe = self.layers.probe
@@ -252,9 +256,10 @@ class WebApp:
         v = self.session.view
         if self.layers is not None:
             L = self.layers
-            for layer in (L.object, L.particles, L.contacts, L.misses, L.holes):
-                layer.update(v)
-            L.indicated.update(v, self.commands.indicated)
+            with self._layers_lock:
+                for layer in (L.object, L.particles, L.contacts, L.misses, L.holes):
+                    layer.update(v)
+                L.indicated.update(v, self.commands.indicated)
         self.refresh_panels()
 
     def refresh_suggestion(self) -> None:
