@@ -169,6 +169,10 @@ def uncertainty(
         # the posterior at the working noise, each sample's deviation scaled by a draw of sigma / sigma_w (at least
         # FilterConfig.residual_noise_min_ratio: the particle set's own spread is not trusted below that fraction)
         ratio = np.maximum(noise.draw_ratio(n_samples, rng), filt.config.residual_noise_min_ratio)
+        # ... and, while the residuals read cleaner than the working noise, at most residual_noise_clean_max_ratio
+        cap = filt.config.residual_noise_clean_max_ratio
+        if cap > 0 and noise.scale < noise.working_sigma:
+            ratio = np.minimum(ratio, max(cap, filt.config.residual_noise_min_ratio))
         et, er = et * ratio, er * ratio
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
     ps = filt.particles

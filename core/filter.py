@@ -170,6 +170,13 @@ class FilterConfig:
     # (contacts of 0.1 against the model's 0.316, declarations at 30-90 contacts: 88-94% within tolerance where 95%
     # was asked; docs/results/noise.md, "The floor"). 0: no floor.
     residual_noise_min_ratio: float = 0.5
+    # ... and the most it widens it by while the residuals read cleaner than the working noise (their posterior scale
+    # s < sigma_w): its draws' factor is then at most this. With few residuals (the demo part declares at 7-9
+    # contacts: 1-3 residual degrees of freedom) the noise posterior is mostly its prior, 63% of it above the model's
+    # noise, and draws above 1 made the rule declare later than the fixed model although every residual said the
+    # contacts were cleaner (docs/results/noise.md, "The cap"). Residuals noisier than the working noise leave the
+    # draws as they are: there the wide draws keep the rule calibrated until a re-run. 0: no cap.
+    residual_noise_clean_max_ratio: float = 1.0
     # ... and at most this many re-runs of the registration at the noise the residuals show when it lies outside a
     # band about the working noise (core.noise.ResidualNoise.rerun_sigma; the caller, who holds the prior, re-runs)
     max_noise_reruns: int = 4

@@ -220,7 +220,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         if model == "scaled":
             at = f" at {noise['noise_prior_sigma']:g}" if noise["noise_prior_sigma"] else ""
             model += (f" (prior weight {noise['noise_prior_dof']:g} residuals{at}, narrowing the posterior at most "
-                      f"to {noise['noise_min_ratio']:g})")
+                      f"to {noise['noise_min_ratio']:g}"
+                      + (f", widening it at most to {noise['noise_clean_max_ratio']:g} while the residuals read "
+                         "cleaner" if noise["noise_clean_max_ratio"] else ", no cap") + ")")
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
                      f"approach; model feature noise {noise['model_noise']:g}, noise model {model}.")

@@ -63,6 +63,7 @@ LIMITS: dict[str, Limit] = {
     "noise_prior_dof": Limit(0.1, 100_000, "residuals"),
     "noise_prior_sigma": Limit(0.01, 10.0, "mm"),  # or None: the model's
     "noise_min_ratio": Limit(0.0, 1.0),
+    "noise_clean_max_ratio": Limit(0.0, 10.0),
 }
 MODES = ("human", "auto")
 # The smallest contact force (N) whose direction the force-normal term reads. A guarded move settles at ~1.1 N on the
@@ -129,6 +130,8 @@ class SessionSettings:
     noise_prior_sigma: float | None = None
     # ... and the least factor by which its stopping rule narrows the filter's posterior (FilterConfig)
     noise_min_ratio: float = FilterConfig().residual_noise_min_ratio
+    # ... and the most it widens it by while the residuals read cleaner than the filter's noise (FilterConfig; 0: none)
+    noise_clean_max_ratio: float = FilterConfig().residual_noise_clean_max_ratio
     # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
     # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
@@ -199,7 +202,8 @@ class SessionSettings:
                             force_normal=self.force_normal,
                             residual_noise_dof=self.noise_prior_dof if self.noise_model == "scaled" else 0.0,
                             residual_noise_sigma=self.noise_prior_sigma or 0.0,
-                            residual_noise_min_ratio=self.noise_min_ratio)
+                            residual_noise_min_ratio=self.noise_min_ratio,
+                            residual_noise_clean_max_ratio=self.noise_clean_max_ratio)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -211,12 +215,12 @@ class SessionSettings:
     @classmethod
     def from_dict(cls, d: dict) -> SessionSettings:
         """Settings from a dict (a log's): unknown keys are ignored (older or newer logs); a log from before the
-        noise model was a setting ran with the fixed one (and a scaled one from before its floor without it), from
-        before the approach with vertical descents, from before free space without it (and without the force normal,
-        which is off by default)."""
+        noise model was a setting ran with the fixed one (and a scaled one from before its floor or cap without them),
+        from before the approach with vertical descents, from before free space without it (and without the force
+        normal, which is off by default)."""
         names = set(cls.names())
-        return cls(**{"noise_model": "fixed", "noise_min_ratio": 0.0, "approach": "vertical", "free_space": False,
-                      **{k: v for k, v in d.items() if k in names}})
+        return cls(**{"noise_model": "fixed", "noise_min_ratio": 0.0, "noise_clean_max_ratio": 0.0,
+                      "approach": "vertical", "free_space": False, **{k: v for k, v in d.items() if k in names}})
 
     def changed(self, **changes) -> SessionSettings:
         """A validated copy with ``changes``; an unknown name is an error."""

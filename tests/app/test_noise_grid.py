@@ -34,7 +34,7 @@ def test_a_cells_groups_pool_into_one_row_per_object_and_mode():
     pooled = grid.cells([path], pool_priors=True)
     assert {(k[0], k[1]) for k in pooled} == set(by_cell)  # one row per (object, mode): the groups merged
     for key, trials in pooled.items():
-        assert key[5] == "scaled (cell priors)" and key[6] is None  # a prior given, the model noise pooled over
+        assert key[5] == "scaled (cell priors), no cap" and key[6] is None  # a prior given, the model noise pooled over
         direct = by_cell[(key[0], key[1])]
         assert len(trials) == len(direct) == 120  # four groups of 30
         mean = np.mean([t["measurements_declared"] for t in direct if t["declared"]])
@@ -44,9 +44,9 @@ def test_a_cells_groups_pool_into_one_row_per_object_and_mode():
     assert len(separate) == len(runs)
 
 
-def test_a_scaled_run_from_before_the_floor_is_labelled_so():
+def test_a_scaled_run_from_before_the_floor_or_the_cap_is_labelled_so():
     grid = _noise_grid()
     old = grid.cells([RESULTS / "scaled" / "h_n0.3_b0_trials.json.gz"])
-    new = grid.cells([RESULTS / "floor" / "h_n0.05_b0_trials.json.gz"])
-    assert {k[5] for k in old} == {"scaled, floor 0"}
-    assert {k[5] for k in new} == {"scaled"}
+    floor = grid.cells([RESULTS / "floor" / "h_n0.05_b0_trials.json.gz"])
+    assert {k[5] for k in old} == {"scaled, floor 0, no cap"}
+    assert {k[5] for k in floor} == {"scaled, no cap"}

@@ -414,6 +414,15 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     with pytest.raises(SessionError, match="noise_min_ratio"):
         again.update_settings(noise_min_ratio=1.5)
     assert SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"}).noise_min_ratio == 0.0
+    # ... and its cap while the residuals read cleaner than the filter's noise (these do: 0.1 against 0.32)
+    assert again.settings.noise_clean_max_ratio == 1.0
+    assert f"up to {sigma_m:.3f} (cleaner than the filter's noise)" in text.status(again.view, [])
+    again.update_settings(noise_clean_max_ratio=0.0)
+    assert again.filt.config.residual_noise_clean_max_ratio == 0.0
+    assert "cleaner than the filter's noise" not in text.status(again.view, [])
+    with pytest.raises(SessionError, match="noise_clean_max_ratio"):
+        again.update_settings(noise_clean_max_ratio=-1.0)
+    assert SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"}).noise_clean_max_ratio == 0.0
     again.close()
     fixed.close()
 

@@ -171,11 +171,12 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     """A run from before the noise settings existed ran with the fixed noise model (its defaults then): resumed, it
     runs its missing trials so, and the table is the same."""
     out = tmp_path / "t"
-    assert _run([*RESUMABLE, "--noise-model", "fixed", "--noise-min-ratio", "0", "--out", str(out)]) == 0
+    assert _run([*RESUMABLE, "--noise-model", "fixed", "--noise-min-ratio", "0", "--noise-clean-max-ratio", "0",
+                 "--out", str(out)]) == 0
     want = _outputs(out)
     run = json.loads((out / table.RUN_FILE).read_text())
     for k in ("contact_noise", "contact_bias", "model_noise", "noise_model", "noise_prior_dof", "noise_prior_sigma",
-              "noise_min_ratio"):
+              "noise_min_ratio", "noise_clean_max_ratio"):
         del run["settings"][k]
     (out / table.RUN_FILE).write_text(json.dumps(run))
     journal = out / "table1_trials.jsonl"
@@ -186,10 +187,10 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     assert _outputs(out) == want
     # what such runs ran with: the fixed noise model; a scaled one from before the rule's floor, no floor
     assert table.read_run_file(out)["settings"]["noise_model"] == "fixed"
-    run["settings"]["noise_model"] = "scaled"  # (noise_min_ratio still missing)
+    run["settings"]["noise_model"] = "scaled"  # (noise_min_ratio and noise_clean_max_ratio still missing)
     (out / table.RUN_FILE).write_text(json.dumps(run))
     stored = table.read_run_file(out)["settings"]
-    assert (stored["noise_model"], stored["noise_min_ratio"]) == ("scaled", 0.0)
+    assert (stored["noise_model"], stored["noise_min_ratio"], stored["noise_clean_max_ratio"]) == ("scaled", 0.0, 0.0)
     # a key the table does not know is still refused
     run["settings"]["warp"] = 9
     (out / table.RUN_FILE).write_text(json.dumps(run))

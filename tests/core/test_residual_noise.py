@@ -78,11 +78,44 @@ def test_the_noise_posterior_quantiles_and_limits():
             residual_noise(**args)
 
 
-def _scaled(filt, dof=2.0, min_ratio=None):
+def _scaled(filt, dof=2.0, min_ratio=None, cap=None):
     out = filt.snapshot()
     floor = {} if min_ratio is None else {"residual_noise_min_ratio": min_ratio}
+    floor |= {} if cap is None else {"residual_noise_clean_max_ratio": cap}
     out.config = FilterConfig(**{**filt.config.__dict__, "residual_noise_dof": dof, **floor})
     return out
+
+
+def test_while_the_residuals_read_cleaner_the_rule_widens_the_filters_posterior_at_most_to_its_cap(
+        converged, model):  # noqa: F811
+    """``FilterConfig.residual_noise_clean_max_ratio``: while the residuals' posterior scale ``s`` lies below the
+    working noise, each draw's factor ``sigma / sigma_w`` is at most the cap, so every draw's errors are at most the
+    cap times the fixed rule's (the same posterior samples): its 95% bounds at most the cap times the fixed rule's,
+    its probability within tolerance at least the fixed rule's at the tolerances over the cap. A cap at the floor
+    (0.5) is the fixed rule at twice the tolerances, exactly. Residuals noisier than the working noise: the cap
+    changes nothing."""
+    filt, _, _ = converged
+    est = estimate_pose(filt)
+    fixed = uncertainty(filt, est)
+    free, capped = uncertainty(_scaled(filt, cap=0.0), est), uncertainty(_scaled(filt), est)
+    assert capped.residual_noise.scale < capped.residual_noise.working_sigma
+    assert filt.config.residual_noise_clean_max_ratio == 1.0  # (the default: _scaled(filt) is capped at 1)
+    assert capped.translation_95 <= fixed.translation_95 and capped.rotation_95_deg <= fixed.rotation_95_deg
+    assert capped.p_within >= max(fixed.p_within, free.p_within)
+    for cap in (0.9, 0.7):
+        u = uncertainty(_scaled(filt, cap=cap), est)
+        assert u.translation_95 <= cap * fixed.translation_95 + 1e-12
+        assert u.rotation_95_deg <= cap * fixed.rotation_95_deg + 1e-12
+        assert u.p_within >= uncertainty(filt, est, 1.0 / cap, 1.0 / cap).p_within
+    at_floor = uncertainty(_scaled(filt, min_ratio=0.5, cap=0.5), est)
+    assert at_floor.p_within == uncertainty(filt, est, 2.0, 2.0).p_within
+    assert at_floor.translation_95 == pytest.approx(0.5 * fixed.translation_95, rel=1e-12)
+
+    noisy, _ = _with_outliers(converged, [0.8, -0.8] * 8, recover=False)
+    est = estimate_pose(noisy)
+    capped = uncertainty(_scaled(noisy, cap=0.7), est)
+    assert capped.residual_noise.scale > capped.residual_noise.working_sigma
+    assert capped == uncertainty(_scaled(noisy, cap=0.0), est)
 
 
 def test_the_rule_narrows_the_filters_posterior_at_most_to_its_floor(converged, model):  # noqa: F811
@@ -133,7 +166,10 @@ def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise(
     declares falsely in all three (at 10-15 contacts); with the scaled noise each registration, where it would have
     declared, is re-run at the noise its residuals show (at most ``max_noise_reruns`` times; here once or twice, to
     0.43-0.54), ends above the model's noise and below twice the truth, and declares within tolerance (at 17-26).
-    The re-run is the same registration from the prior: every contact, approach and miss, under the new model."""
+    The re-run is the same registration from the prior: every contact, approach and miss, under the new model.
+    The rule here is uncapped (``residual_noise_clean_max_ratio`` 0): with the default cap seed 11 declares falsely at
+    9 contacts, before any re-run, its three residual degrees of freedom reading these contacts as cleaner than the
+    model's noise (the cap's cost at heavy noise, docs/results/noise.md, "The cap")."""
     from dataclasses import replace
 
     from test_lost import object_a
@@ -144,7 +180,7 @@ def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise(
     part, sc = object_a("human")
     sc = replace(sc, noise=0.6)
     sel = make_selector("weight-targeted")
-    scaled_config = FilterConfig(residual_noise_dof=2.0)
+    scaled_config = FilterConfig(residual_noise_dof=2.0, residual_noise_clean_max_ratio=0.0)
     for seed in (11, 12, 13):
         fixed = run_trial(part, sc, sel, TrialSettings(max_contacts=40), seed)
         scaled = run_trial(part, sc, sel, TrialSettings(max_contacts=40, config=scaled_config), seed)
