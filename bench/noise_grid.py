@@ -61,6 +61,8 @@ def cells(paths: list[Path], pool_priors: bool = False) -> dict[tuple, list[dict
             model += ", floor 0"
         if model.startswith("scaled") and not settings.get("noise_clean_max_ratio", 0.0):  # (absent: run before it)
             model += ", no cap"
+        elif model.startswith("scaled") and settings.get("noise_clean_rms_ratio", 0.0):
+            model += f", cap below {settings['noise_clean_rms_ratio']:g}"
         knobs = (settings.get("contact_noise", 0.1), settings.get("contact_bias", 0.0), model, model_noise)
         # the scaled model's working noise at declaration: the model's (total), unless the record says it re-ran
         working = float(np.hypot(settings.get("model_noise", 0.3), 0.1))

@@ -335,7 +335,8 @@ def add_parser(sub) -> None:
 NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_f, "contact_bias": 0.0,
                   "noise_model": "scaled", "noise_prior_dof": RESIDUAL_NOISE_PRIOR_DOF, "noise_prior_sigma": 0.0,
                   "noise_min_ratio": FilterConfig().residual_noise_min_ratio,
-                  "noise_clean_max_ratio": FilterConfig().residual_noise_clean_max_ratio}
+                  "noise_clean_max_ratio": FilterConfig().residual_noise_clean_max_ratio,
+                  "noise_clean_rms_ratio": FilterConfig().residual_noise_clean_rms_ratio}
 # ... and what a run made before a setting existed ran with (a table run's file, a session's log)
 NOISE_BEFORE = {**NOISE_DEFAULTS, "noise_model": "fixed", "noise_min_ratio": 0.0, "noise_clean_max_ratio": 0.0}
 NOISE_MODELS = ("fixed", "learned", "scaled")
@@ -393,6 +394,10 @@ def add_noise_arguments(p, default=None) -> None:
                    help="with --noise-model scaled: the most the stopping rule widens the filter's posterior by while "
                         f"the residuals read cleaner than the filter's noise (default {d['noise_clean_max_ratio']:g}; "
                         "0: no cap; docs/results/noise.md)")
+    p.add_argument("--noise-clean-rms-ratio", type=_non_negative, default=dflt("noise_clean_rms_ratio"), metavar="K",
+                   help="with --noise-model scaled: the cap binds only while the residuals' own rms is also below "
+                        f"K times the filter's noise (default {d['noise_clean_rms_ratio']:g}: off; "
+                        "docs/results/noise.md)")
     p.add_argument("--noise-prior-sigma", type=_non_negative, default=dflt("noise_prior_sigma"), metavar="S",
                    help="with --noise-model scaled: that prior's noise (total, mesh units; default 0: the model's; a "
                         "cell's pooled noise, `touchreg cell-noise`); the filter keeps the model's noise")
@@ -439,6 +444,8 @@ def settings_from_args(args) -> TrialSettings:
                           residual_noise_min_ratio=getattr(args, "noise_min_ratio", NOISE_DEFAULTS["noise_min_ratio"]),
                           residual_noise_clean_max_ratio=getattr(args, "noise_clean_max_ratio",
                                                                  NOISE_DEFAULTS["noise_clean_max_ratio"]),
+                          residual_noise_clean_rms_ratio=getattr(args, "noise_clean_rms_ratio",
+                                                                 NOISE_DEFAULTS["noise_clean_rms_ratio"]),
                           free_space=bool(getattr(args, "free_space", False)),
                           force_normal=bool(getattr(args, "force_normal", False)))
     return TrialSettings(

@@ -222,7 +222,9 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
             model += (f" (prior weight {noise['noise_prior_dof']:g} residuals{at}, narrowing the posterior at most "
                       f"to {noise['noise_min_ratio']:g}"
                       + (f", widening it at most to {noise['noise_clean_max_ratio']:g} while the residuals read "
-                         "cleaner" if noise["noise_clean_max_ratio"] else ", no cap") + ")")
+                         "cleaner" if noise["noise_clean_max_ratio"] else ", no cap")
+                      + (f" and their rms below {noise['noise_clean_rms_ratio']:g} of the model's"
+                         if noise["noise_clean_max_ratio"] and noise["noise_clean_rms_ratio"] else "") + ")")
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
                      f"approach; model feature noise {noise['model_noise']:g}, noise model {model}.")

@@ -185,7 +185,7 @@ class Session:
             refilter = any(getattr(new, k) != getattr(self.settings, k)
                            for k in ("particles", "particle_floor", "seed", "sigma_f", "sigma_f_human", "sigma_z",
                                      "noise_model", "noise_prior_dof", "noise_prior_sigma", "noise_min_ratio",
-                                     "noise_clean_max_ratio",
+                                     "noise_clean_max_ratio", "noise_clean_rms_ratio",
                                      "probe_radius", "free_space", "force_normal", "friction"))
             with self._logged("settings", changes={k: getattr(new, k) for k in changes}):
                 if (new.mode, new.probe_radius, new.units, new.approach) != (

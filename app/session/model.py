@@ -64,6 +64,7 @@ LIMITS: dict[str, Limit] = {
     "noise_prior_sigma": Limit(0.01, 10.0, "mm"),  # or None: the model's
     "noise_min_ratio": Limit(0.0, 1.0),
     "noise_clean_max_ratio": Limit(0.0, 10.0),
+    "noise_clean_rms_ratio": Limit(0.0, 10.0),
 }
 MODES = ("human", "auto")
 # The smallest contact force (N) whose direction the force-normal term reads. A guarded move settles at ~1.1 N on the
@@ -132,6 +133,8 @@ class SessionSettings:
     noise_min_ratio: float = FilterConfig().residual_noise_min_ratio
     # ... and the most it widens it by while the residuals read cleaner than the filter's noise (FilterConfig; 0: none)
     noise_clean_max_ratio: float = FilterConfig().residual_noise_clean_max_ratio
+    # ... only while the residuals' own rms is also below this fraction of the filter's noise (FilterConfig; 0: off)
+    noise_clean_rms_ratio: float = FilterConfig().residual_noise_clean_rms_ratio
     # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
     # descents' touch region (normal), or the paper's vertical descents; the human-guided mode ignores it
@@ -203,7 +206,8 @@ class SessionSettings:
                             residual_noise_dof=self.noise_prior_dof if self.noise_model == "scaled" else 0.0,
                             residual_noise_sigma=self.noise_prior_sigma or 0.0,
                             residual_noise_min_ratio=self.noise_min_ratio,
-                            residual_noise_clean_max_ratio=self.noise_clean_max_ratio)
+                            residual_noise_clean_max_ratio=self.noise_clean_max_ratio,
+                            residual_noise_clean_rms_ratio=self.noise_clean_rms_ratio)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

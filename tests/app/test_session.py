@@ -422,6 +422,10 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert "cleaner than the filter's noise" not in text.status(again.view, [])
     with pytest.raises(SessionError, match="noise_clean_max_ratio"):
         again.update_settings(noise_clean_max_ratio=-1.0)
+    again.update_settings(noise_clean_max_ratio=1.0, noise_clean_rms_ratio=0.5)
+    assert again.filt.config.residual_noise_clean_rms_ratio == 0.5
+    with pytest.raises(SessionError, match="noise_clean_rms_ratio"):
+        again.update_settings(noise_clean_rms_ratio=-0.5)
     assert SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"}).noise_clean_max_ratio == 0.0
     again.close()
     fixed.close()

@@ -176,7 +176,7 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     want = _outputs(out)
     run = json.loads((out / table.RUN_FILE).read_text())
     for k in ("contact_noise", "contact_bias", "model_noise", "noise_model", "noise_prior_dof", "noise_prior_sigma",
-              "noise_min_ratio", "noise_clean_max_ratio"):
+              "noise_min_ratio", "noise_clean_max_ratio", "noise_clean_rms_ratio"):
         del run["settings"][k]
     (out / table.RUN_FILE).write_text(json.dumps(run))
     journal = out / "table1_trials.jsonl"

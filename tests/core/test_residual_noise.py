@@ -78,10 +78,11 @@ def test_the_noise_posterior_quantiles_and_limits():
             residual_noise(**args)
 
 
-def _scaled(filt, dof=2.0, min_ratio=None, cap=None):
+def _scaled(filt, dof=2.0, min_ratio=None, cap=None, rms_ratio=None):
     out = filt.snapshot()
     floor = {} if min_ratio is None else {"residual_noise_min_ratio": min_ratio}
     floor |= {} if cap is None else {"residual_noise_clean_max_ratio": cap}
+    floor |= {} if rms_ratio is None else {"residual_noise_clean_rms_ratio": rms_ratio}
     out.config = FilterConfig(**{**filt.config.__dict__, "residual_noise_dof": dof, **floor})
     return out
 
@@ -92,8 +93,9 @@ def test_while_the_residuals_read_cleaner_the_rule_widens_the_filters_posterior_
     working noise, each draw's factor ``sigma / sigma_w`` is at most the cap, so every draw's errors are at most the
     cap times the fixed rule's (the same posterior samples): its 95% bounds at most the cap times the fixed rule's,
     its probability within tolerance at least the fixed rule's at the tolerances over the cap. A cap at the floor
-    (0.5) is the fixed rule at twice the tolerances, exactly. Residuals noisier than the working noise: the cap
-    changes nothing."""
+    (0.5) is the fixed rule at twice the tolerances, exactly. With ``residual_noise_clean_rms_ratio`` the cap binds
+    only while the residuals' own rms lies below that fraction of the working noise too. Residuals noisier than the
+    working noise: the cap changes nothing."""
     filt, _, _ = converged
     est = estimate_pose(filt)
     fixed = uncertainty(filt, est)
@@ -110,6 +112,23 @@ def test_while_the_residuals_read_cleaner_the_rule_widens_the_filters_posterior_
     at_floor = uncertainty(_scaled(filt, min_ratio=0.5, cap=0.5), est)
     assert at_floor.p_within == uncertainty(filt, est, 2.0, 2.0).p_within
     assert at_floor.translation_95 == pytest.approx(0.5 * fixed.translation_95, rel=1e-12)
+
+    # FilterConfig.residual_noise_clean_rms_ratio: the cap binds only while the residuals' own rms over their n - 6
+    # degrees of freedom is below that fraction of the working noise as well. (A prior just below the working noise
+    # and heavy, as a cell's can be, so that the posterior's scale lies below it and some draws above 1.)
+    r = inlier_residuals(filt, est)
+    own = np.sqrt(np.sum(r**2) / (len(r) - 6)) / capped.residual_noise.working_sigma
+    assert 0.1 < own < 0.9
+
+    def cell(**kw):
+        out = _scaled(filt, dof=100.0, **kw)
+        out.config = FilterConfig(**{**out.config.__dict__, "residual_noise_sigma": 0.3})
+        return uncertainty(out, est)
+
+    capped, free = cell(), cell(cap=0.0)
+    assert capped.residual_noise.scale < capped.residual_noise.working_sigma and capped != free
+    assert cell(rms_ratio=own * 1.01) == capped
+    assert cell(rms_ratio=own * 0.99) == free
 
     noisy, _ = _with_outliers(converged, [0.8, -0.8] * 8, recover=False)
     est = estimate_pose(noisy)
