@@ -58,6 +58,9 @@ class Uncertainty:
     confidence: float = 0.95  # the confidence the rule was evaluated at
     # the contacts' noise the rule marginalized out (FilterConfig.residual_noise_dof > 0), else None
     residual_noise: ResidualNoise | None = None
+    # the rule's draws were capped: the residuals read cleaner than the working noise (FilterConfig.
+    # residual_noise_clean_max_ratio, residual_noise_clean_rms_ratio)
+    noise_capped: bool = False
 
     @property
     def fit_blocks(self) -> bool:
@@ -165,6 +168,7 @@ def uncertainty(
     er = np.degrees(relative_angle(R, estimate.rotation[None]))
     r = inlier_residuals(filt, estimate)
     noise = residual_noise_of(filt, r)
+    capped = False
     if noise is not None:
         # the posterior at the working noise, each sample's deviation scaled by a draw of sigma / sigma_w (at least
         # FilterConfig.residual_noise_min_ratio: the particle set's own spread is not trusted below that fraction)
@@ -172,7 +176,8 @@ def uncertainty(
         # ... and, while the residuals read cleaner than the working noise, at most residual_noise_clean_max_ratio
         cap, rms_ratio = filt.config.residual_noise_clean_max_ratio, filt.config.residual_noise_clean_rms_ratio
         clean = noise.scale < noise.working_sigma and (rms_ratio <= 0 or _rms_below(r, rms_ratio * noise.working_sigma))
-        if cap > 0 and clean:
+        capped = cap > 0 and clean
+        if capped:
             ratio = np.minimum(ratio, max(cap, filt.config.residual_noise_min_ratio))
         et, er = et * ratio, er * ratio
     p = float(np.mean((et <= tol_translation) & (er <= tol_rotation_deg)))
@@ -198,6 +203,7 @@ def uncertainty(
         fit_ok,
         confidence,
         noise,
+        capped,
     )
 
 

@@ -110,7 +110,8 @@ def document(settings: SessionSettings, derived: Derived, contacts: list[Contact
                         "n_outliers": u.n_outliers, "outlier_p_value": u.outlier_p_value,
                         "consistent": u.consistent, "fit_p_value": u.fit_p_value, "fit_rms": u.fit_rms,
                         # the contacts' noise the rule marginalized out (noise model "scaled"), else None
-                        "residual_noise": None if u.residual_noise is None else u.residual_noise.to_dict()},
+                        "residual_noise": None if u.residual_noise is None else u.residual_noise.to_dict(),
+                        "noise_capped": u.noise_capped},
         # the learned contact noise: sigma per hypothesis, its posterior, mean and spread (None: a fixed model)
         "noise": derived.noise,
         "contacts": rows,

@@ -384,6 +384,7 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert u.residual_noise.n_residuals == 9 and u.residual_noise.scale < sigma_m  # (contacts of 0.1 against 0.32)
     doc = json.loads(sess.export(tmp_path / "reg.json").read_text())
     assert doc["uncertainty"]["residual_noise"] == u.residual_noise.to_dict()
+    assert doc["uncertainty"]["noise_capped"] is u.noise_capped is True  # (contacts of 0.1 against 0.32)
     assert doc["settings"]["noise_model"] == "scaled" and doc["settings"]["filter"]["residual_noise_dof"] == 2.0
     assert f"**contact noise** {u.residual_noise.scale:.3f} (90%: " in text.status(sess.view, [])
     assert "(its floor)" not in text.status(sess.view, [])  # (0.5 x 0.316 lies below what these residuals show)
