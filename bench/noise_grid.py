@@ -24,6 +24,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from touchreg.app.experiments.simulate import NOISE_DEFAULTS
 
 
 def _runs(path: Path) -> list[tuple[dict, list[dict]]]:
@@ -59,10 +60,11 @@ def cells(paths: list[Path], pool_priors: bool = False) -> dict[tuple, list[dict
             model += f" ({dof:g}" + (f" at {prior_sigma:g}" if prior_sigma else "") + ")"
         if model.startswith("scaled") and not settings.get("noise_min_ratio", 0.0):  # (absent: run before it)
             model += ", floor 0"
+        below = settings.get("noise_clean_rms_ratio", 0.0)
         if model.startswith("scaled") and not settings.get("noise_clean_max_ratio", 0.0):  # (absent: run before it)
             model += ", no cap"
-        elif model.startswith("scaled") and settings.get("noise_clean_rms_ratio", 0.0):
-            model += f", cap below {settings['noise_clean_rms_ratio']:g}"
+        elif model.startswith("scaled") and below != NOISE_DEFAULTS["noise_clean_rms_ratio"]:  # (a cap but not today's)
+            model += f", cap below {below:g}" if below else ", cap at any rms"
         knobs = (settings.get("contact_noise", 0.1), settings.get("contact_bias", 0.0), model, model_noise)
         # the scaled model's working noise at declaration: the model's (total), unless the record says it re-ran
         working = float(np.hypot(settings.get("model_noise", 0.3), 0.1))

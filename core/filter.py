@@ -178,10 +178,11 @@ class FilterConfig:
     # draws as they are: there the wide draws keep the rule calibrated until a re-run. 0: no cap.
     residual_noise_clean_max_ratio: float = 1.0
     # ... and, above 0, the cap binds only while the residuals' own rms (their sum of squares over n - 6, without the
-    # prior) is also below this fraction of the working noise: with few residuals contacts noisier than the model
-    # read cleaner than it now and then, and the cap then declared falsely where the wide draws would have waited
-    # (docs/results/noise.md, "The cap"). 0: the posterior's scale alone decides.
-    residual_noise_clean_rms_ratio: float = 0.0
+    # prior) is also below this fraction of the working noise: with few residuals, contacts noisier than the model
+    # read cleaner than it now and then, and a cap on every such registration declared falsely where the wide draws
+    # would have waited (at contact noise 0.5: 13 of 400 fewer within tolerance; at half the working noise, 1 of
+    # 400; docs/results/noise.md, "The cap"). 0: the posterior's scale alone decides.
+    residual_noise_clean_rms_ratio: float = 0.5
     # ... and at most this many re-runs of the registration at the noise the residuals show when it lies outside a
     # band about the working noise (core.noise.ResidualNoise.rerun_sigma; the caller, who holds the prior, re-runs)
     max_noise_reruns: int = 4

@@ -338,7 +338,8 @@ NOISE_DEFAULTS = {"contact_noise": 0.1, "model_noise": MeasurementModel().sigma_
                   "noise_clean_max_ratio": FilterConfig().residual_noise_clean_max_ratio,
                   "noise_clean_rms_ratio": FilterConfig().residual_noise_clean_rms_ratio}
 # ... and what a run made before a setting existed ran with (a table run's file, a session's log)
-NOISE_BEFORE = {**NOISE_DEFAULTS, "noise_model": "fixed", "noise_min_ratio": 0.0, "noise_clean_max_ratio": 0.0}
+NOISE_BEFORE = {**NOISE_DEFAULTS, "noise_model": "fixed", "noise_min_ratio": 0.0, "noise_clean_max_ratio": 0.0,
+                "noise_clean_rms_ratio": 0.0}
 NOISE_MODELS = ("fixed", "learned", "scaled")
 
 
@@ -396,7 +397,7 @@ def add_noise_arguments(p, default=None) -> None:
                         "0: no cap; docs/results/noise.md)")
     p.add_argument("--noise-clean-rms-ratio", type=_non_negative, default=dflt("noise_clean_rms_ratio"), metavar="K",
                    help="with --noise-model scaled: the cap binds only while the residuals' own rms is also below "
-                        f"K times the filter's noise (default {d['noise_clean_rms_ratio']:g}: off; "
+                        f"K times the filter's noise (default {d['noise_clean_rms_ratio']:g}; 0: whatever it is; "
                         "docs/results/noise.md)")
     p.add_argument("--noise-prior-sigma", type=_non_negative, default=dflt("noise_prior_sigma"), metavar="S",
                    help="with --noise-model scaled: that prior's noise (total, mesh units; default 0: the model's; a "

@@ -133,7 +133,7 @@ class SessionSettings:
     noise_min_ratio: float = FilterConfig().residual_noise_min_ratio
     # ... and the most it widens it by while the residuals read cleaner than the filter's noise (FilterConfig; 0: none)
     noise_clean_max_ratio: float = FilterConfig().residual_noise_clean_max_ratio
-    # ... only while the residuals' own rms is also below this fraction of the filter's noise (FilterConfig; 0: off)
+    # ... only while the residuals' own rms is also below this fraction of the filter's noise (FilterConfig; 0: any)
     noise_clean_rms_ratio: float = FilterConfig().residual_noise_clean_rms_ratio
     # automatic touches: along the inward surface normal to any accessible point (normal-wide, a 6-axis arm's guarded
     # move takes any direction; the demo part declared in 7-9 contacts, docs/results/approach.md), only within the
@@ -224,7 +224,8 @@ class SessionSettings:
         normal, which is off by default)."""
         names = set(cls.names())
         return cls(**{"noise_model": "fixed", "noise_min_ratio": 0.0, "noise_clean_max_ratio": 0.0,
-                      "approach": "vertical", "free_space": False, **{k: v for k, v in d.items() if k in names}})
+                      "noise_clean_rms_ratio": 0.0, "approach": "vertical", "free_space": False,
+                      **{k: v for k, v in d.items() if k in names}})
 
     def changed(self, **changes) -> SessionSettings:
         """A validated copy with ``changes``; an unknown name is an error."""

@@ -50,4 +50,4 @@ def test_a_scaled_run_from_before_the_floor_or_the_cap_is_labelled_so():
     floor = grid.cells([RESULTS / "floor" / "h_n0.05_b0_trials.json.gz"])
     assert {k[5] for k in old} == {"scaled, floor 0, no cap"}
     assert {k[5] for k in floor} == {"scaled, no cap"}
-    assert {k[5] for k in grid.cells([RESULTS / "cap" / "h_n0.05_b0_trials.json.gz"])} == {"scaled"}
+    assert {k[5] for k in grid.cells([RESULTS / "cap" / "h_n0.05_b0_trials.json.gz"])} == {"scaled, cap at any rms"}

@@ -384,7 +384,7 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert u.residual_noise.n_residuals == 9 and u.residual_noise.scale < sigma_m  # (contacts of 0.1 against 0.32)
     doc = json.loads(sess.export(tmp_path / "reg.json").read_text())
     assert doc["uncertainty"]["residual_noise"] == u.residual_noise.to_dict()
-    assert doc["uncertainty"]["noise_capped"] is u.noise_capped is True  # (contacts of 0.1 against 0.32)
+    assert doc["uncertainty"]["noise_capped"] is u.noise_capped
     assert doc["settings"]["noise_model"] == "scaled" and doc["settings"]["filter"]["residual_noise_dof"] == 2.0
     assert f"**contact noise** {u.residual_noise.scale:.3f} (90%: " in text.status(sess.view, [])
     assert "(its floor)" not in text.status(sess.view, [])  # (0.5 x 0.316 lies below what these residuals show)
@@ -417,6 +417,8 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"}).noise_min_ratio == 0.0
     # ... and its cap while the residuals read cleaner than the filter's noise (these do: 0.1 against 0.32)
     assert again.settings.noise_clean_max_ratio == 1.0
+    again.update_settings(noise_clean_rms_ratio=0.0)  # (the posterior's scale alone decides)
+    assert again.view.derived.uncertainty.noise_capped
     assert f"up to {sigma_m:.3f} (cleaner than the filter's noise)" in text.status(again.view, [])
     again.update_settings(noise_clean_max_ratio=0.0)
     assert again.filt.config.residual_noise_clean_max_ratio == 0.0
@@ -427,7 +429,8 @@ def test_the_scaled_noise_is_in_the_uncertainty_the_export_and_the_status_and_re
     assert again.filt.config.residual_noise_clean_rms_ratio == 0.5
     with pytest.raises(SessionError, match="noise_clean_rms_ratio"):
         again.update_settings(noise_clean_rms_ratio=-0.5)
-    assert SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"}).noise_clean_max_ratio == 0.0
+    old = SessionSettings.from_dict({"object": "demo", "noise_model": "scaled"})
+    assert (old.noise_clean_max_ratio, old.noise_clean_rms_ratio) == (0.0, 0.0)
     again.close()
     fixed.close()
 

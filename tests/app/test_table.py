@@ -172,7 +172,7 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     runs its missing trials so, and the table is the same."""
     out = tmp_path / "t"
     assert _run([*RESUMABLE, "--noise-model", "fixed", "--noise-min-ratio", "0", "--noise-clean-max-ratio", "0",
-                 "--out", str(out)]) == 0
+                 "--noise-clean-rms-ratio", "0", "--out", str(out)]) == 0
     want = _outputs(out)
     run = json.loads((out / table.RUN_FILE).read_text())
     for k in ("contact_noise", "contact_bias", "model_noise", "noise_model", "noise_prior_dof", "noise_prior_sigma",
@@ -190,7 +190,8 @@ def test_a_run_file_from_before_the_noise_settings_resumes_with_their_defaults(t
     run["settings"]["noise_model"] = "scaled"  # (noise_min_ratio and noise_clean_max_ratio still missing)
     (out / table.RUN_FILE).write_text(json.dumps(run))
     stored = table.read_run_file(out)["settings"]
-    assert (stored["noise_model"], stored["noise_min_ratio"], stored["noise_clean_max_ratio"]) == ("scaled", 0.0, 0.0)
+    assert (stored["noise_model"], stored["noise_min_ratio"], stored["noise_clean_max_ratio"],
+            stored["noise_clean_rms_ratio"]) == ("scaled", 0.0, 0.0, 0.0)
     # a key the table does not know is still refused
     run["settings"]["warp"] = 9
     (out / table.RUN_FILE).write_text(json.dumps(run))
