@@ -223,7 +223,7 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
                       f"to {noise['noise_min_ratio']:g}"
                       + (f", widening it at most to {noise['noise_clean_max_ratio']:g} while the residuals read "
                          "cleaner" if noise["noise_clean_max_ratio"] else ", no cap")
-                      + (f" and their rms below {noise['noise_clean_rms_ratio']:g} of the model's"
+                      + (f" and their rms below {noise['noise_clean_rms_ratio']:g} of the filter's noise"
                          if noise["noise_clean_max_ratio"] and noise["noise_clean_rms_ratio"] else "") + ")")
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
