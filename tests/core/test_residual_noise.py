@@ -186,9 +186,9 @@ def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise(
     declared, is re-run at the noise its residuals show (at most ``max_noise_reruns`` times; here once or twice, to
     0.43-0.54), ends above the model's noise and below twice the truth, and declares within tolerance (at 17-26).
     The re-run is the same registration from the prior: every contact, approach and miss, under the new model.
-    The rule here is uncapped (``residual_noise_clean_max_ratio`` 0): with the default cap seed 11 declares falsely at
-    9 contacts, before any re-run, its three residual degrees of freedom reading these contacts as cleaner than the
-    model's noise (the cap's cost at heavy noise, docs/results/noise.md, "The cap")."""
+    With the cap at any rms (``residual_noise_clean_rms_ratio`` 0) seed 11 declares falsely at 9 contacts, before any
+    re-run, its three residual degrees of freedom reading these contacts as cleaner than the model's noise; the
+    default's rms condition (below half the working noise) leaves it uncapped (docs/results/noise.md, "The cap")."""
     from dataclasses import replace
 
     from test_lost import object_a
@@ -199,7 +199,7 @@ def test_contacts_noisier_than_the_model_re_run_the_registration_at_their_noise(
     part, sc = object_a("human")
     sc = replace(sc, noise=0.6)
     sel = make_selector("weight-targeted")
-    scaled_config = FilterConfig(residual_noise_dof=2.0, residual_noise_clean_max_ratio=0.0)
+    scaled_config = FilterConfig(residual_noise_dof=2.0)
     for seed in (11, 12, 13):
         fixed = run_trial(part, sc, sel, TrialSettings(max_contacts=40), seed)
         scaled = run_trial(part, sc, sel, TrialSettings(max_contacts=40, config=scaled_config), seed)
