@@ -174,9 +174,8 @@ def uncertainty(
         # FilterConfig.residual_noise_min_ratio: the particle set's own spread is not trusted below that fraction)
         ratio = np.maximum(noise.draw_ratio(n_samples, rng), filt.config.residual_noise_min_ratio)
         # ... and, while the residuals read cleaner than the working noise, at most residual_noise_clean_max_ratio
-        cap, rms_ratio = filt.config.residual_noise_clean_max_ratio, filt.config.residual_noise_clean_rms_ratio
-        clean = noise.scale < noise.working_sigma and (rms_ratio <= 0 or _rms_below(r, rms_ratio * noise.working_sigma))
-        capped = cap > 0 and clean
+        cap = filt.config.residual_noise_clean_max_ratio
+        capped = cap > 0 and noise.reads_cleaner(filt.config.residual_noise_clean_rms_ratio)
         if capped:
             ratio = np.minimum(ratio, max(cap, filt.config.residual_noise_min_ratio))
         et, er = et * ratio, er * ratio
@@ -208,13 +207,6 @@ def uncertainty(
 
 
 FIT_INLIER_SIGMAS = 4.0  # residuals beyond this many model sigmas are the outlier test's, not the fit test's
-
-
-def _rms_below(residuals: np.ndarray, level: float, n_params: int = 6) -> bool:
-    """The residuals' own rms over their degrees of freedom, ``sqrt(sum r^2 / (n - n_params))``, is below ``level``
-    (False with ``n <= n_params``: such a fit is exact and shows no noise)."""
-    m = len(residuals) - n_params
-    return m > 0 and float(np.sum(residuals**2)) < level**2 * m
 
 
 def inlier_residuals(filt: RBPF, estimate: PoseEstimate) -> np.ndarray:

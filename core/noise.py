@@ -334,10 +334,20 @@ class ResidualNoise:
     prior_dof: float  # nu_0
     n_residuals: int
     working_sigma: float  # sigma_w, the noise the filter ran with
+    sum_squares: float = 0.0  # SS, the residuals' (0 with no residual degree of freedom)
 
     def draw_ratio(self, size: int, rng: np.random.Generator) -> np.ndarray:
         """``size`` draws of ``sigma / sigma_w`` from the posterior: ``sigma^2 = nu s^2 / X``, ``X ~ chi2(nu)``."""
         return np.sqrt(self.dof / rng.chisquare(self.dof, size)) * (self.scale / self.working_sigma)
+
+    def reads_cleaner(self, rms_ratio: float = 0.0) -> bool:
+        """The residuals read cleaner than the working noise: the posterior's scale ``s`` below ``sigma_w`` and, with
+        ``rms_ratio`` > 0, their own rms over their ``nu - nu_0`` degrees of freedom (the prior left out) below
+        ``rms_ratio`` times it (never with no residual degree of freedom: such a fit is exact and shows no noise)."""
+        if not self.scale < self.working_sigma:
+            return False
+        m = round(self.dof - self.prior_dof)  # n - p, an integer by construction
+        return rms_ratio <= 0 or (m > 0 and self.sum_squares < (rms_ratio * self.working_sigma) ** 2 * m)
 
     def rerun_sigma(self, floor: float | None = None, band: float = 1.2) -> float | None:
         """The noise to re-run the filter with, or None: the posterior's scale ``s`` (never below ``floor``, default
@@ -382,4 +392,4 @@ def residual_noise(residuals, model_sigma: float, prior_dof: float, n_params: in
     ss = float(np.sum(r**2)) if m > 0 else 0.0
     nu = float(prior_dof) + m
     s = float(np.sqrt((prior_dof * model_sigma**2 + ss) / nu))
-    return ResidualNoise(nu, s, float(model_sigma), float(prior_dof), len(r), float(working_sigma))
+    return ResidualNoise(nu, s, float(model_sigma), float(prior_dof), len(r), float(working_sigma), ss)

@@ -219,12 +219,16 @@ def render_markdown(rows: list[dict], meta: dict) -> str:
         model = noise["noise_model"]
         if model == "scaled":
             at = f" at {noise['noise_prior_sigma']:g}" if noise["noise_prior_sigma"] else ""
-            model += (f" (prior weight {noise['noise_prior_dof']:g} residuals{at}, narrowing the posterior at most "
-                      f"to {noise['noise_min_ratio']:g}"
-                      + (f", widening it at most to {noise['noise_clean_max_ratio']:g} while the residuals read "
-                         "cleaner" if noise["noise_clean_max_ratio"] else ", no cap")
-                      + (f" and their rms below {noise['noise_clean_rms_ratio']:g} of the filter's noise"
-                         if noise["noise_clean_max_ratio"] and noise["noise_clean_rms_ratio"] else "") + ")")
+            parts = [f"prior weight {noise['noise_prior_dof']:g} residuals{at}",
+                     f"narrowing the posterior at most to {noise['noise_min_ratio']:g}"]
+            if not noise["noise_clean_max_ratio"]:
+                parts.append("no cap")
+            else:
+                cap = f"widening it at most to {noise['noise_clean_max_ratio']:g} while the residuals read cleaner"
+                if noise["noise_clean_rms_ratio"]:
+                    cap += f" and their rms below {noise['noise_clean_rms_ratio']:g} of the filter's noise"
+                parts.append(cap)
+            model += f" ({', '.join(parts)})"
         lines.append("")
         lines.append(f"Simulated contact noise {noise['contact_noise']:g}, bias {noise['contact_bias']:g} along the "
                      f"approach; model feature noise {noise['model_noise']:g}, noise model {model}.")

@@ -86,12 +86,11 @@ def status(v: View, holes: list[dict]) -> str:
         narrowest = s.noise_min_ratio * rn.working_sigma
         # ... and, while the residuals read cleaner than the filter's noise, widens it at most to this one
         widest = max(s.noise_clean_max_ratio, s.noise_min_ratio) * rn.working_sigma
-        capped = u.noise_capped
         lines.append(f"**contact noise** {rn.scale:.3f} (90%: {rn.quantile(0.05):.3f}–{rn.quantile(0.95):.3f}) from "
                      f"{rn.n_residuals} residuals and the {'cell' if s.noise_prior_sigma else 'model'}'s "
                      f"{rn.model_sigma:.3f} worth {rn.prior_dof:g}: the stopping rule allows for it"
                      + (f" down to {narrowest:.3f} (its floor)" if rn.scale < narrowest else "")
-                     + (f", up to {widest:.3f} (cleaner than the filter's noise)" if capped else "")
+                     + (f", up to {widest:.3f} (cleaner than the filter's noise)" if u.noise_capped else "")
                      + (f"; the contacts were noisier than the model, so the filter re-ran at {rn.working_sigma:.3f}"
                         if wider else ""))
     if d.noise is not None:
